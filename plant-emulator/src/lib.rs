@@ -1,0 +1,10 @@
+//! # plant-emulator: the two-tank rig, sans-IO
+//!
+//! - [`model`]: the nonlinear tanks (paper eqs. 2-4) and the motor-pump (eq. 1) with its
+//!   pure delay, integrated with fixed-step RK4.
+//! - [`sensors`]: seeded sensor noise, quantisation and sensor faults.
+//! - [`faults`]: the fault schedule (leak valve, pump degradation, sensor faults).
+
+pub mod faults;
+pub mod model;
+pub mod sensors;
