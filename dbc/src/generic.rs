@@ -1,1 +1,3 @@
-//! (being written)
+//! Run-time decoder for any DBC file (being written).
+
+pub use crate::codegen_shared::{DbcError, MessageDef, SignalDef};

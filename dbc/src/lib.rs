@@ -8,12 +8,14 @@
 //! - [`transport`]: SocketCAN (socketcan 4 + tokio, kernel timestamps, ID filters) and the
 //!   in-memory bus of the lockstep run.
 
+mod codegen_shared;
 pub mod frame;
 pub mod generic;
 pub mod msg;
 pub mod transport;
 
 pub use frame::{CanFrame, FrameError, Node, TimedFrame};
+pub use msg::DecodeError;
 
 /// The bundled DBC text, `dbc/tank.dbc`.
 pub const TANK_DBC: &str = include_str!("../tank.dbc");
