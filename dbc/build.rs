@@ -454,6 +454,14 @@ fn gen_message(
         "        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;"
     );
     words(o);
+    // Upper bound of the object's length: keys, separators, and at most 24 bytes per value
+    // (sign, 20 digits, point, or ryu's 24-byte maximum).
+    let max_len: usize = 2 + m
+        .signals
+        .iter()
+        .map(|s| s.name.len() + 4 + 24)
+        .sum::<usize>();
+    let _ = writeln!(o, "        out.reserve({max_len});");
     if m.signals.is_empty() {
         let _ = writeln!(o, "        out.extend_from_slice(b\"{{}}\");");
     }
@@ -465,6 +473,10 @@ fn gen_message(
         let steps = offset_steps(s);
         let small = s.size <= 62;
         let line = match (exp, steps) {
+            (Some(0), Some(0)) if !s.signed && s.size <= 3 => {
+                // 0..=7: one digit.
+                format!("out.push(b'0' + {r} as u8)")
+            }
             (Some(0), Some(0)) => {
                 if s.signed {
                     format!("push_i64(out, {r})")
