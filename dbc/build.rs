@@ -13,9 +13,11 @@ use codegen_shared::{MessageDef, SignalDef};
 use std::fmt::Write as _;
 
 const DBC_FILE: &str = "tank.dbc";
+const TEST_DBC_FILE: &str = "src/testdata/moto.dbc";
 
 fn main() {
     println!("cargo:rerun-if-changed={DBC_FILE}");
+    println!("cargo:rerun-if-changed={TEST_DBC_FILE}");
     println!("cargo:rerun-if-changed=src/codegen_shared.rs");
     println!("cargo:rerun-if-changed=build.rs");
     if let Err(e) = run() {
@@ -36,6 +38,19 @@ fn run() -> Result<(), String> {
     let out_dir = std::env::var("OUT_DIR").map_err(|e| format!("OUT_DIR: {e}"))?;
     let out = std::path::Path::new(&out_dir).join("messages.rs");
     std::fs::write(&out, code).map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+
+    // The generator's Motorola, signed-integer and extended-ID paths, which tank.dbc does not
+    // use, are exercised by the unit tests of src/msg.rs on this test DBC (cantools vectors).
+    let test_path = std::path::Path::new(&manifest).join(TEST_DBC_FILE);
+    let test_origin = format!("dbc/{TEST_DBC_FILE}");
+    let test_text = std::fs::read_to_string(&test_path)
+        .map_err(|e| format!("cannot read {}: {e}", test_path.display()))?;
+    let test_messages =
+        codegen_shared::parse_dbc(&test_text, &test_origin).map_err(|e| e.to_string())?;
+    let test_code = generate(&test_messages, &test_origin)?;
+    let test_out = std::path::Path::new(&out_dir).join("test_messages.rs");
+    std::fs::write(&test_out, test_code)
+        .map_err(|e| format!("cannot write {}: {e}", test_out.display()))?;
     Ok(())
 }
 

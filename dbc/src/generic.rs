@@ -379,33 +379,7 @@ mod tests {
 
     /// Reference DBC with Motorola, mixed and extended messages; vectors below were produced
     /// with cantools 45.1 (`db.get_message_by_name(..).encode(..)`, strict=True).
-    const MOTO_DBC: &str = r#"VERSION ""
-
-
-NS_ :
-
-BS_:
-
-BU_: A B
-
-
-BO_ 2147484672 MotoExt: 8 A
- SG_ Speed : 7|16@0+ (0.01,0) [0|655.35] "km/h" B
- SG_ Temp : 23|12@0- (0.1,-40) [-244.8|164.7] "degC" B
- SG_ Flag : 27|1@0+ (1,0) [0|1] "" B
- SG_ Nib : 26|3@0+ (1,0) [0|7] "" B
- SG_ Cross : 45|14@0- (1,0) [-8192|8191] "" B
- SG_ Low : 56|4@1+ (1,0) [0|15] "" B
-
-BO_ 300 Mixed: 6 A
- SG_ M1 : 3|10@0+ (1,0) [0|1023] "" B
- SG_ I1 : 16|10@1- (0.5,1) [-255|256.5] "" B
- SG_ M2 : 39|16@0- (0.001,0) [-32.768|32.767] "" B
-
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
-BA_DEF_DEF_ "GenMsgCycleTime" 0;
-BA_ "GenMsgCycleTime" BO_ 300 20;
-"#;
+    const MOTO_DBC: &str = include_str!("testdata/moto.dbc");
 
     fn approx(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-9 * (1.0 + b.abs())

@@ -208,6 +208,19 @@ mod generated {
 }
 pub use generated::*;
 
+/// Codecs generated from `src/testdata/moto.dbc` (Motorola, signed integer and extended-ID
+/// signals that tank.dbc lacks), to test those generator paths.
+#[cfg(test)]
+#[allow(unused_parens, dead_code)]
+mod moto_generated {
+    #[allow(unused_imports)]
+    use super::{
+        CanFrame, DecodeError, MessageMeta, SignalMeta, check_frame, push_f64, push_fixed,
+        push_i64, push_u64,
+    };
+    include!(concat!(env!("OUT_DIR"), "/test_messages.rs"));
+}
+
 /// A JSON Schema (draft 2020-12) of the object [`write_json`] writes for `meta`: one property
 /// per signal ("number", or "integer" when factor and offset are whole), its comment and unit
 /// as "description", the DBC range as "minimum"/"maximum" (when the DBC gives one), and value
@@ -625,7 +638,119 @@ mod tests {
         assert!(s.contains("Unit: cm."), "{s}");
     }
 
+    #[test]
+    fn generated_motorola_codecs_match_cantools_reference_vectors() {
+        use moto_generated::{Message as M, Mixed, MotoExt};
+        assert_eq!((MotoExt::ID, MotoExt::EXTENDED), (0x400, true));
+        let m = MotoExt {
+            speed: 123.45,
+            temp: -12.3,
+            flag: 1,
+            nib: 5,
+            cross: -1234,
+            low: 9,
+        };
+        assert_eq!(m.encode().data, [48, 57, 17, 93, 0, 59, 46, 9]);
+        let m = MotoExt {
+            speed: 655.35,
+            temp: 164.7,
+            flag: 0,
+            nib: 7,
+            cross: 8191,
+            low: 15,
+        };
+        assert_eq!(m.encode().data, [255, 255, 127, 247, 0, 31, 255, 15]);
+        let m = MotoExt {
+            speed: 0.01,
+            temp: -244.8,
+            flag: 1,
+            nib: 0,
+            cross: -8192,
+            low: 0,
+        };
+        assert_eq!(m.encode().data, [0, 1, 128, 8, 0, 32, 0, 0]);
+        let x = Mixed {
+            m1: 1000,
+            i1: -100.5,
+            m2: -1.234,
+        };
+        assert_eq!(x.encode().data, [15, 160, 53, 3, 251, 46, 0, 0]);
+        let x = Mixed {
+            m1: 517,
+            i1: 0.0,
+            m2: -32.768,
+        };
+        assert_eq!(x.encode().data, [8, 20, 254, 3, 128, 0, 0, 0]);
+        // Saturation of a signed integer field to its [min|max].
+        let s = MotoExt {
+            cross: i16::MAX,
+            ..Default::default()
+        }
+        .encode();
+        assert_eq!(MotoExt::decode(&s).map(|m| m.cross), Ok(8191));
+
+        let f = CanFrame::try_new(
+            0x400,
+            true,
+            &[0xde, 0xad, 0xbe, 0xef, 0x01, 0x23, 0x45, 0x67],
+        );
+        let f = f.unwrap_or(CanFrame::new(0, &[]));
+        let d = M::decode(&f);
+        let Ok(M::MotoExt(d)) = d else {
+            panic!("{d:?}")
+        };
+        assert!(
+            (d.speed - 570.05).abs() < 1e-9 && (d.temp + 144.2).abs() < 1e-9,
+            "{d:?}"
+        );
+        assert_eq!((d.flag, d.nib, d.cross, d.low), (1, 7, -7355, 7));
+        let mut out = Vec::new();
+        assert_eq!(moto_generated::write_json(&f, &mut out), Ok("MotoExt"));
+        assert_eq!(
+            std::str::from_utf8(&out),
+            Ok(r#"{"Speed":570.05,"Temp":-144.2,"Flag":1,"Nib":7,"Cross":-7355,"Low":7}"#)
+        );
+        let f = CanFrame::new(300, &[0xde, 0xad, 0xbe, 0xef, 0x01, 0x23]);
+        let d = M::decode(&f);
+        let Ok(M::Mixed(d)) = d else { panic!("{d:?}") };
+        assert_eq!(d.m1, 939);
+        assert!(
+            (d.i1 + 32.0).abs() < 1e-9 && (d.m2 - 0.291).abs() < 1e-9,
+            "{d:?}"
+        );
+    }
+
     proptest! {
+        #[test]
+        fn generated_motorola_codecs_agree_with_the_generic_decoder(
+            bytes in prop::array::uniform8(any::<u8>()),
+            u in prop::collection::vec(0.0f64..=1.0, 6),
+        ) {
+            let db = crate::generic::Database::parse(include_str!("testdata/moto.dbc"), "moto.dbc");
+            prop_assert!(db.is_ok());
+            let Ok(db) = db else { return Ok(()) };
+            for (i, m) in moto_generated::MESSAGES.iter().enumerate() {
+                let f = CanFrame::try_new(m.id, m.extended, &bytes[..m.dlc as usize]);
+                let f = f.unwrap_or(CanFrame::new(0, &[]));
+                let generated = moto_generated::test_decode(&f).unwrap_or_default();
+                let generic: Vec<f64> =
+                    db.decode(&f).map(|d| d.values.iter().map(|v| v.1).collect()).unwrap_or_default();
+                prop_assert_eq!(&generated, &generic, "{}", m.name);
+                let x: Vec<f64> = m.signals.iter().enumerate().map(|(k, s)| pick(s, u[k])).collect();
+                let def = db.message_by_name(m.name);
+                prop_assert!(def.is_some());
+                let want = def.map(|d| d.encode(&x));
+                prop_assert_eq!(moto_generated::test_encode(i, &x), want, "{} {:?}", m.name, x);
+                let mut out = Vec::new();
+                prop_assert_eq!(moto_generated::write_json(&f, &mut out), Ok(m.name));
+                let v: serde_json::Value = serde_json::from_slice(&out).unwrap_or_default();
+                for (k, s) in m.signals.iter().enumerate() {
+                    let j = v[s.name].as_f64();
+                    prop_assert!(j.is_some_and(|j| (j - generated[k]).abs() <= 1e-9), "{}.{}", m.name, s.name);
+                }
+            }
+        }
+
         #[test]
         fn decode_of_encode_is_within_half_a_factor_over_every_signal_range(
             u in prop::collection::vec(0.0f64..=1.0, 16),
