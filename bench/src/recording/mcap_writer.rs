@@ -24,6 +24,8 @@
 
 use std::collections::BTreeMap;
 use std::io::{self, Write};
+use std::sync::mpsc::{Receiver, SyncSender};
+use std::thread::JoinHandle;
 
 /// The MCAP magic bytes that open and close every file.
 pub const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
@@ -231,91 +233,297 @@ impl<W: Write> CountingSink<W> {
 pub struct McapWriteSummary {
     /// Messages written, all channels.
     pub message_count: u64,
-    /// Chunks written to the file.
+    /// Chunks closed (handed to the file side; with background compression, up to two of
+    /// them may not be on disk yet).
     pub chunk_count: u32,
-    /// Uncompressed bytes of chunk records, all chunks written so far.
+    /// Uncompressed bytes of the chunks closed so far.
     pub uncompressed_bytes: u64,
-    /// Compressed bytes of chunk records, all chunks written so far.
+    /// Compressed bytes of the chunks known to be written (exact after `finish`).
     pub compressed_bytes: u64,
-    /// Total bytes written to the file.
+    /// Total bytes written to the file (exact after `finish`, else what is known so far).
     pub file_bytes: u64,
+}
+
+/// A closed (or open) chunk: its uncompressed records and message indexes.
+struct ChunkJob {
+    records: Vec<u8>,
+    /// By channel id (index 0 unused): (log_time, offset in `records`).
+    msg_index: Vec<Vec<(u64, u64)>>,
+    start_time: u64,
+    end_time: u64,
+    /// Set by the file side once written.
+    compressed_len: u64,
+    /// File position after the chunk, set by the file side.
+    file_pos: u64,
+}
+
+impl ChunkJob {
+    fn with_capacity(records: usize, channels: usize) -> Self {
+        ChunkJob {
+            records: Vec::with_capacity(records),
+            msg_index: (0..channels).map(|_| Vec::new()).collect(),
+            start_time: u64::MAX,
+            end_time: 0,
+            compressed_len: 0,
+            file_pos: 0,
+        }
+    }
+
+    fn capacity(&self) -> usize {
+        self.records.capacity()
+            + self
+                .msg_index
+                .iter()
+                .map(|v| v.capacity() * 16)
+                .sum::<usize>()
+    }
+}
+
+/// Everything that touches the file: owned by the caller's thread (inline mode) or by the
+/// background worker.
+struct FileSide<W: Write> {
+    sink: CountingSink<W>,
+    compressor: zstd::bulk::Compressor<'static>,
+    compressed: Vec<u8>,
+    scratch: Vec<u8>,
+    chunk_indexes: Vec<ChunkIndexRec>,
+    /// File offset of every non-chunk data-section record, in the order written.
+    record_offsets: Vec<u64>,
+    compressed_bytes: u64,
+}
+
+impl<W: Write> FileSide<W> {
+    fn write_record(&mut self, bytes: &[u8], what: &'static str) -> Result<(), McapWriteError> {
+        self.record_offsets.push(self.sink.pos);
+        self.sink.write_all(bytes, what)
+    }
+
+    /// Compress and write `job` and its message indexes, flush to the OS, clear `job`.
+    fn write_chunk(&mut self, job: &mut ChunkJob) -> Result<(), McapWriteError> {
+        let uncompressed_crc = crc32fast::hash(&job.records);
+        self.compressed.clear();
+        self.compressed
+            .reserve(zstd::compress_bound(job.records.len()));
+        self.compressor
+            .compress_to_buffer(&job.records[..], &mut self.compressed)
+            .map_err(|source| McapWriteError::Io {
+                what: "zstd chunk compression",
+                source,
+            })?;
+        const COMPRESSION: &str = "zstd";
+        let head = &mut self.scratch;
+        head.clear();
+        let content_len = 8 + 8 + 8 + 4 + 4 + COMPRESSION.len() + 8 + self.compressed.len();
+        head.put_record_head(op::CHUNK, content_len as u64);
+        head.put_u64(job.start_time);
+        head.put_u64(job.end_time);
+        head.put_u64(job.records.len() as u64);
+        head.put_u32(uncompressed_crc);
+        head.put_str(COMPRESSION);
+        head.put_u64(self.compressed.len() as u64);
+        let chunk_length = (head.len() + self.compressed.len()) as u64;
+        let chunk_start_offset = self.sink.pos;
+        // Message indexes, in channel-id order.
+        let index_start = head.len();
+        let mut offsets = Vec::new();
+        for (ch, entries) in job.msg_index.iter_mut().enumerate() {
+            if entries.is_empty() {
+                continue;
+            }
+            let rel = (head.len() - index_start) as u64;
+            offsets.push((ch as u16, chunk_start_offset + chunk_length + rel));
+            head.put_record_head(op::MESSAGE_INDEX, (2 + 4 + entries.len() * 16) as u64);
+            head.put_u16(ch as u16);
+            head.put_u32((entries.len() * 16) as u32);
+            for &(t, off) in entries.iter() {
+                head.put_u64(t);
+                head.put_u64(off);
+            }
+            entries.clear();
+        }
+        let message_index_length = (head.len() - index_start) as u64;
+        let sink = &mut self.sink;
+        sink.write_all(&head[..index_start], "chunk record")?;
+        sink.write_all(&self.compressed, "chunk record")?;
+        sink.write_all(&head[index_start..], "message index records")?;
+        sink.inner.flush().map_err(io_err("flush after chunk"))?;
+        self.chunk_indexes.push(ChunkIndexRec {
+            message_start_time: job.start_time,
+            message_end_time: job.end_time,
+            chunk_start_offset,
+            chunk_length,
+            message_index_offsets: offsets,
+            message_index_length,
+            compressed_size: self.compressed.len() as u64,
+            uncompressed_size: job.records.len() as u64,
+        });
+        self.compressed_bytes += self.compressed.len() as u64;
+        job.compressed_len = self.compressed.len() as u64;
+        job.file_pos = self.sink.pos;
+        job.records.clear();
+        job.start_time = u64::MAX;
+        job.end_time = 0;
+        Ok(())
+    }
+}
+
+/// A copy of an error to report on both sides of the worker channel.
+fn dup(e: &McapWriteError) -> McapWriteError {
+    match e {
+        McapWriteError::Io { what, source } => McapWriteError::Io {
+            what,
+            source: io::Error::new(source.kind(), source.to_string()),
+        },
+        McapWriteError::UnknownChannel { channel_id } => McapWriteError::UnknownChannel {
+            channel_id: *channel_id,
+        },
+        McapWriteError::UnknownSchema { topic, schema_id } => McapWriteError::UnknownSchema {
+            topic: topic.clone(),
+            schema_id: *schema_id,
+        },
+        McapWriteError::TooMany { what } => McapWriteError::TooMany { what },
+        McapWriteError::Finished => McapWriteError::Finished,
+    }
+}
+
+/// Work for the background file side.
+enum Job {
+    Record { bytes: Vec<u8>, what: &'static str },
+    Chunk(ChunkJob),
+}
+
+/// Chunk buffers in circulation in background mode: the open one + two in flight.
+const MAX_CHUNK_BUFFERS: usize = 3;
+
+enum Backend<W: Write> {
+    Inline(Box<FileSide<W>>),
+    Worker {
+        jobs: Option<SyncSender<Job>>,
+        recycled: Receiver<Result<ChunkJob, McapWriteError>>,
+        handle: Option<JoinHandle<Result<FileSide<W>, McapWriteError>>>,
+        spare: Vec<ChunkJob>,
+        /// Chunk buffers handed to the worker and not back yet, and their capacity.
+        in_flight: usize,
+        in_flight_capacity: usize,
+        /// Capacity of the worker's compressor output + scratch (reserved up front).
+        worker_capacity: usize,
+    },
 }
 
 /// A chunked, zstd-compressed MCAP writer over any byte sink.
 ///
-/// Sans clocks and global state: same calls, same bytes. Ids of schemas and channels are
-/// assigned 1, 2, 3... in the order they are added.
+/// Deterministic: same calls, same bytes (also with background compression: one worker,
+/// chunks in order). Ids of schemas and channels are assigned 1, 2, 3... in the order they
+/// are added.
 pub struct McapWriter<W: Write> {
-    out: Option<CountingSink<W>>,
+    backend: Option<Backend<W>>,
     chunk_size: usize,
-    /// Uncompressed records of the open chunk; capacity bounded by `chunk_size` + one record.
-    chunk: Vec<u8>,
-    /// Reused output buffer of the compressor.
-    compressed: Vec<u8>,
-    /// Reused scratch for record headers, message indexes and summary records.
-    scratch: Vec<u8>,
-    compressor: zstd::bulk::Compressor<'static>,
-    chunk_start_time: u64,
-    chunk_end_time: u64,
-    /// Message index of the open chunk, by channel id (index 0 unused): (log_time, offset).
-    msg_index: Vec<Vec<(u64, u64)>>,
-    /// Per-channel message counts (index = channel id) and next sequence numbers.
+    /// The open chunk; capacity bounded by `chunk_size` + one record.
+    cur: ChunkJob,
+    /// Per-channel message counts (index = channel id).
     channel_counts: Vec<u64>,
     schemas: Vec<SchemaRec>,
     channels: Vec<ChannelRec>,
-    chunk_indexes: Vec<ChunkIndexRec>,
+    /// Attachment indexes; `offset` holds the record's sequence number until `finish`.
     attachment_indexes: Vec<AttachmentIndexRec>,
+    /// Metadata indexes; `offset` holds the record's sequence number until `finish`.
     metadata_indexes: Vec<MetadataIndexRec>,
+    /// Non-chunk records sent to the file side so far.
+    records_sent: u64,
     message_bounds: Option<(u64, u64)>,
     summary: McapWriteSummary,
 }
 
 impl<W: Write> McapWriter<W> {
-    /// Start a file: writes the magic and the Header record (`profile` empty, `library`
-    /// as given). `chunk_size` is the uncompressed size at which a chunk is closed;
-    /// `zstd_level` may be negative (fast levels).
+    /// Start a file, compressing chunks on the caller's thread: writes the magic and the
+    /// Header record (`profile` empty, `library` as given). `chunk_size` is the uncompressed
+    /// size at which a chunk is closed; `zstd_level` may be negative (fast levels).
     pub fn new(
         out: W,
         library: &str,
         chunk_size: usize,
         zstd_level: i32,
     ) -> Result<Self, McapWriteError> {
+        let (mut w, file) = Self::start(out, library, chunk_size, zstd_level)?;
+        w.backend = Some(Backend::Inline(Box::new(file)));
+        Ok(w)
+    }
+
+    fn start(
+        out: W,
+        library: &str,
+        chunk_size: usize,
+        zstd_level: i32,
+    ) -> Result<(Self, FileSide<W>), McapWriteError> {
         let compressor = zstd::bulk::Compressor::new(zstd_level).map_err(io_err("zstd init"))?;
         let chunk_size = chunk_size.max(1024);
-        let mut w = McapWriter {
-            out: Some(CountingSink {
+        let mut file = FileSide {
+            sink: CountingSink {
                 inner: out,
                 pos: 0,
                 crc: crc32fast::Hasher::new(),
-            }),
-            chunk_size,
-            chunk: Vec::with_capacity(chunk_size + 4096),
+            },
+            compressor,
             compressed: Vec::with_capacity(zstd::compress_bound(chunk_size + 4096)),
             scratch: Vec::with_capacity(4096),
-            compressor,
-            chunk_start_time: u64::MAX,
-            chunk_end_time: 0,
-            msg_index: vec![Vec::new()],
-            channel_counts: vec![0],
-            schemas: Vec::new(),
-            channels: Vec::new(),
             chunk_indexes: Vec::new(),
-            attachment_indexes: Vec::new(),
-            metadata_indexes: Vec::new(),
-            message_bounds: None,
-            summary: McapWriteSummary::default(),
+            record_offsets: Vec::new(),
+            compressed_bytes: 0,
         };
         let mut rec = Vec::new();
         rec.extend_from_slice(MAGIC);
         rec.put_record_head(op::HEADER, (4 + 4 + library.len()) as u64);
         rec.put_str("");
         rec.put_str(library);
-        w.sink()?.write_all(&rec, "header")?;
-        Ok(w)
+        file.sink.write_all(&rec, "header")?;
+        let w = McapWriter {
+            backend: None,
+            chunk_size,
+            cur: ChunkJob::with_capacity(chunk_size + 4096, 1),
+            channel_counts: vec![0],
+            schemas: Vec::new(),
+            channels: Vec::new(),
+            attachment_indexes: Vec::new(),
+            metadata_indexes: Vec::new(),
+            records_sent: 0,
+            message_bounds: None,
+            summary: McapWriteSummary::default(),
+        };
+        Ok((w, file))
     }
 
-    fn sink(&mut self) -> Result<&mut CountingSink<W>, McapWriteError> {
-        self.out.as_mut().ok_or(McapWriteError::Finished)
+    /// Send a non-chunk data-section record to the file side; returns its sequence number.
+    fn send_record(&mut self, bytes: Vec<u8>, what: &'static str) -> Result<u64, McapWriteError> {
+        let seq = self.records_sent;
+        let r = match self.backend.as_mut() {
+            None => Err(McapWriteError::Finished),
+            Some(Backend::Inline(file)) => file.write_record(&bytes, what),
+            Some(Backend::Worker { jobs, .. }) => match jobs.as_ref() {
+                Some(tx) => tx
+                    .send(Job::Record { bytes, what })
+                    .map_err(|_| McapWriteError::Finished),
+                None => Err(McapWriteError::Finished),
+            },
+        };
+        if let Err(e) = r {
+            return Err(self.fail(e));
+        }
+        self.records_sent += 1;
+        Ok(seq)
+    }
+
+    /// Give up: drop the file side (joining the worker) and return the most telling error.
+    fn fail(&mut self, e: McapWriteError) -> McapWriteError {
+        match self.backend.take() {
+            Some(Backend::Worker { jobs, handle, .. }) => {
+                drop(jobs);
+                match handle.map(|h| h.join()) {
+                    Some(Ok(Err(worker_err))) => worker_err,
+                    _ => e,
+                }
+            }
+            _ => e,
+        }
     }
 
     /// Write a Schema record to the data section; returns its id (1, 2, ...).
@@ -333,12 +541,9 @@ impl<W: Write> McapWriter<W> {
             encoding: encoding.to_owned(),
             data: data.to_owned(),
         };
-        let mut buf = std::mem::take(&mut self.scratch);
-        buf.clear();
+        let mut buf = Vec::new();
         encode_schema(&mut buf, &rec);
-        let r = self.sink().and_then(|s| s.write_all(&buf, "schema record"));
-        self.scratch = buf;
-        r?;
+        self.send_record(buf, "schema record")?;
         self.schemas.push(rec);
         Ok(id)
     }
@@ -367,17 +572,12 @@ impl<W: Write> McapWriter<W> {
             message_encoding: message_encoding.to_owned(),
             metadata: metadata.clone(),
         };
-        let mut buf = std::mem::take(&mut self.scratch);
-        buf.clear();
+        let mut buf = Vec::new();
         encode_channel(&mut buf, &rec);
-        let r = self
-            .sink()
-            .and_then(|s| s.write_all(&buf, "channel record"));
-        self.scratch = buf;
-        r?;
+        self.send_record(buf, "channel record")?;
         self.channels.push(rec);
-        self.msg_index.push(Vec::new());
         self.channel_counts.push(0);
+        self.cur.msg_index.push(Vec::new());
         Ok(id)
     }
 
@@ -401,12 +601,11 @@ impl<W: Write> McapWriter<W> {
         buf.extend_from_slice(data);
         let crc = crc32fast::hash(&buf[9..]);
         buf.put_u32(crc);
-        let sink = self.sink()?;
-        let offset = sink.pos;
-        sink.write_all(&buf, "attachment record")?;
+        let length = buf.len() as u64;
+        let seq = self.send_record(buf, "attachment record")?;
         self.attachment_indexes.push(AttachmentIndexRec {
-            offset,
-            length: buf.len() as u64,
+            offset: seq,
+            length,
             log_time,
             create_time,
             data_size: data.len() as u64,
@@ -427,12 +626,11 @@ impl<W: Write> McapWriter<W> {
         buf.put_record_head(op::METADATA, (4 + name.len() + 4 + map_len) as u64);
         buf.put_str(name);
         buf.put_str_map(metadata);
-        let sink = self.sink()?;
-        let offset = sink.pos;
-        sink.write_all(&buf, "metadata record")?;
+        let length = buf.len() as u64;
+        let seq = self.send_record(buf, "metadata record")?;
         self.metadata_indexes.push(MetadataIndexRec {
-            offset,
-            length: buf.len() as u64,
+            offset: seq,
+            length,
             name: name.to_owned(),
         });
         Ok(())
@@ -453,10 +651,11 @@ impl<W: Write> McapWriter<W> {
         if ch == 0 || ch >= self.channel_counts.len() {
             return Err(McapWriteError::UnknownChannel { channel_id });
         }
-        if self.out.is_none() {
+        if self.backend.is_none() {
             return Err(McapWriteError::Finished);
         }
-        let start = self.chunk.len();
+        let records = &mut self.cur.records;
+        let start = records.len();
         let seq = self.channel_counts[ch] as u32;
         // Header with a placeholder length, patched once the body is written.
         let mut head = [0u8; MESSAGE_HEADER_LEN];
@@ -465,22 +664,23 @@ impl<W: Write> McapWriter<W> {
         head[11..15].copy_from_slice(&seq.to_le_bytes());
         head[15..23].copy_from_slice(&log_time.to_le_bytes());
         head[23..31].copy_from_slice(&publish_time.to_le_bytes());
-        self.chunk.extend_from_slice(&head);
-        match body(&mut self.chunk) {
+        records.extend_from_slice(&head);
+        match body(records) {
             Ok(v) => {
-                let content_len = (self.chunk.len() - start - 9) as u64;
-                self.chunk[start + 1..start + 9].copy_from_slice(&content_len.to_le_bytes());
+                let content_len = (records.len() - start - 9) as u64;
+                records[start + 1..start + 9].copy_from_slice(&content_len.to_le_bytes());
+                let full = records.len() >= self.chunk_size;
                 self.channel_counts[ch] += 1;
-                self.msg_index[ch].push((log_time, start as u64));
-                self.chunk_start_time = self.chunk_start_time.min(log_time);
-                self.chunk_end_time = self.chunk_end_time.max(log_time);
-                if self.chunk.len() >= self.chunk_size {
+                self.cur.msg_index[ch].push((log_time, start as u64));
+                self.cur.start_time = self.cur.start_time.min(log_time);
+                self.cur.end_time = self.cur.end_time.max(log_time);
+                if full {
                     self.flush_chunk()?;
                 }
                 Ok(Ok(v))
             }
             Err(e) => {
-                self.chunk.truncate(start);
+                records.truncate(start);
                 Ok(Err(e))
             }
         }
@@ -501,109 +701,100 @@ impl<W: Write> McapWriter<W> {
         .map(|_| ())
     }
 
-    /// Compress and write the open chunk (if any) and its message indexes, then flush the
-    /// underlying writer so the OS holds a complete chunk.
-    pub fn flush_chunk(&mut self) -> Result<(), McapWriteError> {
-        if self.out.is_none() {
-            return Err(McapWriteError::Finished);
-        }
-        if self.chunk.is_empty() {
-            return Ok(());
-        }
-        let uncompressed_crc = crc32fast::hash(&self.chunk);
-        self.compressed.clear();
-        self.compressed
-            .reserve(zstd::compress_bound(self.chunk.len()));
-        if let Err(e) = self
-            .compressor
-            .compress_to_buffer(&self.chunk[..], &mut self.compressed)
-        {
-            self.out = None;
-            return Err(McapWriteError::Io {
-                what: "zstd chunk compression",
-                source: e,
-            });
-        }
-        const COMPRESSION: &str = "zstd";
-        let mut head = std::mem::take(&mut self.scratch);
-        head.clear();
-        let content_len = 8 + 8 + 8 + 4 + 4 + COMPRESSION.len() + 8 + self.compressed.len();
-        head.put_record_head(op::CHUNK, content_len as u64);
-        head.put_u64(self.chunk_start_time);
-        head.put_u64(self.chunk_end_time);
-        head.put_u64(self.chunk.len() as u64);
-        head.put_u32(uncompressed_crc);
-        head.put_str(COMPRESSION);
-        head.put_u64(self.compressed.len() as u64);
-        let chunk_length = (head.len() + self.compressed.len()) as u64;
+    fn note_written(summary: &mut McapWriteSummary, job: &ChunkJob) {
+        summary.compressed_bytes += job.compressed_len;
+        summary.file_bytes = summary.file_bytes.max(job.file_pos);
+    }
 
-        // Message indexes, in channel-id order.
-        let index_start = head.len();
-        let mut offsets = Vec::new();
-        let chunk_start_offset = self.out.as_ref().map_or(0, |s| s.pos);
-        for (ch, entries) in self.msg_index.iter_mut().enumerate() {
-            if entries.is_empty() {
-                continue;
-            }
-            let rel = (head.len() - index_start) as u64;
-            offsets.push((ch as u16, chunk_start_offset + chunk_length + rel));
-            head.put_record_head(op::MESSAGE_INDEX, (2 + 4 + entries.len() * 16) as u64);
-            head.put_u16(ch as u16);
-            head.put_u32((entries.len() * 16) as u32);
-            for &(t, off) in entries.iter() {
-                head.put_u64(t);
-                head.put_u64(off);
-            }
-            entries.clear();
+    /// Close the open chunk (if any): compress and write it with its message indexes, then
+    /// flush the file to the OS (inline mode), or hand it to the background worker, which
+    /// does the same.
+    pub fn flush_chunk(&mut self) -> Result<(), McapWriteError> {
+        if self.cur.records.is_empty() {
+            return if self.backend.is_some() {
+                Ok(())
+            } else {
+                Err(McapWriteError::Finished)
+            };
         }
-        let message_index_length = (head.len() - index_start) as u64;
-        let Some(sink) = self.out.as_mut() else {
-            return Err(McapWriteError::Finished);
-        };
-        let r = sink
-            .write_all(&head[..index_start], "chunk record")
-            .and_then(|_| sink.write_all(&self.compressed, "chunk record"))
-            .and_then(|_| sink.write_all(&head[index_start..], "message index records"))
-            .and_then(|_| sink.inner.flush().map_err(io_err("flush after chunk")));
-        self.scratch = head;
-        if let Err(e) = r {
-            self.out = None;
-            return Err(e);
-        }
-        self.chunk_indexes.push(ChunkIndexRec {
-            message_start_time: self.chunk_start_time,
-            message_end_time: self.chunk_end_time,
-            chunk_start_offset,
-            chunk_length,
-            message_index_offsets: offsets,
-            message_index_length,
-            compressed_size: self.compressed.len() as u64,
-            uncompressed_size: self.chunk.len() as u64,
-        });
+        let uncompressed = self.cur.records.len() as u64;
         let bounds = self
             .message_bounds
-            .get_or_insert((self.chunk_start_time, self.chunk_end_time));
-        bounds.0 = bounds.0.min(self.chunk_start_time);
-        bounds.1 = bounds.1.max(self.chunk_end_time);
+            .get_or_insert((self.cur.start_time, self.cur.end_time));
+        bounds.0 = bounds.0.min(self.cur.start_time);
+        bounds.1 = bounds.1.max(self.cur.end_time);
+        let r = match self.backend.as_mut() {
+            None => Err(McapWriteError::Finished),
+            Some(Backend::Inline(file)) => {
+                let r = file.write_chunk(&mut self.cur);
+                Self::note_written(&mut self.summary, &self.cur);
+                r
+            }
+            Some(Backend::Worker {
+                jobs,
+                recycled,
+                spare,
+                in_flight,
+                in_flight_capacity,
+                ..
+            }) => (|| {
+                // Harvest what the worker has finished, without waiting.
+                while let Ok(back) = recycled.try_recv() {
+                    let job = back?;
+                    *in_flight -= 1;
+                    *in_flight_capacity -= job.capacity();
+                    Self::note_written(&mut self.summary, &job);
+                    spare.push(job);
+                }
+                let mut next = match spare.pop() {
+                    Some(job) => job,
+                    None if *in_flight + 1 < MAX_CHUNK_BUFFERS => {
+                        ChunkJob::with_capacity(self.chunk_size + 4096, 0)
+                    }
+                    None => {
+                        let job = recycled.recv().map_err(|_| McapWriteError::Finished)??;
+                        *in_flight -= 1;
+                        *in_flight_capacity -= job.capacity();
+                        Self::note_written(&mut self.summary, &job);
+                        job
+                    }
+                };
+                next.msg_index
+                    .resize_with(self.channel_counts.len(), Vec::new);
+                std::mem::swap(&mut self.cur, &mut next);
+                *in_flight += 1;
+                *in_flight_capacity += next.capacity();
+                let tx = jobs.as_ref().ok_or(McapWriteError::Finished)?;
+                tx.send(Job::Chunk(next))
+                    .map_err(|_| McapWriteError::Finished)
+            })(),
+        };
+        if let Err(e) = r {
+            return Err(self.fail(e));
+        }
         self.summary.chunk_count += 1;
-        self.summary.uncompressed_bytes += self.chunk.len() as u64;
-        self.summary.compressed_bytes += self.compressed.len() as u64;
-        self.chunk.clear();
-        self.chunk_start_time = u64::MAX;
-        self.chunk_end_time = 0;
+        self.summary.uncompressed_bytes += uncompressed;
         Ok(())
     }
 
-    /// Capacity of the writer's growable buffers, bytes (for memory-bound checks).
+    /// Capacity of the writer's growable buffers, bytes (for memory-bound checks), in flight
+    /// to the background worker included.
     pub fn buffer_capacity(&self) -> usize {
-        self.chunk.capacity()
-            + self.compressed.capacity()
-            + self.scratch.capacity()
-            + self
-                .msg_index
-                .iter()
-                .map(|v| v.capacity() * 16)
-                .sum::<usize>()
+        let file_side = match &self.backend {
+            Some(Backend::Inline(file)) => file.compressed.capacity() + file.scratch.capacity(),
+            Some(Backend::Worker {
+                spare,
+                in_flight_capacity,
+                worker_capacity,
+                ..
+            }) => {
+                spare.iter().map(ChunkJob::capacity).sum::<usize>()
+                    + in_flight_capacity
+                    + worker_capacity
+            }
+            None => 0,
+        };
+        self.cur.capacity() + file_side
     }
 
     /// Messages written per channel id so far (index = channel id, index 0 unused).
@@ -615,26 +806,62 @@ impl<W: Write> McapWriter<W> {
     pub fn summary(&self) -> McapWriteSummary {
         let mut s = self.summary.clone();
         s.message_count = self.channel_counts.iter().sum();
-        s.file_bytes = self.out.as_ref().map_or(s.file_bytes, |o| o.pos);
+        if let Some(Backend::Inline(file)) = &self.backend {
+            s.file_bytes = file.sink.pos;
+        }
         s
     }
 
     /// True once `finish` has run (or a write failed and the writer gave up).
     pub fn is_finished(&self) -> bool {
-        self.out.is_none()
+        self.backend.is_none()
     }
 
-    /// Close the last chunk, write DataEnd, the summary section, SummaryOffsets, Footer and
-    /// magic, flush, and hand back the sink.
+    /// Close the last chunk, wait for the worker (if any), write DataEnd, the summary
+    /// section, SummaryOffsets, Footer and magic, flush, and hand back the sink.
     pub fn finish(&mut self) -> Result<(W, McapWriteSummary), McapWriteError> {
         self.flush_chunk()?;
-        let mut summary = self.summary();
-        let Some(mut sink) = self.out.take() else {
-            return Err(McapWriteError::Finished);
+        let mut file = match self.backend.take() {
+            None => return Err(McapWriteError::Finished),
+            Some(Backend::Inline(file)) => *file,
+            Some(Backend::Worker {
+                jobs,
+                recycled,
+                handle,
+                ..
+            }) => {
+                drop(jobs);
+                let joined = handle.map(|h| h.join());
+                drop(recycled);
+                match joined {
+                    Some(Ok(Ok(file))) => file,
+                    Some(Ok(Err(e))) => return Err(e),
+                    _ => return Err(McapWriteError::Finished),
+                }
+            }
         };
+        self.write_summary(&mut file)?;
+        let mut summary = self.summary();
+        summary.compressed_bytes = file.compressed_bytes;
+        summary.chunk_count = file.chunk_indexes.len() as u32;
+        summary.file_bytes = file.sink.pos;
+        self.summary = summary.clone();
+        Ok((file.sink.inner, summary))
+    }
+
+    fn write_summary(&mut self, file: &mut FileSide<W>) -> Result<(), McapWriteError> {
+        // Resolve record sequence numbers to file offsets.
+        let offset_of = |seq: u64| file.record_offsets.get(seq as usize).copied().unwrap_or(0);
+        for a in &mut self.attachment_indexes {
+            a.offset = offset_of(a.offset);
+        }
+        for m in &mut self.metadata_indexes {
+            m.offset = offset_of(m.offset);
+        }
+        let sink = &mut file.sink;
         let data_crc = std::mem::replace(&mut sink.crc, crc32fast::Hasher::new()).finalize();
         let mut buf = Vec::with_capacity(
-            256 + self.chunk_indexes.len() * 96
+            256 + file.chunk_indexes.len() * 96
                 + self
                     .schemas
                     .iter()
@@ -685,7 +912,7 @@ impl<W: Write> McapWriter<W> {
         buf.put_u32(self.channels.len() as u32);
         buf.put_u32(self.attachment_indexes.len() as u32);
         buf.put_u32(self.metadata_indexes.len() as u32);
-        buf.put_u32(self.chunk_indexes.len() as u32);
+        buf.put_u32(file.chunk_indexes.len() as u32);
         buf.put_u64(t0);
         buf.put_u64(t1);
         buf.put_u32((counts.len() * 10) as u32);
@@ -695,7 +922,7 @@ impl<W: Write> McapWriter<W> {
         }
         group(&mut buf, op::STATISTICS, from);
         let from = buf.len();
-        for ci in &self.chunk_indexes {
+        for ci in &file.chunk_indexes {
             const COMPRESSION: &str = "zstd";
             let map_len = ci.message_index_offsets.len() * 10;
             let len = 8 * 4 + 4 + map_len + 8 + 4 + COMPRESSION.len() + 8 + 8;
@@ -753,16 +980,65 @@ impl<W: Write> McapWriter<W> {
         buf.extend_from_slice(MAGIC);
         sink.write_all(&buf, "summary section and footer")?;
         sink.inner.flush().map_err(io_err("final flush"))?;
-        summary.file_bytes = sink.pos;
-        self.summary.file_bytes = sink.pos;
-        Ok((sink.inner, summary))
+        Ok(())
+    }
+}
+
+impl<W: Write + Send + 'static> McapWriter<W> {
+    /// Like [`McapWriter::new`], but chunks are compressed and written by one background
+    /// thread (the caller's thread only encodes messages). At most two closed chunks are in
+    /// flight (bounded memory; the caller waits when the worker falls behind), in order, so
+    /// the file is byte-identical to the inline writer's.
+    pub fn with_background_compression(
+        out: W,
+        library: &str,
+        chunk_size: usize,
+        zstd_level: i32,
+    ) -> Result<Self, McapWriteError> {
+        let (mut w, mut file) = Self::start(out, library, chunk_size, zstd_level)?;
+        let worker_capacity = file.compressed.capacity() + file.scratch.capacity();
+        let (jobs_tx, jobs_rx) = std::sync::mpsc::sync_channel::<Job>(8);
+        let (back_tx, back_rx) = std::sync::mpsc::channel();
+        let handle = std::thread::Builder::new()
+            .name("mcap-chunk-writer".to_owned())
+            .spawn(move || {
+                for job in jobs_rx {
+                    let r = match job {
+                        Job::Record { bytes, what } => file.write_record(&bytes, what),
+                        Job::Chunk(mut c) => match file.write_chunk(&mut c) {
+                            Ok(()) => {
+                                // The caller may be gone (dropped mid-way): not an error.
+                                let _ = back_tx.send(Ok(c));
+                                Ok(())
+                            }
+                            Err(e) => Err(e),
+                        },
+                    };
+                    if let Err(e) = r {
+                        let _ = back_tx.send(Err(dup(&e)));
+                        return Err(e);
+                    }
+                }
+                Ok(file)
+            })
+            .map_err(io_err("spawning the chunk writer thread"))?;
+        w.backend = Some(Backend::Worker {
+            jobs: Some(jobs_tx),
+            recycled: back_rx,
+            handle: Some(handle),
+            spare: Vec::new(),
+            in_flight: 0,
+            in_flight_capacity: 0,
+            worker_capacity,
+        });
+        Ok(w)
     }
 }
 
 impl<W: Write> Drop for McapWriter<W> {
     /// Best effort: a writer dropped without `finish` still finalizes the file.
     fn drop(&mut self) {
-        if self.out.is_some() {
+        if self.backend.is_some() {
             let _ = self.finish();
         }
     }
@@ -916,6 +1192,54 @@ mod tests {
             .unwrap();
         assert_eq!(msgs.len(), 1);
         assert_eq!(msgs[0].data.as_ref(), b"ok");
+    }
+
+    #[test]
+    fn background_compression_writes_the_same_bytes_as_inline() {
+        let build = |background: bool| {
+            let mut w = if background {
+                McapWriter::with_background_compression(Vec::new(), "test", 2048, -3).unwrap()
+            } else {
+                McapWriter::new(Vec::new(), "test", 2048, -3).unwrap()
+            };
+            let a = w.add_channel(0, "/a", "json", &BTreeMap::new()).unwrap();
+            w.write_metadata("m", &BTreeMap::new()).unwrap();
+            for i in 0..3000u64 {
+                if i == 1500 {
+                    // A channel added mid-stream, while chunks are in flight.
+                    w.add_channel(0, "/late", "json", &BTreeMap::new()).unwrap();
+                }
+                let ch = if i > 1500 && i % 2 == 0 { 2 } else { a };
+                w.write_message(ch, i, i, format!("{{\"i\":{i}}}").as_bytes())
+                    .unwrap();
+                assert!(
+                    w.buffer_capacity()
+                        < 4 * (2048 + 4096) + 2 * zstd::compress_bound(6144) + 65536
+                );
+            }
+            let (bytes, summary) = w.finish().unwrap();
+            assert_eq!(summary.file_bytes, bytes.len() as u64);
+            assert_eq!(summary.message_count, 3000);
+            bytes
+        };
+        let inline = build(false);
+        let background = build(true);
+        assert!(
+            inline == background,
+            "background output differs from inline"
+        );
+        let n = mcap::MessageStream::new(&background)
+            .unwrap()
+            .map(|m| m.unwrap())
+            .count();
+        assert_eq!(n, 3000);
+        let md = mcap::Summary::read(&background).unwrap().unwrap();
+        assert_eq!(
+            mcap::read::metadata(&background, &md.metadata_indexes[0])
+                .unwrap()
+                .name,
+            "m"
+        );
     }
 
     #[test]

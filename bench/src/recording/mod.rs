@@ -142,6 +142,9 @@ pub struct RecorderOptions {
     pub chunk_size: usize,
     /// zstd level of the chunks (negative levels are the fast ones).
     pub zstd_level: i32,
+    /// Compress and write chunks on a background thread (at most two chunks in flight), so
+    /// the recording thread only encodes JSON. Same bytes either way.
+    pub background_compression: bool,
 }
 
 impl RecorderOptions {
@@ -156,6 +159,7 @@ impl RecorderOptions {
             metadata: Vec::new(),
             chunk_size: DEFAULT_CHUNK_SIZE,
             zstd_level: DEFAULT_ZSTD_LEVEL,
+            background_compression: true,
         }
     }
 }
@@ -240,12 +244,12 @@ impl SessionRecorder {
             source,
         };
         let library = concat!("tankbench ", env!("CARGO_PKG_VERSION"));
-        let mut writer = McapWriter::new(
-            BufWriter::with_capacity(256 * 1024, file),
-            library,
-            opts.chunk_size,
-            opts.zstd_level,
-        )
+        let out = BufWriter::with_capacity(256 * 1024, file);
+        let mut writer = if opts.background_compression {
+            McapWriter::with_background_compression(out, library, opts.chunk_size, opts.zstd_level)
+        } else {
+            McapWriter::new(out, library, opts.chunk_size, opts.zstd_level)
+        }
         .map_err(werr)?;
         let schema = writer
             .add_schema(

@@ -390,7 +390,9 @@ fn truncated_file_streams_exactly_the_frames_of_complete_chunks() {
 fn killed_recorder_leaves_every_flushed_chunk_readable() {
     let input = frames(6_000, 9);
     let path = tmp_path("killed");
-    let mut rec = SessionRecorder::create(&path, options(16 * 1024)).unwrap();
+    let mut opts = options(16 * 1024);
+    opts.background_compression = false;
+    let mut rec = SessionRecorder::create(&path, opts).unwrap();
     let mut flushed_through = None;
     for (i, tf) in input.iter().enumerate() {
         let before = rec.writer.summary().chunk_count;
@@ -406,6 +408,55 @@ fn killed_recorder_leaves_every_flushed_chunk_readable() {
     let ok: Vec<TimedFrame> = ok.iter().map(|r| *r.as_ref().unwrap()).collect();
     let keep = flushed_through.unwrap() + 1;
     assert_eq!(ok[..], input[..keep]);
+    assert!(matches!(last, Err(RecordError::Truncated { .. })));
+    let _ = std::fs::remove_file(&path);
+}
+
+#[test]
+fn killed_background_recorder_leaves_a_chunk_aligned_prefix() {
+    let input = frames(6_000, 19);
+    // Where each chunk ends, in raw frames (same bytes as the inline writer).
+    let (ref_path, _) = record_file("killed-bg-ref", &input, 16 * 1024);
+    let bytes = std::fs::read(&ref_path).unwrap();
+    let _ = std::fs::remove_file(&ref_path);
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let raw_id = summary
+        .channels
+        .values()
+        .find(|c| c.topic == RAW_TOPIC)
+        .unwrap()
+        .id;
+    let mut boundaries = vec![0usize];
+    for ci in &summary.chunk_indexes {
+        let idx = summary.read_message_indexes(&bytes, ci).unwrap();
+        let n: usize = idx
+            .iter()
+            .filter(|(c, _)| c.id == raw_id)
+            .map(|(_, e)| e.len())
+            .sum();
+        boundaries.push(boundaries.last().unwrap() + n);
+    }
+    let path = tmp_path("killed-bg");
+    let mut rec = SessionRecorder::create(&path, options(16 * 1024)).unwrap();
+    for tf in &input {
+        rec.record(tf.t_ns, &tf.frame).unwrap();
+    }
+    std::mem::forget(rec);
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    let items: Vec<_> = read_frames_streaming(&path).collect();
+    let (last, ok) = items.split_last().unwrap();
+    let ok: Vec<TimedFrame> = ok.iter().map(|r| *r.as_ref().unwrap()).collect();
+    assert!(
+        boundaries.contains(&ok.len()),
+        "{} frames is not a chunk boundary",
+        ok.len()
+    );
+    assert!(
+        ok.len() >= boundaries[boundaries.len().saturating_sub(4)],
+        "too few frames: {}",
+        ok.len()
+    );
+    assert_eq!(ok[..], input[..ok.len()]);
     assert!(matches!(last, Err(RecordError::Truncated { .. })));
     let _ = std::fs::remove_file(&path);
 }
@@ -438,14 +489,12 @@ fn two_recordings_of_the_same_frames_are_byte_identical() {
     assert!(ba == bb, "recordings differ");
 }
 
-#[test]
-fn two_million_frames_record_with_bounded_buffers() {
+fn record_two_million_frames(background: bool, bound: usize) {
     const CHUNK: usize = 1 << 20;
     let input = frames(4096, 17);
-    let mut rec = SessionRecorder::create(Path::new("/dev/null"), options(CHUNK)).unwrap();
-    // Chunk buffer + compressor output (compress bound) + message indexes of one chunk
-    // (at most one entry of 16 bytes per >= 40-byte message) + scratch, with slack.
-    let bound = 2 * CHUNK + zstd::compress_bound(CHUNK) + CHUNK / 2 + 256 * 1024;
+    let mut opts = options(CHUNK);
+    opts.background_compression = background;
+    let mut rec = SessionRecorder::create(Path::new("/dev/null"), opts).unwrap();
     let mut max_cap = 0;
     let mut t_ns = 0u64;
     for i in 0..2_000_000usize {
@@ -465,6 +514,27 @@ fn two_million_frames_record_with_bounded_buffers() {
     assert_eq!(stats.raw_frames, 2_000_000);
     assert!(stats.chunks > 100, "{} chunks", stats.chunks);
     assert!(max_cap < bound);
+}
+
+#[test]
+fn two_million_frames_record_with_bounded_buffers_inline() {
+    // One chunk buffer (chunk + one message) with its message index (16 B per message of
+    // >= 60 B) + compressor output (compress bound) + scratch, with slack.
+    const CHUNK: usize = 1 << 20;
+    record_two_million_frames(
+        false,
+        CHUNK + CHUNK / 2 + zstd::compress_bound(CHUNK + 4096) + 256 * 1024,
+    );
+}
+
+#[test]
+fn two_million_frames_record_with_bounded_buffers_in_background() {
+    // Three chunk buffers (open + two in flight) + the worker's compressor output.
+    const CHUNK: usize = 1 << 20;
+    record_two_million_frames(
+        true,
+        3 * (CHUNK + CHUNK / 2) + zstd::compress_bound(CHUNK + 4096) + 256 * 1024,
+    );
 }
 
 #[test]
