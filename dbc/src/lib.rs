@@ -9,6 +9,7 @@
 //!   in-memory bus of the lockstep run.
 
 mod codegen_shared;
+pub mod driver;
 pub mod frame;
 pub mod generic;
 pub mod msg;

@@ -4,7 +4,9 @@
 //!   pure delay, integrated with fixed-step RK4.
 //! - [`sensors`]: seeded sensor noise, quantisation and sensor faults.
 //! - [`faults`]: the fault schedule (leak valve, pump degradation, sensor faults).
+//! - [`node`]: the emulator as a sans-IO [`tankbench_dbc::Node`] (frames in, frames out).
 
 pub mod faults;
 pub mod model;
 pub mod sensors;
+pub mod node;

@@ -1,0 +1,149 @@
+//! The lockstep run: the plant emulator and the diag node in one process, over the in-memory
+//! bus, in simulated time, as fast as the CPU goes.
+//!
+//! Each step: take the earliest wake-up of the two nodes, poll the nodes due then, and deliver
+//! every frame they send to the other node at that same instant (a node never receives its
+//! own frames, as on SocketCAN with `CAN_RAW_RECV_OWN_MSGS` off). Frames sent in reaction are
+//! delivered in the same instant, in order. Every frame is handed to the [`FrameSink`] (the
+//! recorder and the scorer) in the order it crossed the bus. Deterministic: same scenario, same
+//! frames, same bytes.
+
+use diag_node::DiagNode;
+use diag_node::diagnosis::Calibration;
+use plant_emulator::node::EmulatorNode;
+use tankbench_dbc::generic::Database;
+use tankbench_dbc::{CanFrame, Node};
+
+use crate::scenario::Scenario;
+
+/// Who sent a frame on the in-memory bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sender {
+    Emulator,
+    DiagNode,
+}
+
+/// Receives every frame that crosses the bus, in order.
+pub trait FrameSink {
+    type Error;
+    fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, sender: Sender) -> Result<(), Self::Error>;
+}
+
+/// A sink that does nothing (the "no recording" benchmark case).
+pub struct NullSink;
+
+impl FrameSink for NullSink {
+    type Error = std::convert::Infallible;
+    #[inline]
+    fn on_frame(&mut self, _: u64, _: &CanFrame, _: Sender) -> Result<(), Self::Error> {
+        Ok(())
+    }
+}
+
+/// Two sinks in turn.
+pub struct Both<'a, A, B>(pub &'a mut A, pub &'a mut B);
+
+impl<A: FrameSink, B: FrameSink<Error = A::Error>> FrameSink for Both<'_, A, B> {
+    type Error = A::Error;
+    #[inline]
+    fn on_frame(&mut self, t: u64, f: &CanFrame, s: Sender) -> Result<(), Self::Error> {
+        self.0.on_frame(t, f, s)?;
+        self.1.on_frame(t, f, s)
+    }
+}
+
+/// The two nodes of a lockstep run.
+pub struct Lockstep {
+    pub emulator: EmulatorNode,
+    pub diag: DiagNode,
+    /// The in-memory bus: frames in flight at the current instant, in order.
+    bus: std::collections::VecDeque<(Sender, CanFrame)>,
+    tx: Vec<CanFrame>,
+    end_ns: u64,
+    now_ns: u64,
+}
+
+/// Why a lockstep run could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum LockstepError {
+    #[error("plant: {0}")]
+    Plant(#[from] plant_emulator::model::ParamError),
+    #[error("diag node: {0}")]
+    Node(#[from] diag_node::config::ConfigError),
+}
+
+impl Lockstep {
+    /// Build both nodes for a scenario, with the given calibration for the diag node.
+    pub fn new(s: &Scenario, cal: Calibration) -> Result<Self, LockstepError> {
+        let emulator = EmulatorNode::new(
+            s.plant.clone(),
+            s.sensors.clone(),
+            s.fault_schedule(),
+            s.emulator.clone(),
+            s.seed,
+            0,
+        )?;
+        let diag = DiagNode::new(s.node_config(), Database::bundled(), cal, 0)?;
+        Ok(Lockstep {
+            emulator,
+            diag,
+            bus: std::collections::VecDeque::with_capacity(16),
+            tx: Vec::with_capacity(16),
+            end_ns: (s.duration_s * 1e9).round() as u64,
+            now_ns: 0,
+        })
+    }
+
+    /// Simulated time reached, ns.
+    pub fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// Run until `until_ns` (capped at the scenario's end). Returns false once the end is
+    /// reached.
+    pub fn run_until<S: FrameSink>(&mut self, until_ns: u64, sink: &mut S) -> Result<bool, S::Error> {
+        let until = until_ns.min(self.end_ns);
+        loop {
+            let t = self.emulator.next_wakeup_ns().min(self.diag.next_wakeup_ns());
+            if t > until {
+                self.now_ns = until;
+                return Ok(until < self.end_ns);
+            }
+            self.now_ns = t;
+            if self.emulator.next_wakeup_ns() <= t {
+                self.emulator.poll(t, &mut self.tx);
+                for f in self.tx.drain(..) {
+                    self.bus.push_back((Sender::Emulator, f));
+                }
+            }
+            if self.diag.next_wakeup_ns() <= t {
+                self.diag.poll(t, &mut self.tx);
+                for f in self.tx.drain(..) {
+                    self.bus.push_back((Sender::DiagNode, f));
+                }
+            }
+            while let Some((sender, f)) = self.bus.pop_front() {
+                sink.on_frame(t, &f, sender)?;
+                match sender {
+                    Sender::Emulator => {
+                        self.diag.on_frame(t, &f, &mut self.tx);
+                        for g in self.tx.drain(..) {
+                            self.bus.push_back((Sender::DiagNode, g));
+                        }
+                    }
+                    Sender::DiagNode => {
+                        self.emulator.on_frame(t, &f, &mut self.tx);
+                        for g in self.tx.drain(..) {
+                            self.bus.push_back((Sender::Emulator, g));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Run to the end of the scenario.
+    pub fn run<S: FrameSink>(&mut self, sink: &mut S) -> Result<(), S::Error> {
+        self.run_until(self.end_ns, sink).map(|_| ())
+    }
+}

@@ -1,0 +1,128 @@
+//! `bench perf`: the lockstep loop's speed on one simulated hour at a 100 ms sample period.
+//!
+//! Cases (each best of `repeat` runs, single thread):
+//! - `record`: the whole bench: plant, diag node with all five diagnosis stages, scoring, and
+//!   full MCAP recording (raw + decoded channels, zstd chunks) to a file;
+//! - `no-record`: the same without the recorder;
+//! - `plant-controller`: the plant model and a PI controller alone, no CAN, no diagnosis.
+//!
+//! Peak memory is the process's maximum resident set size (getrusage), measured for each
+//! case in a fresh child process (`bench perf --case NAME`), so the cases don't mask each
+//! other.
+
+use std::path::Path;
+use std::time::Instant;
+
+use diag_node::control::{Controller, ControllerConfig, ControllerKind};
+use diag_node::diagnosis::Calibration;
+use plant_emulator::model::{Plant, PlantParams};
+use plant_emulator::sensors::{SensorParams, Sensors};
+use serde::Serialize;
+
+use crate::lockstep::Lockstep;
+use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+use crate::scenario::Scenario;
+use crate::session::RecordAndScore;
+
+/// The perf cases.
+pub const CASES: [&str; 3] = ["record", "no-record", "plant-controller"];
+
+/// One measured case.
+#[derive(Clone, Debug, Serialize)]
+pub struct PerfResult {
+    pub case: String,
+    pub simulated_s: f64,
+    pub best_wall_s: f64,
+    pub realtime_factor: f64,
+    pub frames: u64,
+    pub peak_rss_mb: f64,
+    pub mcap_bytes: u64,
+}
+
+/// The scenario of the benchmark: PID (the most expensive controller), a leak at half time.
+pub fn perf_scenario(hours: f64) -> Scenario {
+    let text = format!(
+        r#"
+name = "perf"
+duration_s = {}
+seed = 1
+[controller]
+kind = "pid"
+setpoint_cm = 30
+[[fault]]
+kind = "leak"
+at_s = {}
+area_cm2 = 0.02
+"#,
+        hours * 3600.0,
+        hours * 1800.0
+    );
+    Scenario::parse(&text, Path::new("<perf>")).expect("the perf scenario is valid")
+}
+
+/// Peak RSS of this process, MB.
+pub fn peak_rss_mb() -> f64 {
+    // SAFETY: getrusage only writes into the struct we pass.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    if rc == 0 { ru.ru_maxrss as f64 / 1024.0 } else { f64::NAN }
+}
+
+/// Run one case `repeat` times in this process; `tmp` holds the recording.
+pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Result<PerfResult> {
+    let s = perf_scenario(hours);
+    let cal = Calibration::bundled();
+    let mut best = f64::INFINITY;
+    let mut frames = 0;
+    let mut mcap_bytes = 0;
+    for _ in 0..repeat.max(1) {
+        let t0 = Instant::now();
+        match case {
+            "record" => {
+                let mut ls = Lockstep::new(&s, cal.clone())?;
+                let path = tmp.join("perf.mcap");
+                let mut rec = SessionRecorder::create(&path, RecorderOptions::new(RecordingMode::Lockstep, "lockstep"))?;
+                let mut scorer = crate::session::scorer_for(&s, "lockstep");
+                ls.run(&mut RecordAndScore { recorder: Some(&mut rec), scorer: &mut scorer })?;
+                let stats = rec.finish()?;
+                frames = stats.raw_frames;
+                mcap_bytes = stats.file_bytes;
+            }
+            "no-record" => {
+                let mut ls = Lockstep::new(&s, cal.clone())?;
+                let mut scorer = crate::session::scorer_for(&s, "lockstep");
+                ls.run(&mut RecordAndScore { recorder: None, scorer: &mut scorer })?;
+                frames = scorer.finish(s.duration_s).frames.values().map(|c| c.recorded).sum();
+            }
+            "plant-controller" => {
+                let mut plant = Plant::new(PlantParams::default())?;
+                let mut sensors = Sensors::new(SensorParams::default(), 1);
+                let p = ControllerConfig::new(ControllerKind::Pi, 30.0).resolve(cal.nominal_u_pct(30.0))?;
+                let mut ctrl = Controller::new(p);
+                let n = (hours * 36_000.0) as usize;
+                let mut acc = 0.0;
+                for k in 0..n {
+                    let t = k as f64 * 0.1;
+                    plant.advance_to(t);
+                    let r = sensors.sample(&plant.state(), plant.faults(), t);
+                    let u = ctrl.step(r.h1_cm, 0.1);
+                    plant.set_pump_cmd(t, u);
+                    acc += u;
+                }
+                std::hint::black_box(acc);
+                frames = 0;
+            }
+            other => anyhow::bail!("unknown perf case {other:?}: expected one of {CASES:?}"),
+        }
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    Ok(PerfResult {
+        case: case.into(),
+        simulated_s: s.duration_s,
+        best_wall_s: best,
+        realtime_factor: s.duration_s / best,
+        frames,
+        peak_rss_mb: peak_rss_mb(),
+        mcap_bytes,
+    })
+}

@@ -1,0 +1,401 @@
+//! Scoring a session from the frames that crossed the bus: the same code for a lockstep run, a
+//! SocketCAN run and a replayed recording. Writes `summary.json`.
+//!
+//! - `frames`: per message, frames sent (by the nodes), received (by a node) and recorded;
+//! - `faults`: the ground truth (from the scenario; for a recording without one, from the
+//!   emulator-only `TruthLeak` frames);
+//! - `detections`: per stage flag and diagnosis state, the first rising edge at or after the
+//!   first fault's onset, with its delay;
+//! - `false_alarms`: every rising edge before the first onset (or in a fault-free run);
+//! - `estimate`: the last `DiagEstimate`/`DiagStatus` beside the true leak;
+//! - `control`: IAE and max |e| of the measured H1 after settling;
+//! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps).
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+use tankbench_dbc::CanFrame;
+use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, PlantLevels, PumpCmd, TruthLeak};
+
+use crate::lockstep::{FrameSink, Sender};
+
+/// Per-message frame counts.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct FrameCounts {
+    pub sent: u64,
+    pub received: u64,
+    pub recorded: u64,
+}
+
+/// One fault of the ground truth.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TruthFault {
+    pub kind: String,
+    pub onset_s: f64,
+    pub magnitude: f64,
+    pub ramp_s: f64,
+}
+
+/// A detection: a stage flag or state that rose at or after the onset.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Detection {
+    pub stage: String,
+    pub t_s: f64,
+    pub delay_s: f64,
+}
+
+/// A false alarm: a stage flag or state that rose before any fault.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FalseAlarm {
+    pub stage: String,
+    pub t_s: f64,
+}
+
+/// Estimates beside the ground truth at the end of the run.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct EstimateReport {
+    pub state: String,
+    pub isolated_fault: String,
+    pub degree: String,
+    pub leak_area_cm2: f64,
+    pub leak_flow_cm3s: f64,
+    pub leak_flow_ci95_cm3s: f64,
+    pub a_hat: f64,
+    pub true_leak_area_cm2: f64,
+    pub true_leak_flow_cm3s: f64,
+    pub true_fault_kind: String,
+}
+
+/// Control performance.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ControlReport {
+    pub setpoint_cm: f64,
+    /// First time the level entered the settling band and stayed there 30 s.
+    pub settled_at_s: Option<f64>,
+    pub settle_band_cm: f64,
+    /// Integral of |r - H1| dt after settling, cm s.
+    pub iae_cm_s: f64,
+    pub max_abs_error_cm: f64,
+    /// Mean |e| after settling, cm.
+    pub mean_abs_error_cm: f64,
+}
+
+/// Loop latency statistics, ms.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LatencyReport {
+    pub samples: u64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+}
+
+/// The `summary.json` document.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub mode: String,
+    pub duration_s: f64,
+    pub frames: BTreeMap<String, FrameCounts>,
+    pub undecodable_frames: u64,
+    pub faults: Vec<TruthFault>,
+    pub detections: Vec<Detection>,
+    pub false_alarms: Vec<FalseAlarm>,
+    pub estimate: EstimateReport,
+    pub control: ControlReport,
+    pub latency: LatencyReport,
+    /// The diag node's own counters (from its last DiagCounters frame).
+    pub diag_counters: BTreeMap<String, u64>,
+}
+
+const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
+const STATES: [&str; 5] = ["normal", "possible_leak", "leak_detected", "leak_isolated_sized", "other_fault"];
+
+/// Builds a [`Summary`] from the frames.
+pub struct Scorer {
+    faults: Vec<TruthFault>,
+    onset_ns: Option<u64>,
+    truth_from_frames: bool,
+    setpoint_cm: f64,
+    band_cm: f64,
+    // Counts per CAN id: (sent, received, recorded).
+    counts: BTreeMap<(u32, bool), (u64, u64, u64)>,
+    undecodable: u64,
+    prev_flags: [bool; 6],
+    prev_state: u8,
+    detected: [bool; 11],
+    detections: Vec<Detection>,
+    false_alarms: Vec<FalseAlarm>,
+    last_status: Option<DiagStatus>,
+    last_estimate: Option<DiagEstimate>,
+    last_truth: Option<TruthLeak>,
+    diag_counters: Option<msg::DiagCounters>,
+    // Control.
+    last_level_ns: Option<u64>,
+    band_since_ns: Option<u64>,
+    settled_ns: Option<u64>,
+    iae: f64,
+    max_e: f64,
+    sum_e: f64,
+    n_e: u64,
+    // Latency.
+    last_sensor_ns: Option<u64>,
+    latencies_ns: Vec<u64>,
+    mode: String,
+    scenario: String,
+    end_ns: u64,
+}
+
+impl Scorer {
+    /// A scorer for a run with known ground truth (`faults`) and setpoint. With
+    /// `truth_from_frames`, the faults are taken from the TruthLeak frames instead.
+    pub fn new(scenario: &str, mode: &str, faults: Vec<TruthFault>, setpoint_cm: f64, onoff: bool) -> Self {
+        let onset_ns = faults.iter().map(|f| (f.onset_s * 1e9) as u64).min();
+        Scorer {
+            truth_from_frames: false,
+            faults,
+            onset_ns,
+            setpoint_cm,
+            band_cm: if onoff { 2.0 } else { 1.0 },
+            counts: BTreeMap::new(),
+            undecodable: 0,
+            prev_flags: [false; 6],
+            prev_state: 0,
+            detected: [false; 11],
+            detections: vec![],
+            false_alarms: vec![],
+            last_status: None,
+            last_estimate: None,
+            last_truth: None,
+            diag_counters: None,
+            last_level_ns: None,
+            band_since_ns: None,
+            settled_ns: None,
+            iae: 0.0,
+            max_e: 0.0,
+            sum_e: 0.0,
+            n_e: 0,
+            last_sensor_ns: None,
+            latencies_ns: Vec::new(),
+            mode: mode.into(),
+            scenario: scenario.into(),
+            end_ns: 0,
+        }
+    }
+
+    /// For a recording whose ground truth is unknown: faults come from TruthLeak frames.
+    pub fn truth_from_frames(mut self) -> Self {
+        self.truth_from_frames = true;
+        self
+    }
+
+    /// Count a frame sent by a node (SocketCAN runs report these from the nodes' stats).
+    pub fn add_sent(&mut self, id: u32, extended: bool, n: u64) {
+        self.counts.entry((id, extended)).or_default().0 += n;
+    }
+
+    /// Count frames received by a node.
+    pub fn add_received(&mut self, id: u32, extended: bool, n: u64) {
+        self.counts.entry((id, extended)).or_default().1 += n;
+    }
+
+    fn edge(&mut self, idx: usize, name: &str, t_ns: u64) {
+        let t_s = t_ns as f64 * 1e-9;
+        match self.onset_ns {
+            Some(on) if t_ns >= on => {
+                if !self.detected[idx] {
+                    self.detected[idx] = true;
+                    self.detections.push(Detection { stage: name.into(), t_s, delay_s: (t_ns - on) as f64 * 1e-9 });
+                }
+            }
+            _ => self.false_alarms.push(FalseAlarm { stage: name.into(), t_s }),
+        }
+    }
+
+    /// Record a frame as seen on the bus (counted as recorded).
+    pub fn observe(&mut self, t_ns: u64, f: &CanFrame) {
+        self.end_ns = self.end_ns.max(t_ns);
+        self.counts.entry((f.id, f.extended)).or_default().2 += 1;
+        if f.error || f.rtr || f.extended {
+            if f.extended || f.rtr {
+                self.undecodable += 1;
+            }
+            return;
+        }
+        match f.id {
+            PlantLevels::ID => {
+                let Ok(m) = PlantLevels::decode(f) else {
+                    self.undecodable += 1;
+                    return;
+                };
+                self.last_sensor_ns = Some(t_ns);
+                let e = (self.setpoint_cm - m.h1_cm).abs();
+                let dt = self.last_level_ns.map(|p| (t_ns - p) as f64 * 1e-9).unwrap_or(0.0);
+                self.last_level_ns = Some(t_ns);
+                if let Some(_s) = self.settled_ns {
+                    self.iae += e * dt;
+                    self.max_e = self.max_e.max(e);
+                    self.sum_e += e;
+                    self.n_e += 1;
+                } else if e < self.band_cm {
+                    let since = *self.band_since_ns.get_or_insert(t_ns);
+                    if t_ns - since >= 30_000_000_000 {
+                        self.settled_ns = Some(since);
+                    }
+                } else {
+                    self.band_since_ns = None;
+                }
+            }
+            PumpCmd::ID => {
+                if let Some(s) = self.last_sensor_ns.take() {
+                    self.latencies_ns.push(t_ns.saturating_sub(s));
+                }
+                if PumpCmd::decode(f).is_err() {
+                    self.undecodable += 1;
+                }
+            }
+            DiagStatus::ID => {
+                let Ok(s) = DiagStatus::decode(f) else {
+                    self.undecodable += 1;
+                    return;
+                };
+                let flags = [s.limit_flag, s.slope_flag, s.kalman_lrt_flag, s.cusum_flag, s.rls_flag, s.ekf_flag];
+                for (i, &fl) in flags.iter().enumerate() {
+                    let on = fl != 0;
+                    if on && !self.prev_flags[i] {
+                        self.edge(i, STAGES[i], t_ns);
+                    }
+                    self.prev_flags[i] = on;
+                }
+                if s.diag_state != self.prev_state && s.diag_state > 0 && (s.diag_state as usize) < STATES.len() {
+                    let st = s.diag_state as usize;
+                    self.edge(6 + st - 1, STATES[st], t_ns);
+                }
+                self.prev_state = s.diag_state;
+                self.last_status = Some(s);
+            }
+            DiagEstimate::ID => match DiagEstimate::decode(f) {
+                Ok(e) => self.last_estimate = Some(e),
+                Err(_) => self.undecodable += 1,
+            },
+            msg::DiagCounters::ID => match msg::DiagCounters::decode(f) {
+                Ok(c) => self.diag_counters = Some(c),
+                Err(_) => self.undecodable += 1,
+            },
+            TruthLeak::ID => match TruthLeak::decode(f) {
+                Ok(t) => {
+                    if self.truth_from_frames && t.true_fault_active != 0 && self.onset_ns.is_none() {
+                        self.onset_ns = Some(t_ns);
+                        self.faults.push(TruthFault {
+                            kind: fault_label(t.true_fault_kind),
+                            onset_s: t_ns as f64 * 1e-9,
+                            magnitude: t.true_fault_magnitude,
+                            ramp_s: 0.0,
+                        });
+                    }
+                    self.last_truth = Some(t);
+                }
+                Err(_) => self.undecodable += 1,
+            },
+            _ => {
+                if msg::meta_by_id(f.id, f.extended).is_none() {
+                    self.undecodable += 1;
+                } else if msg::Message::decode(f).is_err() {
+                    self.undecodable += 1;
+                }
+            }
+        }
+    }
+
+    /// The summary.
+    pub fn finish(&self, duration_s: f64) -> Summary {
+        let mut frames = BTreeMap::new();
+        for (&(id, ext), &(sent, received, recorded)) in &self.counts {
+            let name = msg::meta_by_id(id, ext)
+                .map(|m| m.name.to_string())
+                .unwrap_or_else(|| format!("unknown_0x{id:X}"));
+            let e: &mut FrameCounts = frames.entry(name).or_default();
+            e.sent += sent;
+            e.received += received;
+            e.recorded += recorded;
+        }
+        let mut lat = self.latencies_ns.clone();
+        lat.sort_unstable();
+        let pct = |p: f64| -> f64 {
+            if lat.is_empty() {
+                0.0
+            } else {
+                lat[((lat.len() - 1) as f64 * p).round() as usize] as f64 * 1e-6
+            }
+        };
+        let s = self.last_status;
+        let e = self.last_estimate;
+        let t = self.last_truth;
+        let mut diag_counters = BTreeMap::new();
+        if let Some(c) = &self.diag_counters {
+            diag_counters.insert("unknown_id_frames".into(), c.unknown_id_frames as u64);
+            diag_counters.insert("bad_dlc_frames".into(), c.bad_dlc_frames as u64);
+            diag_counters.insert("sensor_timeouts".into(), c.sensor_timeouts as u64);
+            diag_counters.insert("stale_samples".into(), c.stale_samples as u64);
+        }
+        Summary {
+            scenario: self.scenario.clone(),
+            mode: self.mode.clone(),
+            duration_s,
+            frames,
+            undecodable_frames: self.undecodable,
+            faults: self.faults.clone(),
+            detections: self.detections.clone(),
+            false_alarms: self.false_alarms.clone(),
+            estimate: EstimateReport {
+                state: s.map(|s| value_label("DiagStatus", "DiagState", s.diag_state)).unwrap_or_default(),
+                isolated_fault: s.map(|s| value_label("DiagStatus", "IsolatedFault", s.isolated_fault)).unwrap_or_default(),
+                degree: s.map(|s| value_label("DiagStatus", "LeakDegree", s.leak_degree)).unwrap_or_default(),
+                leak_area_cm2: e.map(|e| e.leak_area_cm2).unwrap_or(0.0),
+                leak_flow_cm3s: e.map(|e| e.leak_flow_cm3s).unwrap_or(0.0),
+                leak_flow_ci95_cm3s: e.map(|e| e.leak_flow_ci95_cm3s).unwrap_or(0.0),
+                a_hat: e.map(|e| e.a_hat).unwrap_or(0.0),
+                true_leak_area_cm2: t.map(|t| t.true_leak_area_cm2).unwrap_or(0.0),
+                true_leak_flow_cm3s: t.map(|t| t.true_leak_flow_cm3s).unwrap_or(0.0),
+                true_fault_kind: t.map(|t| fault_label(t.true_fault_kind)).unwrap_or_default(),
+            },
+            control: ControlReport {
+                setpoint_cm: self.setpoint_cm,
+                settled_at_s: self.settled_ns.map(|n| n as f64 * 1e-9),
+                settle_band_cm: self.band_cm,
+                iae_cm_s: self.iae,
+                max_abs_error_cm: self.max_e,
+                mean_abs_error_cm: if self.n_e > 0 { self.sum_e / self.n_e as f64 } else { 0.0 },
+            },
+            latency: LatencyReport { samples: lat.len() as u64, p50_ms: pct(0.5), p99_ms: pct(0.99), max_ms: pct(1.0) },
+            diag_counters,
+        }
+    }
+}
+
+/// The label of `code` in the value table of `message.signal` of tank.dbc.
+pub fn value_label(message: &str, signal: &str, code: u8) -> String {
+    msg::MESSAGES
+        .iter()
+        .find(|m| m.name == message)
+        .and_then(|m| m.signals.iter().find(|s| s.name == signal))
+        .and_then(|s| s.values.iter().find(|(v, _)| *v == code as i64))
+        .map(|(_, l)| l.to_string())
+        .unwrap_or_else(|| format!("invalid({code})"))
+}
+
+fn fault_label(code: u8) -> String {
+    value_label("TruthLeak", "TrueFaultKind", code)
+}
+
+/// In lockstep every frame is sent by one node and received by the other.
+impl FrameSink for Scorer {
+    type Error = std::convert::Infallible;
+    #[inline]
+    fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, _sender: Sender) -> Result<(), Self::Error> {
+        let c = self.counts.entry((frame.id, frame.extended)).or_default();
+        c.0 += 1;
+        c.1 += 1;
+        self.observe(t_ns, frame);
+        Ok(())
+    }
+}

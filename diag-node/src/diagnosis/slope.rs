@@ -1,0 +1,286 @@
+//! Stage 2: the knowledge-based plausibility check (paper Section III, Fig. 4).
+//!
+//! "From the equation governing the fluid system, it can be deduced that the derivative of the
+//! height changes and the time constant with the onset of leakage." The knowledge used here is
+//! the mass balance of eq. (3) and the Torricelli law of the link valve, nothing identified:
+//! over a sliding window, the level's slope (the storage term A1 dH1/dt) and the measured
+//! inflow give the water that actually left tank 1,
+//!
+//!   q_out = mean(Qi) - A1 * slope(H1),
+//!
+//! and the leak-free knowledge says it should have left through the link valve only,
+//! q_link = mean(C_db sqrt(2g (H1 - H2))) (zero in the single-tank configuration). The
+//! excess `eps1 = q_out - q_link` is the water that disappeared: the leak flow. A changed
+//! slope with an unchanged inflow, or an inflow risen to hold an unchanged level (what PI and
+//! PID do), both show as a positive excess, so the check works under all four controllers.
+//! The change of the time constant appears the same way: Torricelli's outflow no longer
+//! explains the level's response.
+//!
+//! The same window gives a cross-check through tank 2 (eq. 4): the link flow seen from tank 2
+//! is `q_link2 = mean(C_do sqrt(2g H2)) + A2 * slope(H2)`, and `eps12 = q_out - q_link2`
+//! equals the leak flow too. A level-sensor fault on H1 moves `eps1` but not `eps12`; a
+//! flow-sensor bias moves both (the Kalman flow channel then tells it from a leak).
+//!
+//! The slope is taken from the means of the first and last quarter of the window (less
+//! noise than two samples, exact for the mass balance). The standard deviation of `eps1`
+//! follows from the calibrated noise levels, so the threshold is in sigma.
+
+use super::{Calibration, Sample};
+
+/// What stage 2 says after a sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SlopeOutput {
+    /// "Possible leak": the excess has stayed above the threshold.
+    pub alarm: bool,
+    /// True once a full window has been seen since arming.
+    pub valid: bool,
+    /// Mass-balance excess of tank 1, cm^3/s (eq. 3).
+    pub eps1_cm3s: f64,
+    /// The same seen through tank 2, cm^3/s (eq. 4); NaN in the single-tank configuration.
+    pub eps12_cm3s: f64,
+    /// Standard deviation of `eps1` from the calibrated noise, cm^3/s.
+    pub sigma_cm3s: f64,
+}
+
+/// Stage 2.
+#[derive(Clone, Debug)]
+pub struct SlopeCheck {
+    area1: f64,
+    area2: f64,
+    c_db: f64,
+    c_do: f64,
+    two_g: f64,
+    single_tank: bool,
+    n: usize,
+    quarter: usize,
+    span_s: f64,
+    // Ring buffers of per-sample values.
+    h1: Vec<f64>,
+    h2: Vec<f64>,
+    qi: Vec<f64>,
+    qlink: Vec<f64>,
+    qout2: Vec<f64>,
+    k: usize,
+    filled: usize,
+    // Running sums over the window.
+    sum_qi: f64,
+    sum_qlink: f64,
+    sum_qout2: f64,
+    sigma: f64,
+    threshold: f64,
+    persist: u32,
+    run: u32,
+    alarm: bool,
+    quiet: usize,
+    out: SlopeOutput,
+}
+
+impl SlopeCheck {
+    /// Window and threshold from the calibration.
+    pub fn new(cal: &Calibration, period_s: f64) -> Self {
+        let n = ((cal.thresholds.slope_window_s / period_s).round() as usize).max(8);
+        let quarter = n / 4;
+        let span_s = (n - quarter) as f64 * period_s;
+        let r = &cal.rig;
+        let two_g = 2.0 * r.g_cm_s2;
+        // sigma of eps1: flow noise averaged over n, level noise through the slope (difference
+        // of two quarter means over span_s, times A1), level noise through Torricelli.
+        let (sq, sh) = (cal.noise.flow_sigma_cm3s, cal.noise.level_sigma_cm);
+        let (h2_op, q_op) = cal.operating_point(cal.setpoint_cm);
+        let dqdh = if r.single_tank || q_op <= 0.0 { 0.0 } else { q_op / (2.0 * (cal.setpoint_cm - h2_op)) };
+        let var = sq * sq / n as f64
+            + (r.area1_cm2 * sh / span_s).powi(2) * 2.0 / quarter as f64
+            + (dqdh * sh).powi(2) * 2.0 / n as f64;
+        let sigma = var.sqrt();
+        SlopeCheck {
+            area1: r.area1_cm2,
+            area2: r.area2_cm2,
+            c_db: r.c_db_cm2,
+            c_do: r.c_do_cm2,
+            two_g,
+            single_tank: r.single_tank,
+            n,
+            quarter,
+            span_s,
+            h1: vec![0.0; n],
+            h2: vec![0.0; n],
+            qi: vec![0.0; n],
+            qlink: vec![0.0; n],
+            qout2: vec![0.0; n],
+            k: 0,
+            filled: 0,
+            sum_qi: 0.0,
+            sum_qlink: 0.0,
+            sum_qout2: 0.0,
+            sigma,
+            threshold: cal.thresholds.slope_sigma * sigma,
+            persist: (quarter as u32).max(1),
+            run: 0,
+            alarm: false,
+            quiet: 0,
+            out: SlopeOutput { eps12_cm3s: f64::NAN, sigma_cm3s: sigma, ..Default::default() },
+        }
+    }
+
+    /// Forget the window (at arming, or after a gap in the data).
+    pub fn reset(&mut self) {
+        self.filled = 0;
+        self.k = 0;
+        self.sum_qi = 0.0;
+        self.sum_qlink = 0.0;
+        self.sum_qout2 = 0.0;
+        self.run = 0;
+        self.out.valid = false;
+    }
+
+    /// The latest output.
+    pub fn output(&self) -> &SlopeOutput {
+        &self.out
+    }
+
+    /// Add one sample. Samples without Qi reset the window (no stale value is reused).
+    pub fn update(&mut self, s: &Sample) -> SlopeOutput {
+        let Some(qi) = s.qi_cm3s else {
+            self.reset();
+            return self.out;
+        };
+        let h2 = s.h2_cm.unwrap_or(0.0);
+        let qlink = if self.single_tank {
+            0.0
+        } else {
+            let dh = s.h1_cm - h2;
+            dh.signum() * self.c_db * (self.two_g * dh.abs()).sqrt()
+        };
+        let qout2 = self.c_do * (self.two_g * h2.max(0.0)).sqrt();
+        let slot = self.k % self.n;
+        if self.filled == self.n {
+            self.sum_qi -= self.qi[slot];
+            self.sum_qlink -= self.qlink[slot];
+            self.sum_qout2 -= self.qout2[slot];
+        } else {
+            self.filled += 1;
+        }
+        self.h1[slot] = s.h1_cm;
+        self.h2[slot] = h2;
+        self.qi[slot] = qi;
+        self.qlink[slot] = qlink;
+        self.qout2[slot] = qout2;
+        self.sum_qi += qi;
+        self.sum_qlink += qlink;
+        self.sum_qout2 += qout2;
+        self.k += 1;
+        if self.filled < self.n {
+            return self.out;
+        }
+        // Oldest sample is at k % n (the slot written next).
+        let start = self.k % self.n;
+        let q = self.quarter;
+        let (mut h1a, mut h1b, mut h2a, mut h2b) = (0.0, 0.0, 0.0, 0.0);
+        for i in 0..q {
+            let a = (start + i) % self.n;
+            let b = (start + self.n - q + i) % self.n;
+            h1a += self.h1[a];
+            h1b += self.h1[b];
+            h2a += self.h2[a];
+            h2b += self.h2[b];
+        }
+        let inv_q = 1.0 / q as f64;
+        let slope1 = (h1b - h1a) * inv_q / self.span_s;
+        let slope2 = (h2b - h2a) * inv_q / self.span_s;
+        let inv_n = 1.0 / self.n as f64;
+        let q_out = self.sum_qi * inv_n - self.area1 * slope1;
+        let eps1 = q_out - self.sum_qlink * inv_n;
+        let eps12 = if self.single_tank {
+            f64::NAN
+        } else {
+            q_out - (self.sum_qout2 * inv_n + self.area2 * slope2)
+        };
+        if eps1 > self.threshold {
+            self.run += 1;
+            self.quiet = 0;
+            if self.run >= self.persist {
+                self.alarm = true;
+            }
+        } else {
+            self.run = 0;
+            if eps1 < 0.5 * self.threshold {
+                self.quiet += 1;
+                if self.quiet >= self.n {
+                    self.alarm = false;
+                }
+            }
+        }
+        self.out = SlopeOutput { alarm: self.alarm, valid: true, eps1_cm3s: eps1, eps12_cm3s: eps12, sigma_cm3s: self.sigma };
+        self.out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Euler simulation of the nonlinear tanks with a constant inflow and an optional leak,
+    /// sampled every 0.1 s (10 sub-steps), noise-free.
+    fn simulate(leak_area_cm2: f64, leak_at_s: f64, seconds: f64) -> Vec<Sample> {
+        let (a1, a2, cdb, cdo, g2) = (100.0, 100.0, 0.25, 0.25, 1960.0f64);
+        let (mut h1, mut h2) = (30.0f64, 15.0f64);
+        let qi = 0.25 * (g2 * 15.0).sqrt();
+        let mut out = vec![];
+        let dt = 0.01;
+        for k in 0..(seconds / 0.1) as usize {
+            let t = k as f64 * 0.1;
+            out.push(Sample { t_s: t, h1_cm: h1, h2_cm: Some(h2), qi_cm3s: Some(qi), u_pct: qi, loop_closed: true });
+            for j in 0..10 {
+                let tt = t + j as f64 * dt;
+                let leak = if tt >= leak_at_s { leak_area_cm2 } else { 0.0 };
+                let ql = cdb * (g2 * (h1 - h2)).sqrt();
+                h1 += dt * (qi - ql - leak * (g2 * h1).sqrt()) / a1;
+                h2 += dt * (ql - cdo * (g2 * h2).sqrt()) / a2;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn excess_equals_the_true_leak_flow_on_noise_free_data() {
+        let cal = Calibration::nominal();
+        let mut s = SlopeCheck::new(&cal, 0.1);
+        let area = 0.01;
+        let samples = simulate(area, 100.0, 200.0);
+        let mut last = SlopeOutput::default();
+        for x in &samples {
+            last = s.update(x);
+        }
+        let h1 = samples.last().unwrap().h1_cm;
+        let leak_flow = area * (1960.0 * h1).sqrt();
+        assert!(last.valid);
+        assert!((last.eps1_cm3s - leak_flow).abs() < 0.05 * leak_flow, "eps1 {} vs {leak_flow}", last.eps1_cm3s);
+        assert!((last.eps12_cm3s - leak_flow).abs() < 0.1 * leak_flow, "eps12 {} vs {leak_flow}", last.eps12_cm3s);
+        assert!(last.alarm, "a 2.4 cm^3/s leak must raise possible leak");
+    }
+
+    #[test]
+    fn leak_free_steady_state_gives_zero_excess_and_no_alarm() {
+        let cal = Calibration::nominal();
+        let mut s = SlopeCheck::new(&cal, 0.1);
+        let mut last = SlopeOutput::default();
+        for x in &simulate(0.0, 0.0, 100.0) {
+            last = s.update(x);
+            assert!(!last.alarm);
+        }
+        assert!(last.eps1_cm3s.abs() < 0.01, "{}", last.eps1_cm3s);
+    }
+
+    #[test]
+    fn a_missing_inflow_resets_the_window_instead_of_reusing_a_stale_value() {
+        let cal = Calibration::nominal();
+        let mut s = SlopeCheck::new(&cal, 0.1);
+        let mut samples = simulate(0.0, 0.0, 30.0);
+        for x in &samples {
+            s.update(x);
+        }
+        assert!(s.output().valid);
+        samples[0].qi_cm3s = None;
+        assert!(!s.update(&samples[0]).valid);
+    }
+}

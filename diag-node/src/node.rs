@@ -1,0 +1,400 @@
+//! The diag node as a sans-IO [`Node`]: frames in, frames out, time passed in.
+//!
+//! Pipeline for each sensor sample (paced by the H1 frame):
+//! 1. decode the bound signals (unknown IDs and wrong DLCs are counted, never decoded);
+//! 2. interlock and controller -> pump command, sent at once;
+//! 3. when the sample is complete (H1 and, if bound, Qi and H2 of the same period), the
+//!    diagnosis ([`crate::diagnosis::Diagnosis`]) runs its stages in order;
+//! 4. timers publish DiagStatus (100 ms), DiagEstimate, DiagCounters and DiagHeartbeat (1 s).
+//!
+//! A sensor that stops arriving raises the sensor-timeout fault: the node commands the pump
+//! off (safe state) and says so on the bus; a stale value is never reused for control or
+//! diagnosis.
+
+use std::collections::BTreeMap;
+
+use tankbench_dbc::generic::Database;
+use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus};
+use tankbench_dbc::{CanFrame, Node};
+
+use crate::config::{ConfigError, DiagNodeConfig, ResolvedBindings};
+use crate::control::{Controller, ControllerParams, Interlock};
+use crate::diagnosis::{Calibration, DiagReport, Diagnosis, Sample};
+
+/// IDs 0x780-0x7FF of the bundled DBC are emulator-only ground truth: the diag node
+/// refuses to bind to them.
+pub const TRUTH_ID_RANGE: std::ops::RangeInclusive<u32> = 0x780..=0x7FF;
+
+/// Counters the node keeps (also published in DiagCounters).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct NodeCounters {
+    /// Frames whose ID is not in the node's DBC.
+    pub unknown_id_frames: u64,
+    /// Frames of a known message with the wrong DLC (or a bound signal that failed to decode).
+    pub bad_dlc_frames: u64,
+    /// Sensor-timeout events (rising edges).
+    pub sensor_timeouts: u64,
+    /// Samples the diagnosis had to skip or run without a fresh Qi/H2.
+    pub stale_samples: u64,
+    /// Control steps run.
+    pub control_steps: u64,
+    /// Frames received and sent per CAN ID.
+    pub rx_by_id: BTreeMap<u32, u64>,
+    pub tx_by_id: BTreeMap<u32, u64>,
+}
+
+/// The diag node.
+pub struct DiagNode {
+    cfg: DiagNodeConfig,
+    db: Database,
+    b: ResolvedBindings,
+    ctrl: Controller,
+    interlock: Interlock,
+    diag: Diagnosis,
+    period_ns: u64,
+    timeout_ns: u64,
+    // Sample assembly.
+    last_h1_ns: Option<u64>,
+    pending: Option<Sample>,
+    pending_t_ns: u64,
+    latest_qi: Option<(u64, f64)>,
+    latest_h2: Option<(u64, f64)>,
+    // Status.
+    timed_out: bool,
+    qi_silent: bool,
+    next_status_ns: u64,
+    next_slow_ns: u64,
+    next_safe_cmd_ns: u64,
+    start_ns: u64,
+    status_seq: u8,
+    cmd_seq: u8,
+    alive: u8,
+    last_u_pct: f64,
+    counters: NodeCounters,
+    pump_template: CanFrame,
+}
+
+impl DiagNode {
+    /// Build a node from its config, the DBC its bindings refer to, and a calibration.
+    /// `start_ns` is the time the node starts (its timers count from there).
+    pub fn new(cfg: DiagNodeConfig, db: Database, cal: Calibration, start_ns: u64) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let b = ResolvedBindings::resolve(&db, &cfg.bindings)?;
+        for (role, bound) in [("h1_cm", Some(&b.h1_cm)), ("h2_cm", b.h2_cm.as_ref()), ("qi_cm3s", b.qi_cm3s.as_ref())] {
+            if let Some(bound) = bound
+                && !bound.binding.extended()
+                && TRUTH_ID_RANGE.contains(&bound.binding.id())
+                && cfg.dbc.is_none()
+            {
+                return Err(ConfigError::BindingShape {
+                    role,
+                    reason: "IDs 0x780-0x7FF are emulator-only ground truth; the diag node never reads them".into(),
+                });
+            }
+        }
+        let nominal_u = cal.nominal_u_pct(cfg.controller.setpoint_cm);
+        let params: ControllerParams = cfg.controller.resolve(nominal_u)?;
+        let period_s = cfg.period_ms as f64 / 1000.0;
+        let diag = Diagnosis::new(&cal, &params, period_s).map_err(|e| ConfigError::Calibration(e.to_string()))?;
+        let pump_id = b.pump_cmd_pct.binding.id();
+        let mut pump_template = CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
+        pump_template.extended = b.pump_cmd_pct.binding.extended();
+        Ok(DiagNode {
+            period_ns: cfg.period_ms as u64 * 1_000_000,
+            timeout_ns: cfg.sensor_timeout_ms as u64 * 1_000_000,
+            next_status_ns: start_ns,
+            next_slow_ns: start_ns,
+            next_safe_cmd_ns: start_ns + cfg.sensor_timeout_ms as u64 * 1_000_000,
+            start_ns,
+            interlock: Interlock::new(cfg.interlock_cm, cfg.interlock_hysteresis_cm),
+            ctrl: Controller::new(params),
+            diag,
+            db,
+            b,
+            cfg,
+            last_h1_ns: None,
+            pending: None,
+            pending_t_ns: 0,
+            latest_qi: None,
+            latest_h2: None,
+            timed_out: false,
+            qi_silent: false,
+            status_seq: 0,
+            cmd_seq: 0,
+            alive: 0,
+            last_u_pct: 0.0,
+            counters: NodeCounters::default(),
+            pump_template,
+        })
+    }
+
+    /// The node's counters.
+    pub fn counters(&self) -> &NodeCounters {
+        &self.counters
+    }
+
+    /// The latest diagnosis report.
+    pub fn report(&self) -> &DiagReport {
+        self.diag.report()
+    }
+
+    /// The diagnosis (for offline inspection).
+    pub fn diagnosis(&self) -> &Diagnosis {
+        &self.diag
+    }
+
+    /// True while the sensor-timeout fault is active.
+    pub fn sensor_timeout(&self) -> bool {
+        self.timed_out
+    }
+
+    /// The last pump command sent, %.
+    pub fn last_u_pct(&self) -> f64 {
+        self.last_u_pct
+    }
+
+    fn send(&mut self, frame: CanFrame, tx: &mut Vec<CanFrame>) {
+        *self.counters.tx_by_id.entry(frame.id).or_insert(0) += 1;
+        tx.push(frame);
+    }
+
+    fn pump_frame(&mut self, u_pct: f64) -> CanFrame {
+        let mut f = self.pump_template;
+        let b = &self.b;
+        b.pump_cmd_pct.write(u_pct, &mut f.data);
+        if let Some(m) = &b.ctrl_mode {
+            m.write(self.ctrl.params().kind.dbc_code() as f64, &mut f.data);
+        }
+        if let Some(i) = &b.interlock {
+            i.write(self.interlock.active() as u8 as f64, &mut f.data);
+        }
+        if let Some(s) = &b.sensor_timeout {
+            s.write(self.timed_out as u8 as f64, &mut f.data);
+        }
+        if let Some(s) = &b.cmd_seq {
+            s.write(self.cmd_seq as f64, &mut f.data);
+        }
+        self.cmd_seq = self.cmd_seq.wrapping_add(1);
+        f
+    }
+
+    fn on_h1(&mut self, now_ns: u64, h1_cm: f64, tx: &mut Vec<CanFrame>) {
+        // A pending sample that never got its Qi is diagnosed without it (counted as stale).
+        if self.pending.is_some() {
+            self.flush_pending(false);
+        }
+        let dt_s = match self.last_h1_ns {
+            Some(t) if now_ns > t => ((now_ns - t) as f64 / 1e9).min(self.timeout_ns as f64 / 1e9),
+            _ => self.period_ns as f64 / 1e9,
+        };
+        self.last_h1_ns = Some(now_ns);
+        if self.timed_out {
+            self.timed_out = false;
+        }
+        let interlocked = self.interlock.update(h1_cm);
+        let u = if interlocked {
+            self.ctrl.hold(0.0);
+            0.0
+        } else {
+            self.ctrl.step(h1_cm, dt_s)
+        };
+        self.counters.control_steps += 1;
+        self.last_u_pct = u;
+        let f = self.pump_frame(u);
+        self.send(f, tx);
+
+        let half = self.period_ns / 2;
+        let fresh = |v: Option<(u64, f64)>| v.filter(|(t, _)| now_ns.abs_diff(*t) <= half).map(|(_, x)| x);
+        let sample = Sample {
+            t_s: (now_ns - self.start_ns.min(now_ns)) as f64 / 1e9,
+            h1_cm,
+            h2_cm: fresh(self.latest_h2),
+            qi_cm3s: fresh(self.latest_qi),
+            u_pct: u,
+            loop_closed: !interlocked,
+        };
+        let complete = (self.b.qi_cm3s.is_none() || sample.qi_cm3s.is_some())
+            && (self.b.h2_cm.is_none() || sample.h2_cm.is_some());
+        self.pending = Some(sample);
+        self.pending_t_ns = now_ns;
+        if complete {
+            self.flush_pending(true);
+        }
+    }
+
+    fn flush_pending(&mut self, complete: bool) {
+        if let Some(s) = self.pending.take() {
+            if !complete {
+                self.counters.stale_samples += 1;
+            }
+            self.diag.update(&s);
+        }
+    }
+
+    fn fill_pending(&mut self, now_ns: u64) {
+        let half = self.period_ns / 2;
+        if let Some(p) = &mut self.pending
+            && now_ns.abs_diff(self.pending_t_ns) <= half
+        {
+            if let Some((t, v)) = self.latest_qi
+                && t.abs_diff(self.pending_t_ns) <= half
+            {
+                p.qi_cm3s = Some(v);
+            }
+            if let Some((t, v)) = self.latest_h2
+                && t.abs_diff(self.pending_t_ns) <= half
+            {
+                p.h2_cm = Some(v);
+            }
+            let complete = (self.b.qi_cm3s.is_none() || p.qi_cm3s.is_some())
+                && (self.b.h2_cm.is_none() || p.h2_cm.is_some());
+            if complete {
+                self.flush_pending(true);
+            }
+        }
+    }
+
+    fn status_frame(&mut self) -> CanFrame {
+        let r = self.diag.report();
+        let s = DiagStatus {
+            diag_state: r.state as u8,
+            limit_flag: r.flags.limit as u8,
+            slope_flag: r.flags.slope as u8,
+            kalman_lrt_flag: r.flags.kalman_lrt as u8,
+            cusum_flag: r.flags.cusum as u8,
+            rls_flag: r.flags.rls as u8,
+            ekf_flag: r.flags.ekf as u8,
+            sensor_timeout: (self.timed_out || self.qi_silent) as u8,
+            interlock: self.interlock.active() as u8,
+            isolated_fault: r.isolated as u8,
+            leak_degree: r.degree as u8,
+            residual_norm: r.residual_norm,
+            cusum_stat: r.cusum_stat,
+            status_seq: self.status_seq,
+            bad_frame_count: ((self.counters.unknown_id_frames + self.counters.bad_dlc_frames) & 0xFF) as u8,
+        };
+        self.status_seq = self.status_seq.wrapping_add(1);
+        s.encode()
+    }
+
+    fn slow_frames(&mut self, tx: &mut Vec<CanFrame>) {
+        let r = self.diag.report();
+        let est = DiagEstimate {
+            leak_area_cm2: r.leak_area_cm2,
+            leak_flow_cm3s: r.leak_flow_cm3s,
+            leak_flow_ci95_cm3s: r.leak_flow_ci95_cm3s,
+            a_hat: r.a_hat,
+        }
+        .encode();
+        let c = &self.counters;
+        let sat = |x: u64| x.min(u16::MAX as u64) as u16;
+        let counters = DiagCounters {
+            unknown_id_frames: sat(c.unknown_id_frames),
+            bad_dlc_frames: sat(c.bad_dlc_frames),
+            sensor_timeouts: sat(c.sensor_timeouts),
+            stale_samples: sat(c.stale_samples),
+        }
+        .encode();
+        let state = if self.timed_out { 2 } else { 1 };
+        let hb = DiagHeartbeat { diag_alive: self.alive, diag_node_state: state }.encode();
+        self.alive = (self.alive + 1) & 0x0F;
+        for f in [est, counters, hb] {
+            self.send(f, tx);
+        }
+    }
+}
+
+impl Node for DiagNode {
+    fn on_frame(&mut self, now_ns: u64, frame: &CanFrame, tx: &mut Vec<CanFrame>) {
+        *self.counters.rx_by_id.entry(frame.id).or_insert(0) += 1;
+        if frame.error || frame.rtr {
+            return;
+        }
+        let Some(def) = self.db.message_by_id(frame.id, frame.extended) else {
+            self.counters.unknown_id_frames += 1;
+            return;
+        };
+        if def.dlc != frame.dlc {
+            self.counters.bad_dlc_frames += 1;
+            return;
+        }
+        let mut got_h1 = None;
+        if let Some(r) = self.b.h1_cm.read(frame) {
+            match r {
+                Ok(v) => got_h1 = Some(v),
+                Err(_) => {
+                    self.counters.bad_dlc_frames += 1;
+                    return;
+                }
+            }
+        }
+        if let Some(Ok(v)) = self.b.h2_cm.as_ref().and_then(|b| b.read(frame)) {
+            self.latest_h2 = Some((now_ns, v));
+        }
+        if let Some(Ok(v)) = self.b.qi_cm3s.as_ref().and_then(|b| b.read(frame)) {
+            self.latest_qi = Some((now_ns, v));
+            self.qi_silent = false;
+        }
+        if let Some(h1) = got_h1 {
+            self.on_h1(now_ns, h1, tx);
+        } else if self.pending.is_some() {
+            self.fill_pending(now_ns);
+        }
+    }
+
+    fn poll(&mut self, now_ns: u64, tx: &mut Vec<CanFrame>) {
+        // Sensor timeout: H1 silent -> safe state (pump off), repeated every period.
+        let last = self.last_h1_ns.unwrap_or(self.start_ns);
+        if now_ns >= last + self.timeout_ns {
+            if !self.timed_out {
+                self.timed_out = true;
+                self.counters.sensor_timeouts += 1;
+                self.pending = None;
+                self.ctrl.hold(0.0);
+                self.next_safe_cmd_ns = now_ns;
+            }
+            if now_ns >= self.next_safe_cmd_ns {
+                self.last_u_pct = 0.0;
+                let f = self.pump_frame(0.0);
+                self.send(f, tx);
+                self.next_safe_cmd_ns = now_ns + self.period_ns;
+            }
+        }
+        if self.b.qi_cm3s.is_some() {
+            let last_qi = self.latest_qi.map(|(t, _)| t).unwrap_or(self.start_ns);
+            if now_ns >= last_qi + self.timeout_ns {
+                self.qi_silent = true;
+            }
+        }
+        if self.cfg.publish_status {
+            if now_ns >= self.next_status_ns {
+                let f = self.status_frame();
+                self.send(f, tx);
+                self.next_status_ns += self.cfg.status_period_ms as u64 * 1_000_000;
+                if self.next_status_ns <= now_ns {
+                    self.next_status_ns = now_ns + self.cfg.status_period_ms as u64 * 1_000_000;
+                }
+            }
+            if now_ns >= self.next_slow_ns {
+                self.slow_frames(tx);
+                self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;
+                if self.next_slow_ns <= now_ns {
+                    self.next_slow_ns = now_ns + self.cfg.slow_period_ms as u64 * 1_000_000;
+                }
+            }
+        }
+    }
+
+    fn next_wakeup_ns(&self) -> u64 {
+        let timeout = if self.timed_out {
+            self.next_safe_cmd_ns
+        } else {
+            self.last_h1_ns.unwrap_or(self.start_ns) + self.timeout_ns
+        };
+        let mut t = timeout;
+        if self.cfg.publish_status {
+            t = t.min(self.next_status_ns).min(self.next_slow_ns);
+        }
+        t
+    }
+}

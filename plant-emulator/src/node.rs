@@ -1,0 +1,271 @@
+//! The emulator as a sans-IO [`Node`]: it integrates the plant lazily up to each event,
+//! samples the sensors every period and sends them, applies pump commands at the instant they
+//! arrive, obeys fault-injection frames, and stops the pump when commands stop arriving
+//! (watchdog, safe state).
+//!
+//! Frames sent: `PlantLevels` and `PlantInflow` every sensor period, `PlantHeartbeat` every
+//! second, and the emulator-only ground truth `TruthLeak` (every second and at every fault
+//! change) and `TruthState` (every second), in the ID range 0x780-0x7FF.
+
+use serde::{Deserialize, Serialize};
+use tankbench_dbc::msg::{BenchFaultCmd, PlantHeartbeat, PlantInflow, PlantLevels, PumpCmd, TruthLeak, TruthState};
+use tankbench_dbc::{CanFrame, Node};
+
+use crate::faults::{Fault, FaultKind, FaultSchedule};
+use crate::model::{ParamError, Plant, PlantParams};
+use crate::sensors::{SensorParams, Sensors};
+
+/// Emulator timers (the `[emulator]` table of a scenario).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmulatorConfig {
+    /// Stop the pump when no PumpCmd arrived for this long, ms (safe state).
+    pub watchdog_ms: u32,
+    /// Heartbeat and ground-truth period, ms.
+    pub slow_period_ms: u32,
+}
+
+impl Default for EmulatorConfig {
+    fn default() -> Self {
+        EmulatorConfig { watchdog_ms: 500, slow_period_ms: 1000 }
+    }
+}
+
+/// Counters of the emulator.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct EmulatorCounters {
+    pub samples: u64,
+    pub pump_cmds: u64,
+    pub fault_cmds: u64,
+    pub rejected_fault_cmds: u64,
+    pub bad_frames: u64,
+    pub watchdog_trips: u64,
+}
+
+/// The emulator node.
+pub struct EmulatorNode {
+    plant: Plant,
+    sensors: Sensors,
+    cfg: EmulatorConfig,
+    start_ns: u64,
+    period_ns: u64,
+    next_sample_ns: u64,
+    next_slow_ns: u64,
+    last_cmd_ns: u64,
+    tripped: bool,
+    seq: u8,
+    alive: u8,
+    last_truth_fault: (u8, bool),
+    counters: EmulatorCounters,
+}
+
+impl EmulatorNode {
+    /// A plant at its initial state, with the scheduled faults, starting at `start_ns`.
+    pub fn new(
+        params: PlantParams,
+        sensors: SensorParams,
+        faults: FaultSchedule,
+        cfg: EmulatorConfig,
+        seed: u64,
+        start_ns: u64,
+    ) -> Result<Self, ParamError> {
+        let mut plant = Plant::new(params)?;
+        plant.set_faults(faults);
+        let period_ns = sensors.period_ms as u64 * 1_000_000;
+        Ok(EmulatorNode {
+            plant,
+            sensors: Sensors::new(sensors, seed),
+            start_ns,
+            period_ns,
+            next_sample_ns: start_ns,
+            next_slow_ns: start_ns,
+            // The watchdog counts from the start: a diag node that never speaks leaves the
+            // pump off (it starts off anyway).
+            last_cmd_ns: start_ns,
+            tripped: false,
+            seq: 0,
+            alive: 0,
+            last_truth_fault: (0, false),
+            cfg,
+            counters: EmulatorCounters::default(),
+        })
+    }
+
+    /// The plant (true state, parameters, faults).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> &EmulatorCounters {
+        &self.counters
+    }
+
+    /// True while the watchdog holds the pump off.
+    pub fn watchdog_tripped(&self) -> bool {
+        self.tripped
+    }
+
+    fn t_s(&self, now_ns: u64) -> f64 {
+        now_ns.saturating_sub(self.start_ns) as f64 * 1e-9
+    }
+
+    fn advance(&mut self, now_ns: u64) {
+        let t = self.t_s(now_ns);
+        if t > self.plant.time_s() {
+            self.plant.advance_to(t);
+        }
+    }
+
+    fn truth_frames(&mut self, now_ns: u64, tx: &mut Vec<CanFrame>) {
+        let st = self.plant.state();
+        let t = self.t_s(now_ns);
+        let (kind, active, magnitude) = self
+            .plant
+            .faults()
+            .active_at(t)
+            .next()
+            .map(|f| (f.kind.dbc_code(), true, f.value))
+            .unwrap_or((0, false, 0.0));
+        self.last_truth_fault = (kind, active);
+        tx.push(
+            TruthLeak {
+                true_leak_area_cm2: st.leak_area_cm2,
+                true_leak_flow_cm3s: st.leak_flow_cm3s,
+                true_fault_kind: kind,
+                true_fault_active: active as u8,
+                true_fault_magnitude: magnitude,
+            }
+            .encode(),
+        );
+        tx.push(
+            TruthState {
+                true_h1_cm: st.h1_cm,
+                true_h2_cm: st.h2_cm,
+                true_qi_cm3s: st.qi_cm3s,
+                true_pump_cmd_pct: st.pump_cmd_pct,
+            }
+            .encode(),
+        );
+    }
+}
+
+impl Node for EmulatorNode {
+    fn on_frame(&mut self, now_ns: u64, frame: &CanFrame, tx: &mut Vec<CanFrame>) {
+        if frame.error || frame.rtr || frame.extended {
+            return;
+        }
+        match frame.id {
+            PumpCmd::ID => {
+                let Ok(cmd) = PumpCmd::decode(frame) else {
+                    self.counters.bad_frames += 1;
+                    return;
+                };
+                self.advance(now_ns);
+                self.counters.pump_cmds += 1;
+                self.last_cmd_ns = now_ns;
+                self.tripped = false;
+                let t = self.plant.time_s();
+                self.plant.set_pump_cmd(t, cmd.pump_cmd_pct);
+            }
+            BenchFaultCmd::ID => {
+                let Ok(cmd) = BenchFaultCmd::decode(frame) else {
+                    self.counters.bad_frames += 1;
+                    return;
+                };
+                self.advance(now_ns);
+                let t = self.plant.time_s();
+                let kind = FaultKind::from_dbc_code(cmd.fault_kind);
+                match (cmd.fault_action, kind) {
+                    (0, Some(kind)) => {
+                        self.plant.clear(kind, t);
+                        self.counters.fault_cmds += 1;
+                    }
+                    (0, None) if cmd.fault_kind == 0 => {
+                        for k in FaultKind::ALL {
+                            self.plant.clear(k, t);
+                        }
+                        self.counters.fault_cmds += 1;
+                    }
+                    (1, Some(kind)) => match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
+                        Ok(f) => {
+                            self.plant.inject(f, t);
+                            self.counters.fault_cmds += 1;
+                        }
+                        Err(e) => {
+                            tracing::warn!("BenchFaultCmd refused: {e}");
+                            self.counters.rejected_fault_cmds += 1;
+                        }
+                    },
+                    _ => self.counters.rejected_fault_cmds += 1,
+                }
+                // Ground truth changes are published at once.
+                self.truth_frames(now_ns, tx);
+            }
+            _ => {}
+        }
+    }
+
+    fn poll(&mut self, now_ns: u64, tx: &mut Vec<CanFrame>) {
+        // Watchdog: no command for watchdog_ms -> pump off at exactly that instant.
+        let wd_ns = self.last_cmd_ns + self.cfg.watchdog_ms as u64 * 1_000_000;
+        if !self.tripped && now_ns >= wd_ns {
+            self.advance(wd_ns);
+            let t = self.plant.time_s();
+            self.plant.set_pump_cmd(t, 0.0);
+            self.tripped = true;
+            if self.counters.pump_cmds > 0 {
+                self.counters.watchdog_trips += 1;
+                tracing::warn!(t_s = t, "pump commands stopped: watchdog stops the pump (safe state)");
+            }
+        }
+        if now_ns >= self.next_sample_ns {
+            self.advance(now_ns);
+            let st = self.plant.state();
+            let t = self.t_s(now_ns);
+            let r = self.sensors.sample(&st, self.plant.faults(), t);
+            let status = if st.overflow { 1 } else { 0 };
+            tx.push(PlantLevels { h1_cm: r.h1_cm, h2_cm: r.h2_cm, level_seq: self.seq, level_status: status }.encode());
+            tx.push(PlantInflow { qi_cm3s: r.qi_cm3s, flow_seq: self.seq, flow_status: 0 }.encode());
+            self.seq = self.seq.wrapping_add(1);
+            self.counters.samples += 1;
+            self.next_sample_ns += self.period_ns;
+            if self.next_sample_ns <= now_ns {
+                // Fell behind (a stalled host): skip missed samples rather than bursting them.
+                self.next_sample_ns = now_ns + self.period_ns;
+            }
+        }
+        if now_ns >= self.next_slow_ns {
+            self.advance(now_ns);
+            let state = if self.tripped && self.counters.pump_cmds > 0 { 2 } else { 1 };
+            tx.push(PlantHeartbeat { plant_alive: self.alive, plant_state: state }.encode());
+            self.alive = (self.alive + 1) & 0x0F;
+            self.truth_frames(now_ns, tx);
+            self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;
+            if self.next_slow_ns <= now_ns {
+                self.next_slow_ns = now_ns + self.cfg.slow_period_ms as u64 * 1_000_000;
+            }
+        } else {
+            // A scheduled fault that starts or ends between slow ticks is published at once.
+            let t = self.t_s(now_ns);
+            let now_fault = self
+                .plant
+                .faults()
+                .active_at(t)
+                .next()
+                .map(|f| (f.kind.dbc_code(), true))
+                .unwrap_or((0, false));
+            if now_fault != self.last_truth_fault {
+                self.truth_frames(now_ns, tx);
+            }
+        }
+    }
+
+    fn next_wakeup_ns(&self) -> u64 {
+        let mut t = self.next_sample_ns.min(self.next_slow_ns);
+        if !self.tripped {
+            t = t.min(self.last_cmd_ns + self.cfg.watchdog_ms as u64 * 1_000_000);
+        }
+        t
+    }
+}
