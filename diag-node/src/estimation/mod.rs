@@ -16,5 +16,7 @@
 //!   as an augmented random-walk state (the extension called for in Section IX).
 
 pub mod detect;
+pub mod ekf;
 pub mod kalman;
 mod linalg;
+pub mod rls;
