@@ -747,6 +747,61 @@ mod tests_vcan {
         assert!(more.is_err(), "a filtered frame got through: {more:?}");
     }
 
+    /// Sets vcan1's MTU to CANFD_MTU (needs root; the guest of tests/vcan/run is root).
+    fn vcan1_fd_capable() -> bool {
+        let sh = "ip link set vcan1 down && ip link set vcan1 mtu 72 && ip link set vcan1 up";
+        let ok = std::process::Command::new("sh")
+            .args(["-c", sh])
+            .status()
+            .is_ok_and(|s| s.success());
+        if !ok {
+            println!("skipped: cannot switch vcan1 to CAN FD (mtu 72)");
+        }
+        ok
+    }
+
+    #[tokio::test]
+    async fn vcan_can_fd_frames_are_refused_by_name_and_classic_frames_still_flow() {
+        use socketcan::{EmbeddedFrame as _, Socket as _};
+        if !enabled() || !vcan1_fd_capable() {
+            return;
+        }
+        let rx = CanBus::open("vcan1", &[]).unwrap_or_else(|e| panic!("{e}"));
+        let fd_tx = socketcan::CanFdSocket::open("vcan1").unwrap_or_else(|e| panic!("{e}"));
+        let id = socketcan::StandardId::new(0x321).unwrap_or(socketcan::StandardId::ZERO);
+        let fd_frame = socketcan::CanFdFrame::new(id, &[0xAB; 12]).unwrap_or_default();
+        fd_tx
+            .write_frame(&fd_frame)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let got = timeout(Duration::from_secs(1), rx.recv())
+            .await
+            .unwrap_or_else(|_| panic!("nothing within 1 s"));
+        let e = got.unwrap_err();
+        assert!(
+            matches!(
+                e,
+                TransportError::CanFd {
+                    id: 0x321,
+                    len: 12,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(
+            e.to_string().contains("vcan1") && e.to_string().contains("CAN FD is not supported"),
+            "{e}"
+        );
+        let tx = CanBus::open("vcan1", &[]).unwrap_or_else(|e| panic!("{e}"));
+        tx.send(&CanFrame::new(0x100, &[5]))
+            .await
+            .unwrap_or_else(|e| panic!("{e}"));
+        let got = timeout(Duration::from_secs(1), rx.recv())
+            .await
+            .unwrap_or_else(|_| panic!("nothing within 1 s"));
+        assert_eq!(got.map(|t| t.frame.id).ok(), Some(0x100));
+    }
+
     #[tokio::test]
     async fn vcan_refuses_to_send_error_frames_and_names_the_interface() {
         if !enabled() {
