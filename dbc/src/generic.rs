@@ -236,7 +236,7 @@ impl MessageDef {
         for (i, s) in self.signals.iter().enumerate() {
             s.encode(
                 physical.get(i).copied().unwrap_or(0.0),
-                &mut data[..self.dlc as usize],
+                &mut data[..(self.dlc as usize).min(8)],
             );
         }
         CanFrame {
