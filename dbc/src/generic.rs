@@ -244,7 +244,7 @@ impl MessageDef {
             extended: self.extended,
             rtr: false,
             error: false,
-            dlc: self.dlc,
+            dlc: self.dlc.min(8),
             data,
         }
     }
