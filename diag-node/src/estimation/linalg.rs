@@ -37,7 +37,6 @@ pub(crate) fn spectral_radius<const N: usize>(m: &SMatrix<f64, N, N>) -> Option<
 
 /// Roots `(re, im)` of the monic polynomial `z^n + c[0] z^(n-1) + ... + c[n-1]`.
 /// Closed form for n <= 2, companion-matrix eigenvalues otherwise.
-#[allow(dead_code)] // used by the ARX pole check (arx.rs)
 pub(crate) fn monic_roots(c: &[f64]) -> Option<Vec<(f64, f64)>> {
     if c.iter().any(|v| !v.is_finite()) {
         return None;

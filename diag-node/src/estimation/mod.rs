@@ -15,6 +15,7 @@
 //! - [`ekf`]: extended Kalman filter on the nonlinear model (2)-(4) with the leak orifice area
 //!   as an augmented random-walk state (the extension called for in Section IX).
 
+pub mod arx;
 pub mod detect;
 pub mod ekf;
 pub mod kalman;
