@@ -533,6 +533,21 @@ impl FaultSchedule {
         self.combined(FaultKind::FlowBias, t_s)
     }
 
+    /// (leak area C_dl in cm^2, pump factor) at `t_s` in one pass: the two values the plant
+    /// dynamics need, as [`FaultSchedule::leak_area_cm2`] and [`FaultSchedule::pump_gain`].
+    pub fn dynamics_at(&self, t_s: f64) -> (f64, f64) {
+        let mut leak_area_cm2 = 0.0;
+        let mut pump_gain = 1.0;
+        for spec in &self.specs {
+            match spec.kind {
+                FaultKind::Leak => leak_area_cm2 += spec.value_at(t_s),
+                FaultKind::Pump => pump_gain *= spec.value_at(t_s),
+                _ => {}
+            }
+        }
+        (leak_area_cm2, pump_gain)
+    }
+
     /// The faults active at `t_s` with their current values, in insertion order.
     pub fn active_at(&self, t_s: f64) -> impl Iterator<Item = ActiveFault> + '_ {
         self.specs

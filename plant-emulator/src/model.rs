@@ -254,16 +254,23 @@ pub struct OperatingPoint {
     pub u_pct: f64,
 }
 
-/// Derived constants used by the right-hand side.
+/// Derived constants used by the right-hand side, with the tank areas folded in so the
+/// level derivatives need no division and one multiplication less on the critical path.
 #[derive(Clone, Copy, Debug)]
 struct Coeffs {
     inv_a1: f64,
-    inv_a2: f64,
     /// C_db sqrt(2g), 0 in single-tank.
     k_link: f64,
     /// C_do sqrt(2g).
     k_out: f64,
     sqrt_2g: f64,
+    /// k_link / A1, k_link / A2, k_out / A2, sqrt(2g) / A1.
+    k_link_a1: f64,
+    k_link_a2: f64,
+    k_out_a2: f64,
+    sqrt_2g_a1: f64,
+    /// k_link / A1 + k_link / A2: the link root's weight in d(H1 - H2)/dt.
+    k_link_sum: f64,
     pump_k: f64,
     a: f64,
     b: f64,
@@ -276,56 +283,183 @@ impl Coeffs {
             TankConfig::TwoTank => p.c_db_cm2,
             TankConfig::SingleTank => 0.0,
         };
+        let k_link = c_db * sqrt_2g;
+        let k_out = p.c_do_cm2 * sqrt_2g;
         Coeffs {
             inv_a1: 1.0 / p.area1_cm2,
-            inv_a2: 1.0 / p.area2_cm2,
-            k_link: c_db * sqrt_2g,
-            k_out: p.c_do_cm2 * sqrt_2g,
+            k_link,
+            k_out,
             sqrt_2g,
+            k_link_a1: k_link / p.area1_cm2,
+            k_link_a2: k_link / p.area2_cm2,
+            k_out_a2: k_out / p.area2_cm2,
+            sqrt_2g_a1: sqrt_2g / p.area1_cm2,
+            k_link_sum: k_link / p.area1_cm2 + k_link / p.area2_cm2,
             pump_k: p.pump_gain_cm3s_per_pct,
             a: p.pump_a_per_s,
             b: p.pump_b_per_s,
         }
     }
 
-    /// Flows (link, out, leak) for levels h1, h2 (clamped at 0) and leak area.
-    #[inline(always)]
+    /// Flows (link, out, leak) in cm^3/s for levels h1, h2 (clamped at 0) and leak area.
     fn flows(&self, h1_cm: f64, h2_cm: f64, leak_area_cm2: f64) -> (f64, f64, f64) {
         let h1 = h1_cm.max(0.0);
         let h2 = h2_cm.max(0.0);
         let dh = h1 - h2;
         let q_link = self.k_link * dh.abs().sqrt().copysign(dh); // eqs. (3), (4), signed
         let q_out = self.k_out * h2.sqrt(); // eq. (4)
-        let q_leak = if leak_area_cm2 > 0.0 {
-            leak_area_cm2 * self.sqrt_2g * h1.sqrt() // eq. (2)
-        } else {
-            0.0
-        };
+        let q_leak = leak_area_cm2 * self.sqrt_2g * h1.sqrt(); // eq. (2)
         (q_link, q_out, q_leak)
     }
 
-    /// Right-hand side: x = [H1, H2, x_a, Qi], u_d = u(t - T_d) (%), pump factor g_p.
+    /// The square roots of one right-hand-side evaluation, on levels clamped at 0 (so no
+    /// square root of a negative number is ever taken): sqrt|H1 - H2| with the sign of
+    /// H1 - H2 (`dh_cm`, computed by the caller) kept apart, sqrt(H2), and sqrt(H1) only when there is a leak. Negative stage
+    /// levels (an RK4 overshoot near an empty tank) take the rare, out-of-line path.
     #[inline(always)]
-    fn rhs(&self, x: &[f64; 4], u_d: f64, leak_area_cm2: f64, pump_factor: f64) -> [f64; 4] {
-        let (q_link, q_out, q_leak) = self.flows(x[0], x[1], leak_area_cm2);
-        let qi = x[3].max(0.0);
+    fn roots(h1_cm: f64, h2_cm: f64, dh_cm: f64, leak_area_cm2: f64) -> Roots {
+        if h1_cm < 0.0 || h2_cm < 0.0 {
+            return Self::roots_clamped(h1_cm, h2_cm, leak_area_cm2);
+        }
+        let dh = dh_cm;
+        Roots {
+            link_abs: dh.abs().sqrt(),
+            link_sign: 1.0_f64.copysign(dh),
+            out: h2_cm.sqrt(),
+            leak: if leak_area_cm2 > 0.0 {
+                h1_cm.sqrt()
+            } else {
+                0.0
+            },
+        }
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn roots_clamped(h1_cm: f64, h2_cm: f64, leak_area_cm2: f64) -> Roots {
+        let h1 = h1_cm.max(0.0);
+        let h2 = h2_cm.max(0.0);
+        let dh = h1 - h2;
+        Roots {
+            link_abs: dh.abs().sqrt(),
+            link_sign: 1.0_f64.copysign(dh),
+            out: h2.sqrt(),
+            leak: if leak_area_cm2 > 0.0 { h1.sqrt() } else { 0.0 },
+        }
+    }
+
+    /// dH1/dt and dH2/dt (cm/s) from the roots, pump flow `qi` (>= 0) and leak area:
+    /// eqs. (2)-(4) divided by the areas.
+    #[inline(always)]
+    fn level_rates(&self, r: &Roots, qi: f64, leak_area_cm2: f64) -> [f64; 2] {
         [
-            (qi - q_link - q_leak) * self.inv_a1,              // eq. (3)
-            (q_link - q_out) * self.inv_a2,                    // eq. (4)
-            self.a * (self.pump_k * pump_factor * u_d - x[2]), // eq. (1), lag a
-            self.b * (x[2] - x[3]),                            // eq. (1), lag b
+            qi * self.inv_a1
+                - (self.k_link_a1 * r.link_sign) * r.link_abs
+                - leak_area_cm2 * self.sqrt_2g_a1 * r.leak,
+            (self.k_link_a2 * r.link_sign) * r.link_abs - self.k_out_a2 * r.out,
+        ]
+    }
+
+    /// H + c dH/dt for both levels, with the rates of (`r`, `qi`, `leak`), and their
+    /// difference H1 - H2, associated so that sqrt|H1 - H2|, the last value to arrive, meets
+    /// only one multiply and one add on the way to the next square root. Returns
+    /// [H1, H2, H1 - H2].
+    #[inline(always)]
+    fn levels_after(
+        &self,
+        h: [f64; 2],
+        c: f64,
+        r: &Roots,
+        qi: f64,
+        leak_area_cm2: f64,
+    ) -> [f64; 3] {
+        let base1 = h[0] + (c * self.inv_a1) * qi - (c * leak_area_cm2 * self.sqrt_2g_a1) * r.leak;
+        let base2 = h[1] - (c * self.k_out_a2) * r.out;
+        let signed_c = c * r.link_sign;
+        [
+            base1 - (signed_c * self.k_link_a1) * r.link_abs,
+            base2 + (signed_c * self.k_link_a2) * r.link_abs,
+            (base1 - base2) - (signed_c * self.k_link_sum) * r.link_abs,
+        ]
+    }
+
+    /// d(x_a)/dt and dQi/dt (cm^3/s^2), eq. (1), for the delayed command times the pump
+    /// factor.
+    #[inline(always)]
+    fn pump_rates(&self, xa: f64, qi: f64, u_eff_pct: f64) -> [f64; 2] {
+        [self.a * (self.pump_k * u_eff_pct - xa), self.b * (xa - qi)]
+    }
+
+    /// One classical RK4 step of length `dt` of the state x = [H1, H2, x_a, Qi] with the
+    /// delayed command `u_d` (%), the leak areas and pump factors at t, t + dt/2, t + dt.
+    ///
+    /// Mathematically the textbook scheme (k1..k4 at x, x + dt/2 k1, x + dt/2 k2, x + dt k3;
+    /// x + dt/6 (k1 + 2 k2 + 2 k3 + k4)); the level updates are only re-associated (see
+    /// [`Coeffs::levels_after`]) to shorten the square-root dependency chain, which bounds the
+    /// speed.
+    #[inline(always)]
+    fn rk4_step(
+        &self,
+        x: &[f64; 4],
+        dt: f64,
+        u_d: f64,
+        leak: [f64; 3],
+        gain: [f64; 3],
+    ) -> [f64; 4] {
+        let half = 0.5 * dt;
+        let h = [x[0], x[1]];
+        // Stage 1 at x.
+        let q1 = x[3].max(0.0);
+        let r1 = Self::roots(x[0], x[1], x[0] - x[1], leak[0]);
+        let d1 = self.level_rates(&r1, q1, leak[0]);
+        let p1 = self.pump_rates(x[2], x[3], u_d * gain[0]);
+        // Stage 2 at x + dt/2 k1.
+        let h2s = self.levels_after(h, half, &r1, q1, leak[0]);
+        let (xa2, qi2) = (x[2] + half * p1[0], x[3] + half * p1[1]);
+        let q2 = qi2.max(0.0);
+        let r2 = Self::roots(h2s[0], h2s[1], h2s[2], leak[1]);
+        let d2 = self.level_rates(&r2, q2, leak[1]);
+        let p2 = self.pump_rates(xa2, qi2, u_d * gain[1]);
+        // Stage 3 at x + dt/2 k2.
+        let h3s = self.levels_after(h, half, &r2, q2, leak[1]);
+        let (xa3, qi3) = (x[2] + half * p2[0], x[3] + half * p2[1]);
+        let q3 = qi3.max(0.0);
+        let r3 = Self::roots(h3s[0], h3s[1], h3s[2], leak[1]);
+        let d3 = self.level_rates(&r3, q3, leak[1]);
+        let p3 = self.pump_rates(xa3, qi3, u_d * gain[1]);
+        // Stage 4 at x + dt k3.
+        let h4s = self.levels_after(h, dt, &r3, q3, leak[1]);
+        let (xa4, qi4) = (x[2] + dt * p3[0], x[3] + dt * p3[1]);
+        let q4 = qi4.max(0.0);
+        let r4 = Self::roots(h4s[0], h4s[1], h4s[2], leak[2]);
+        let p4 = self.pump_rates(xa4, qi4, u_d * gain[2]);
+        // Combination: x + dt/6 (k1 + 2 k2 + 2 k3 + k4), the k4 level rates folded in last.
+        let w = dt / 6.0;
+        let partial = [
+            h[0] + w * (d1[0] + 2.0 * (d2[0] + d3[0])),
+            h[1] + w * (d1[1] + 2.0 * (d2[1] + d3[1])),
+        ];
+        let levels = self.levels_after(partial, w, &r4, q4, leak[2]);
+        [
+            levels[0],
+            levels[1],
+            x[2] + w * (p1[0] + 2.0 * (p2[0] + p3[0]) + p4[0]),
+            x[3] + w * (p1[1] + 2.0 * (p2[1] + p3[1]) + p4[1]),
         ]
     }
 }
 
-#[inline(always)]
-fn axpy(x: &[f64; 4], h: f64, k: &[f64; 4]) -> [f64; 4] {
-    [
-        x[0] + h * k[0],
-        x[1] + h * k[1],
-        x[2] + h * k[2],
-        x[3] + h * k[3],
-    ]
+/// Square roots of one right-hand-side evaluation (see [`Coeffs::roots`]).
+#[derive(Clone, Copy, Debug)]
+struct Roots {
+    /// sqrt|H1 - H2| (cm^0.5).
+    link_abs: f64,
+    /// sign(H1 - H2) as +-1 (the link flow's direction).
+    link_sign: f64,
+    /// sqrt(H2) (cm^0.5).
+    out: f64,
+    /// sqrt(H1) (cm^0.5), 0 without leak.
+    leak: f64,
 }
 
 /// The rig emulator: deterministic, time passed in.
@@ -443,10 +577,7 @@ impl Plant {
         let h = self.params.rk4_step_s;
         while self.t_s < t_s {
             let t0 = self.t_s;
-            // Drop commands superseded before t0 - T_d; the front is u(t0 - T_d).
-            while self.history.len() >= 2 && self.history[1].0 + td <= t0 + TIME_EPS_S {
-                self.history.pop_front();
-            }
+            self.prune_history();
             let u_d = self.history.front().map_or(0.0, |e| e.1);
             let mut t1 = t_s;
             if let Some(next) = self.history.get(1) {
@@ -460,6 +591,16 @@ impl Plant {
             }
             self.integrate_segment(t0, t1, u_d, h);
         }
+        self.prune_history();
+    }
+
+    /// Drops the commands superseded before the current time minus T_d: the front entry is
+    /// then u(t - T_d) now.
+    fn prune_history(&mut self) {
+        let td = self.params.pump_delay_s;
+        while self.history.len() >= 2 && self.history[1].0 + td <= self.t_s + TIME_EPS_S {
+            self.history.pop_front();
+        }
     }
 
     /// RK4 over [t0, t1] where u_d is constant and fault values are smooth.
@@ -467,8 +608,7 @@ impl Plant {
         let c = self.coeffs;
         let ramping = self.faults.dynamics_ramping_within(t0, t1);
         let t_mid = 0.5 * (t0 + t1);
-        let leak_const = self.faults.leak_area_cm2(t_mid);
-        let gain_const = self.faults.pump_gain(t_mid);
+        let (leak_const, gain_const) = self.faults.dynamics_at(t_mid);
         let top1 = self.params.height1_cm;
         let top2 = self.params.height2_cm;
         let a1 = self.params.area1_cm2;
@@ -483,30 +623,16 @@ impl Plant {
                 t_next = t1;
             }
             let dt = t_next - t;
-            let (k1, k2, k3, k4);
-            if ramping {
+            let t_half = t + 0.5 * dt;
+            x = if ramping {
                 let f = &self.faults;
-                let th = t + 0.5 * dt;
-                k1 = c.rhs(&x, u_d, f.leak_area_cm2(t), f.pump_gain(t));
-                let (l, g) = (f.leak_area_cm2(th), f.pump_gain(th));
-                k2 = c.rhs(&axpy(&x, 0.5 * dt, &k1), u_d, l, g);
-                k3 = c.rhs(&axpy(&x, 0.5 * dt, &k2), u_d, l, g);
-                k4 = c.rhs(
-                    &axpy(&x, dt, &k3),
-                    u_d,
-                    f.leak_area_cm2(t_next),
-                    f.pump_gain(t_next),
-                );
+                let (l0, g0) = f.dynamics_at(t);
+                let (lh, gh) = f.dynamics_at(t_half);
+                let (l1, g1) = f.dynamics_at(t_next);
+                c.rk4_step(&x, dt, u_d, [l0, lh, l1], [g0, gh, g1])
             } else {
-                k1 = c.rhs(&x, u_d, leak_const, gain_const);
-                k2 = c.rhs(&axpy(&x, 0.5 * dt, &k1), u_d, leak_const, gain_const);
-                k3 = c.rhs(&axpy(&x, 0.5 * dt, &k2), u_d, leak_const, gain_const);
-                k4 = c.rhs(&axpy(&x, dt, &k3), u_d, leak_const, gain_const);
-            }
-            let w = dt / 6.0;
-            for j in 0..4 {
-                x[j] += w * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j]);
-            }
+                c.rk4_step(&x, dt, u_d, [leak_const; 3], [gain_const; 3])
+            };
             // Levels stay in [0, top]: spill the excess, account for clamps at empty.
             let mut spilled = false;
             if x[0] > top1 {
@@ -543,8 +669,8 @@ impl Plant {
         let pump_cmd_pct = self
             .history
             .iter()
-            .take_while(|e| e.0 <= self.t_s + TIME_EPS_S)
-            .last()
+            .rev()
+            .find(|e| e.0 <= self.t_s + TIME_EPS_S)
             .map_or(0.0, |e| e.1);
         PlantState {
             t_s: self.t_s,
@@ -628,5 +754,540 @@ impl Plant {
             leak_flow_cm3s: q_leak,
             u_pct,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::faults::FaultSpec;
+    use proptest::prelude::*;
+
+    /// Textbook right-hand side of eqs. (1)-(4), written independently of [`Coeffs`].
+    fn reference_rhs(p: &PlantParams, x: [f64; 4], u_d: f64, leak_cm2: f64) -> [f64; 4] {
+        let two_g = 2.0 * p.g_cm_s2;
+        let (h1, h2) = (x[0].max(0.0), x[1].max(0.0));
+        let c_db = if p.config == TankConfig::TwoTank {
+            p.c_db_cm2
+        } else {
+            0.0
+        };
+        let q_link = (h1 - h2).signum() * c_db * (two_g * (h1 - h2).abs()).sqrt();
+        let q_out = p.c_do_cm2 * (two_g * h2).sqrt();
+        let q_leak = leak_cm2 * (two_g * h1).sqrt();
+        [
+            (x[3].max(0.0) - q_link - q_leak) / p.area1_cm2,
+            (q_link - q_out) / p.area2_cm2,
+            p.pump_a_per_s * (p.pump_gain_cm3s_per_pct * u_d - x[2]),
+            p.pump_b_per_s * (x[2] - x[3]),
+        ]
+    }
+
+    /// Classical RK4 of [`reference_rhs`] over segments (t0, t1, u_d, leak), `n` equal steps
+    /// per second of segment (at least one).
+    fn reference_solution(p: &PlantParams, segments: &[(f64, f64, f64, f64)], n: f64) -> [f64; 4] {
+        let mut x = [p.h1_init_cm, p.h2_init_cm, 0.0, 0.0];
+        for &(t0, t1, u, l) in segments {
+            let steps = ((t1 - t0) * n).ceil().max(1.0);
+            let h = (t1 - t0) / steps;
+            for _ in 0..steps as u64 {
+                let add = |x: [f64; 4], c: f64, k: [f64; 4]| {
+                    [
+                        x[0] + c * k[0],
+                        x[1] + c * k[1],
+                        x[2] + c * k[2],
+                        x[3] + c * k[3],
+                    ]
+                };
+                let k1 = reference_rhs(p, x, u, l);
+                let k2 = reference_rhs(p, add(x, h / 2.0, k1), u, l);
+                let k3 = reference_rhs(p, add(x, h / 2.0, k2), u, l);
+                let k4 = reference_rhs(p, add(x, h, k3), u, l);
+                for j in 0..4 {
+                    x[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+                }
+            }
+        }
+        x
+    }
+
+    fn plant(p: PlantParams) -> Plant {
+        Plant::new(p).expect("valid params")
+    }
+
+    /// Advances in `dt` calls up to `t_end`.
+    fn run(plant: &mut Plant, t_end: f64, dt: f64) {
+        let mut k = (plant.time_s() / dt).round() as u64;
+        while plant.time_s() < t_end {
+            k += 1;
+            plant.advance_to((k as f64 * dt).min(t_end));
+        }
+    }
+
+    /// The 200 s scenario of the accuracy tests: commands and an abrupt leak at instants
+    /// that are not multiples of the RK4 sub-step.
+    fn accuracy_scenario(call_dt: f64) -> Plant {
+        let p = PlantParams {
+            h1_init_cm: 20.0,
+            h2_init_cm: 5.0,
+            ..PlantParams::default()
+        };
+        let mut pl = plant(p);
+        pl.set_faults(
+            FaultSchedule::new(vec![FaultSpec::new(FaultKind::Leak, 120.0071, 0.03)]).unwrap(),
+        );
+        pl.set_pump_cmd(0.0, 60.0);
+        run(&mut pl, 80.003, call_dt);
+        pl.set_pump_cmd(80.003, 30.0);
+        run(&mut pl, 200.0, call_dt);
+        pl
+    }
+
+    #[test]
+    fn rk4_matches_64x_finer_independent_reference_within_1e_6_cm_over_200_s() {
+        let pl = accuracy_scenario(0.1);
+        let p = pl.params().clone();
+        let segments = [
+            (0.0, 1.0, 0.0, 0.0),
+            (1.0, 81.003, 60.0, 0.0),
+            (81.003, 120.0071, 30.0, 0.0),
+            (120.0071, 200.0, 30.0, 0.03),
+        ];
+        let x = reference_solution(&p, &segments, 6400.0);
+        let s = pl.state();
+        assert!(
+            (s.h1_cm - x[0]).abs() < 1e-6,
+            "H1 {} vs reference {}",
+            s.h1_cm,
+            x[0]
+        );
+        assert!(
+            (s.h2_cm - x[1]).abs() < 1e-6,
+            "H2 {} vs reference {}",
+            s.h2_cm,
+            x[1]
+        );
+        assert!(
+            (s.qi_cm3s - x[3]).abs() < 1e-6,
+            "Qi {} vs reference {}",
+            s.qi_cm3s,
+            x[3]
+        );
+        // The scenario really exercised the dynamics (not a trivially flat run).
+        assert!(s.h1_cm > 5.0 && s.leak_flow_cm3s > 1.0 && (s.h1_cm - 20.0).abs() > 1.0);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_call_granularity_within_1e_9_cm() {
+        let a = accuracy_scenario(0.1).state();
+        let b = accuracy_scenario(0.037).state();
+        let c = accuracy_scenario(200.0).state();
+        for other in [b, c] {
+            assert!(
+                (a.h1_cm - other.h1_cm).abs() < 1e-9,
+                "{} vs {}",
+                a.h1_cm,
+                other.h1_cm
+            );
+            assert!(
+                (a.h2_cm - other.h2_cm).abs() < 1e-9,
+                "{} vs {}",
+                a.h2_cm,
+                other.h2_cm
+            );
+        }
+    }
+
+    #[test]
+    fn mass_balance_a1_dh1_plus_a2_dh2_equals_integrated_net_inflow() {
+        let p = PlantParams {
+            h1_init_cm: 10.0,
+            h2_init_cm: 2.0,
+            ..PlantParams::default()
+        };
+        let mut leak = FaultSpec::new(FaultKind::Leak, 100.0, 0.04);
+        leak.ramp_s = 200.0;
+        let mut pl = plant(p.clone());
+        pl.set_faults(FaultSchedule::new(vec![leak]).unwrap());
+        let v0 = p.area1_cm2 * p.h1_init_cm + p.area2_cm2 * p.h2_init_cm;
+        let net = |s: &PlantState| s.qi_cm3s - s.q_out_cm3s - s.leak_flow_cm3s;
+        let mut prev = pl.state();
+        let mut integral_cm3 = 0.0;
+        let dt = 0.005;
+        pl.set_pump_cmd(0.0, 10.0);
+        for k in 1..=120_000u32 {
+            let t = f64::from(k) * dt;
+            if k % 20_000 == 0 {
+                pl.set_pump_cmd(t, f64::from(k / 20_000 + 1) * 10.0);
+            }
+            pl.advance_to(t);
+            let s = pl.state();
+            integral_cm3 += 0.5 * dt * (net(&prev) + net(&s)); // trapezoid
+            prev = s;
+        }
+        let s = pl.state();
+        assert!(s.spilled_cm3 == 0.0 && s.empty_clamp_cm3 == 0.0, "{s:?}");
+        let dv = p.area1_cm2 * s.h1_cm + p.area2_cm2 * s.h2_cm - v0;
+        assert!(dv.abs() > 1000.0, "the run must move water: dV = {dv}");
+        assert!(
+            (dv - integral_cm3).abs() < 1e-4,
+            "A1 dH1 + A2 dH2 = {dv} cm^3, integral of Qi - Qo - Ql = {integral_cm3} cm^3"
+        );
+    }
+
+    #[test]
+    fn overflow_holds_level_at_top_and_spills_qi_minus_link_flow() {
+        let mut pl = plant(PlantParams::default());
+        pl.set_pump_cmd(0.0, 100.0);
+        run(&mut pl, 2000.0, 0.1);
+        let s0 = pl.state();
+        assert_eq!(s0.h1_cm, 60.0);
+        assert!(s0.overflow);
+        assert!(s0.h2_cm < 60.0);
+        run(&mut pl, 2010.0, 0.1);
+        let s1 = pl.state();
+        let expected = (100.0 - s1.q_link_cm3s) * 10.0;
+        assert!(
+            ((s1.spilled_cm3 - s0.spilled_cm3) - expected).abs() < 1e-3 * expected,
+            "spilled {} vs {expected}",
+            s1.spilled_cm3 - s0.spilled_cm3
+        );
+        // Stop the pump: the level drops and the overflow flag clears.
+        pl.set_pump_cmd(2010.0, 0.0);
+        run(&mut pl, 2030.0, 0.1);
+        assert!(!pl.state().overflow && pl.state().h1_cm < 60.0);
+    }
+
+    #[test]
+    fn default_operating_point_at_h1_30_cm_is_h2_15_q_42_87_u_42_87() {
+        let op = Plant::steady_state(&PlantParams::default(), 30.0).unwrap();
+        assert!((op.h2_cm - 15.0).abs() < 1e-12);
+        let q = 0.25 * (2.0_f64 * 980.0 * 15.0).sqrt();
+        assert!((op.qi_cm3s - q).abs() < 1e-9 && (q - 42.87).abs() < 0.005);
+        assert!((op.u_pct - q).abs() < 1e-9);
+        assert!((op.q_link_cm3s - op.q_out_cm3s).abs() < 1e-9);
+        assert_eq!(op.leak_flow_cm3s, 0.0);
+        assert!(Plant::steady_state(&PlantParams::default(), 61.0).is_none());
+        let weak = PlantParams {
+            pump_gain_cm3s_per_pct: 0.5,
+            ..PlantParams::default()
+        };
+        assert!(Plant::steady_state(&weak, 60.0).is_none(), "needs > 100 %");
+        assert!(Plant::steady_state_with_leak(&PlantParams::default(), 30.0, -0.1).is_none());
+    }
+
+    #[test]
+    fn constant_command_converges_to_analytic_steady_state() {
+        let p = PlantParams {
+            h1_init_cm: 25.0,
+            h2_init_cm: 12.0,
+            ..PlantParams::default()
+        };
+        let op = Plant::steady_state(&p, 30.0).unwrap();
+        let mut pl = plant(p);
+        pl.set_pump_cmd(0.0, op.u_pct);
+        pl.advance_to(5000.0);
+        let s = pl.state();
+        assert!((s.h1_cm - 30.0).abs() < 1e-6, "H1 = {}", s.h1_cm);
+        assert!((s.h2_cm - op.h2_cm).abs() < 1e-6, "H2 = {}", s.h2_cm);
+        assert!((s.qi_cm3s - op.qi_cm3s).abs() < 1e-9, "Qi = {}", s.qi_cm3s);
+        assert!((s.q_out_cm3s - op.q_out_cm3s).abs() < 1e-6);
+    }
+
+    /// The H1 whose steady command (with leak) is `u_pct`, by bisection.
+    fn steady_h1_for(p: &PlantParams, u_pct: f64, leak_cm2: f64) -> f64 {
+        let (mut lo, mut hi) = (0.0, p.height1_cm);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            match Plant::steady_state_with_leak(p, mid, leak_cm2) {
+                Some(op) if op.u_pct < u_pct => lo = mid,
+                _ => hi = mid,
+            }
+        }
+        0.5 * (lo + hi)
+    }
+
+    #[test]
+    fn leak_lowers_open_loop_steady_h1_to_the_predicted_level() {
+        let p = PlantParams {
+            h1_init_cm: 30.0,
+            h2_init_cm: 15.0,
+            ..PlantParams::default()
+        };
+        let u = Plant::steady_state(&p, 30.0).unwrap().u_pct;
+        let predicted = steady_h1_for(&p, u, 0.05);
+        assert!(
+            predicted < 29.0,
+            "a 0.05 cm^2 leak must lower H1 visibly: {predicted}"
+        );
+        let mut pl = plant(p.clone());
+        pl.set_pump_cmd(0.0, u);
+        pl.inject(Fault::new(FaultKind::Leak, 0.05, 0.0).unwrap(), 0.0);
+        pl.advance_to(6000.0);
+        let s = pl.state();
+        assert!(
+            (s.h1_cm - predicted).abs() < 1e-5,
+            "H1 {} vs {predicted}",
+            s.h1_cm
+        );
+        let op = Plant::steady_state_with_leak(&p, predicted, 0.05).unwrap();
+        assert!((s.leak_flow_cm3s - op.leak_flow_cm3s).abs() < 1e-5);
+        assert!((s.h2_cm - op.h2_cm).abs() < 1e-5);
+    }
+
+    #[test]
+    fn leak_ramp_area_and_flow_follow_the_schedule() {
+        let p = PlantParams {
+            h1_init_cm: 40.0,
+            ..PlantParams::default()
+        };
+        let mut spec = FaultSpec::new(FaultKind::Leak, 50.0, 0.04);
+        spec.ramp_s = 100.0;
+        let mut pl = plant(p);
+        pl.set_faults(FaultSchedule::new(vec![spec]).unwrap());
+        pl.advance_to(50.0);
+        assert_eq!(pl.state().leak_area_cm2, 0.0);
+        assert_eq!(pl.state().leak_flow_cm3s, 0.0);
+        pl.advance_to(100.0);
+        let s = pl.state();
+        assert!((s.leak_area_cm2 - 0.02).abs() < 1e-15);
+        let q = 0.02 * (2.0 * 980.0 * s.h1_cm).sqrt();
+        assert!((s.leak_flow_cm3s - q).abs() < 1e-12);
+        pl.advance_to(200.0);
+        assert_eq!(pl.state().leak_area_cm2, 0.04);
+        // Clearing stops the leak at once.
+        pl.clear(FaultKind::Leak, 200.0);
+        pl.advance_to(200.5);
+        assert_eq!(pl.state().leak_flow_cm3s, 0.0);
+    }
+
+    #[test]
+    fn pump_flow_stays_zero_until_the_delay_then_follows_the_second_order_lag() {
+        let p = PlantParams {
+            h1_init_cm: 10.0,
+            h2_init_cm: 5.0,
+            ..PlantParams::default()
+        };
+        let (k, a, b, td) = (
+            p.pump_gain_cm3s_per_pct,
+            p.pump_a_per_s,
+            p.pump_b_per_s,
+            p.pump_delay_s,
+        );
+        let mut pl = plant(p);
+        let t_step = 10.003; // not on the 10 ms grid
+        pl.advance_to(t_step);
+        pl.set_pump_cmd(t_step, 50.0);
+        pl.advance_to(t_step + td - 1e-4);
+        assert_eq!(pl.state().qi_cm3s, 0.0, "flow before T_d");
+        assert_eq!(pl.state().pump_cmd_delayed_pct, 0.0);
+        assert_eq!(pl.state().pump_cmd_pct, 50.0);
+        for tau in [1e-3, 0.05, 0.3, 1.0, 2.5, 6.0] {
+            pl.advance_to(t_step + td + tau);
+            let analytic =
+                k * 50.0 * (1.0 - (b * (-a * tau).exp() - a * (-b * tau).exp()) / (b - a));
+            let qi = pl.state().qi_cm3s;
+            assert!(
+                (qi - analytic).abs() < 1e-6,
+                "tau {tau}: Qi {qi} vs {analytic}"
+            );
+            assert_eq!(pl.state().pump_cmd_delayed_pct, 50.0);
+        }
+    }
+
+    #[test]
+    fn pump_fault_scales_steady_flow_by_its_gain() {
+        let mut pl = plant(PlantParams::default());
+        pl.set_pump_cmd(0.0, 40.0);
+        pl.inject(Fault::new(FaultKind::Pump, 0.85, 0.0).unwrap(), 0.0);
+        pl.advance_to(30.0);
+        assert!(
+            (pl.state().qi_cm3s - 34.0).abs() < 1e-9,
+            "{}",
+            pl.state().qi_cm3s
+        );
+        pl.clear(FaultKind::Pump, 30.0);
+        pl.advance_to(60.0);
+        assert!((pl.state().qi_cm3s - 40.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn single_tank_without_leak_integrates_qi_over_a1_and_tank2_drains() {
+        let p = PlantParams {
+            config: TankConfig::SingleTank,
+            h1_init_cm: 10.0,
+            h2_init_cm: 20.0,
+            ..PlantParams::default()
+        };
+        let mut pl = plant(p);
+        pl.set_pump_cmd(0.0, 50.0);
+        pl.advance_to(30.0);
+        let s0 = pl.state();
+        pl.advance_to(40.0);
+        let s1 = pl.state();
+        assert_eq!(s1.q_link_cm3s, 0.0);
+        let rise = s1.h1_cm - s0.h1_cm;
+        assert!((rise - 50.0 / 100.0 * 10.0).abs() < 1e-9, "rise {rise}");
+        assert!(s1.h2_cm < s0.h2_cm && s0.h2_cm < 20.0);
+        let op = Plant::steady_state_with_leak(pl.params(), 20.0, 0.02).unwrap();
+        assert_eq!(op.h2_cm, 0.0);
+        assert!((op.qi_cm3s - op.leak_flow_cm3s).abs() < 1e-12);
+    }
+
+    #[test]
+    fn link_flow_is_negative_when_h2_exceeds_h1_and_refills_tank_1() {
+        let p = PlantParams {
+            h1_init_cm: 5.0,
+            h2_init_cm: 40.0,
+            ..PlantParams::default()
+        };
+        let mut pl = plant(p);
+        let s = pl.state();
+        let expected = -0.25 * (2.0 * 980.0 * 35.0_f64).sqrt();
+        assert!(
+            (s.q_link_cm3s - expected).abs() < 1e-12,
+            "{}",
+            s.q_link_cm3s
+        );
+        pl.advance_to(1.0);
+        assert!(pl.state().h1_cm > 5.0 && pl.state().h2_cm < 40.0);
+    }
+
+    #[test]
+    fn empty_tanks_without_inflow_stay_exactly_empty() {
+        let mut pl = plant(PlantParams::default());
+        pl.inject(Fault::new(FaultKind::Leak, 0.1, 0.0).unwrap(), 0.0);
+        pl.advance_to(100.0);
+        let s = pl.state();
+        assert_eq!((s.h1_cm, s.h2_cm, s.qi_cm3s), (0.0, 0.0, 0.0));
+        assert_eq!(s.empty_clamp_cm3, 0.0);
+    }
+
+    #[test]
+    fn command_history_stays_bounded_over_a_long_run() {
+        let mut pl = plant(PlantParams::default());
+        for k in 1..=100_000u32 {
+            let t = f64::from(k) * 0.1;
+            pl.set_pump_cmd(t, f64::from(k % 97));
+            pl.advance_to(t);
+            assert!(
+                pl.command_history_len() <= 12,
+                "len {}",
+                pl.command_history_len()
+            );
+        }
+    }
+
+    #[test]
+    fn pump_command_is_clamped_and_nan_stops_the_pump() {
+        let mut pl = plant(PlantParams::default());
+        pl.set_pump_cmd(0.0, 150.0);
+        assert_eq!(pl.state().pump_cmd_pct, 100.0);
+        pl.advance_to(1.0);
+        pl.set_pump_cmd(1.0, f64::NAN);
+        assert_eq!(pl.state().pump_cmd_pct, 0.0);
+        pl.set_pump_cmd(0.5, 20.0); // in the past: takes effect now
+        assert_eq!(pl.state().pump_cmd_pct, 20.0);
+        pl.advance_to(f64::INFINITY);
+        pl.advance_to(f64::NAN);
+        pl.advance_to(0.5);
+        assert_eq!(pl.time_s(), 1.0);
+    }
+
+    #[test]
+    fn validation_errors_name_the_field() {
+        let p = PlantParams {
+            area1_cm2: -3.0,
+            ..PlantParams::default()
+        };
+        assert_eq!(
+            Plant::new(p).unwrap_err().to_string(),
+            "plant.area1_cm2 must be > 0, got -3"
+        );
+        type Edit = fn(&mut PlantParams);
+        let cases: [(Edit, &str); 8] = [
+            (|p| p.height2_cm = 0.0, "plant.height2_cm must be > 0"),
+            (|p| p.c_do_cm2 = f64::NAN, "plant.c_do_cm2 must be >= 0"),
+            (|p| p.pump_b_per_s = 0.0, "plant.pump_b_per_s must be > 0"),
+            (
+                |p| p.pump_delay_s = -1.0,
+                "plant.pump_delay_s must be in [0, 3600] s",
+            ),
+            (
+                |p| p.h1_init_cm = 70.0,
+                "plant.h1_init_cm must be in [0, height1_cm], got 70",
+            ),
+            (
+                |p| p.rk4_step_s = 0.0,
+                "plant.rk4_step_s must be in (0, 1] s",
+            ),
+            (
+                |p| p.rk4_step_s = 0.5,
+                "plant.rk4_step_s must be <= 2 / max(",
+            ),
+            (|p| p.g_cm_s2 = f64::INFINITY, "plant.g_cm_s2 must be > 0"),
+        ];
+        for (edit, msg) in cases {
+            let mut p = PlantParams::default();
+            edit(&mut p);
+            let err = p.validate().unwrap_err().to_string();
+            assert!(err.starts_with(msg), "{err:?} should start with {msg:?}");
+        }
+        assert!(PlantParams::default().validate().is_ok());
+    }
+
+    #[test]
+    fn plant_table_deserializes_with_defaults_and_rejects_unknown_fields() {
+        let p: PlantParams = toml::from_str("config = \"single-tank\"\narea1_cm2 = 50.0").unwrap();
+        assert_eq!(p.config, TankConfig::SingleTank);
+        assert_eq!(p.area1_cm2, 50.0);
+        assert_eq!(p.area2_cm2, 100.0);
+        assert_eq!(p.pump_delay_s, 1.0);
+        let empty: PlantParams = toml::from_str("").unwrap();
+        assert_eq!(empty, PlantParams::default());
+        let err = toml::from_str::<PlantParams>("area_cm2 = 5.0")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("area_cm2"), "{err}");
+        let back: PlantParams = toml::from_str(&toml::to_string(&p).unwrap()).unwrap();
+        assert_eq!(back, p);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+        #[test]
+        fn levels_stay_within_zero_and_top_for_random_command_sequences(
+            single in any::<bool>(),
+            h1_init in 0.0..60.0f64,
+            h2_init in 0.0..60.0f64,
+            leak in prop_oneof![Just(0.0), 0.0..2.0f64],
+            commands in proptest::collection::vec((0.01..20.0f64, 0.0..100.0f64), 1..25),
+        ) {
+            let p = PlantParams {
+                config: if single { TankConfig::SingleTank } else { TankConfig::TwoTank },
+                h1_init_cm: h1_init,
+                h2_init_cm: h2_init,
+                ..PlantParams::default()
+            };
+            let mut pl = Plant::new(p).unwrap();
+            pl.inject(Fault::new(FaultKind::Leak, leak, 0.0).unwrap(), 0.0);
+            let mut t = 0.0;
+            for (dt, u) in commands {
+                pl.set_pump_cmd(t, u);
+                t += dt;
+                pl.advance_to(t);
+                let s = pl.state();
+                prop_assert!((0.0..=60.0).contains(&s.h1_cm), "H1 {}", s.h1_cm);
+                prop_assert!((0.0..=60.0).contains(&s.h2_cm), "H2 {}", s.h2_cm);
+                prop_assert!(s.qi_cm3s >= 0.0 && s.qi_cm3s <= 100.0 + 1e-9);
+                prop_assert!(s.q_out_cm3s.is_finite() && s.leak_flow_cm3s.is_finite());
+                if s.overflow {
+                    prop_assert!(s.h1_cm == 60.0 || s.h2_cm == 60.0);
+                }
+                if single {
+                    prop_assert_eq!(s.q_link_cm3s, 0.0);
+                }
+            }
+        }
     }
 }
