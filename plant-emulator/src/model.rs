@@ -477,6 +477,7 @@ pub struct Plant {
     overflow: bool,
     spilled_cm3: f64,
     empty_clamp_cm3: f64,
+    rk4_steps: u64,
 }
 
 impl Plant {
@@ -494,6 +495,7 @@ impl Plant {
             overflow: false,
             spilled_cm3: 0.0,
             empty_clamp_cm3: 0.0,
+            rk4_steps: 0,
             params,
         })
     }
@@ -652,6 +654,7 @@ impl Plant {
                 x[1] = 0.0;
             }
             self.overflow = spilled;
+            self.rk4_steps += 1;
             t = t_next;
             if t >= t1 {
                 break;
@@ -687,6 +690,11 @@ impl Plant {
             spilled_cm3: self.spilled_cm3,
             empty_clamp_cm3: self.empty_clamp_cm3,
         }
+    }
+
+    /// Number of RK4 steps taken since the start (partial steps included).
+    pub fn rk4_step_count(&self) -> u64 {
+        self.rk4_steps
     }
 
     /// Number of stored command-history entries (bounded: commands older than T_d are
