@@ -1,13 +1,17 @@
 //! A small, fast, chunked MCAP writer (https://mcap.dev/spec), generic over channels.
 //!
-//! Why not `mcap::Writer` (0.26): measured in this repository (`cargo run --release -p bench
-//! --example mcap_recording_cost`, one simulated-hour workload, 2 messages per CAN frame),
-//! `mcap::Writer::write_to_known_channel` plus building the message costs several times more
-//! per message than this writer, which appends the record straight into a reused chunk buffer
-//! (the JSON body is written in place, never copied), keeps per-channel message indexes in
-//! reused vectors, and compresses each chunk in one call of a reused `zstd::bulk::Compressor`.
-//! `mcap::Writer` also takes the zstd level as `u32`, so the fast negative levels are out of
-//! reach. The figures are in the module docs of [`crate::recording`].
+//! Why not `mcap::Writer` (0.26): measured here (`cargo run --release -p bench --example
+//! mcap_recording_cost`, one simulated hour = 165,600 frames = 331,200 messages, CPU time of
+//! the recording thread, best of 5, shared 2-core Xeon): `mcap::Writer` with zstd 1, 2 MiB
+//! chunks costs ~760 ns per frame (the same JSON bytes handed to `write_to_known_channel`);
+//! this writer ~390 ns inline at zstd 1, ~310 ns inline at zstd -3, and ~80-100 ns on the
+//! recording thread with background compression. It appends each record straight into a
+//! reused chunk buffer (the JSON body is written in place, never copied), keeps per-channel
+//! message indexes in reused vectors, and compresses each chunk with one call of a reused
+//! `zstd::bulk::Compressor`. `mcap::Writer` also takes the zstd level as `u32`, which rules
+//! out the fast negative levels. zstd itself is the floor inline: ~150-260 ns per frame
+//! (264 uncompressed bytes) at levels -15..1 whatever the hash log / min match, hence the
+//! optional background thread ([`McapWriter::with_background_compression`]).
 //!
 //! Layout written: magic, Header, then (in call order) Schema / Channel / Attachment /
 //! Metadata records directly in the data section, and Chunk records each followed by their
@@ -1230,8 +1234,9 @@ mod tests {
         );
         let n = mcap::MessageStream::new(&background)
             .unwrap()
-            .map(|m| m.unwrap())
-            .count();
+            .collect::<Result<Vec<_>, _>>()
+            .unwrap()
+            .len();
         assert_eq!(n, 3000);
         let md = mcap::Summary::read(&background).unwrap().unwrap();
         assert_eq!(

@@ -42,10 +42,13 @@ pub use reader::{
 pub const RAW_TOPIC: &str = "/can/raw";
 /// Media type of the DBC attachment.
 pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
-/// Default uncompressed chunk size, bytes (see the measurements in `mcap_writer`).
-pub const DEFAULT_CHUNK_SIZE: usize = 2 * 1024 * 1024;
-/// Default zstd level (see the measurements in `mcap_writer`).
-pub const DEFAULT_ZSTD_LEVEL: i32 = 1;
+/// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
+/// (73.1 vs 72.9 B/frame at zstd -3), costs no more, and loses less on a crash.
+pub const DEFAULT_CHUNK_SIZE: usize = 1024 * 1024;
+/// Default zstd level: -3 costs ~180 ns of compression per frame against ~265 ns at level 1,
+/// for a file of 73 instead of 61 B/frame (32 B of which are the uncompressed message
+/// indexes). Measurements: `bench/examples/mcap_recording_cost.rs`.
+pub const DEFAULT_ZSTD_LEVEL: i32 = -3;
 
 /// Why recording or reading a session failed. Every variant names the file.
 #[derive(Debug, thiserror::Error)]

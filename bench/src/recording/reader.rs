@@ -641,7 +641,8 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
         }
     }
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
-    let mut stats_counts: Option<(u64, u32, u64, u64, Vec<(u16, u64)>)> = None;
+    // Statistics with per-channel counts, channel ids resolved to topics at the end.
+    let mut stats_counts: Option<(SessionStatistics, Vec<(u16, u64)>)> = None;
     let mut attachment_at: Vec<(u64, u64)> = Vec::new();
     let mut metadata_at: Vec<(u64, u64)> = Vec::new();
     let mut at = 0usize;
@@ -676,7 +677,14 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
                 while m.at < m.buf.len() {
                     counts.push((m.u16().map_err(serr)?, m.u64().map_err(serr)?));
                 }
-                stats_counts = Some((message_count, chunk_count, t0, t1, counts));
+                let stats = SessionStatistics {
+                    message_count,
+                    chunk_count,
+                    message_start_ns: t0,
+                    message_end_ns: t1,
+                    per_topic: BTreeMap::new(),
+                };
+                stats_counts = Some((stats, counts));
             }
             op::ATTACHMENT_INDEX => {
                 attachment_at.push((f.u64().map_err(serr)?, f.u64().map_err(serr)?));
@@ -720,22 +728,15 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
         let body = read_record(offset, length, op::METADATA, "metadata")?;
         metadata.push(parse_metadata(path, offset, &body)?);
     }
-    let statistics = stats_counts.map(|(message_count, chunk_count, t0, t1, counts)| {
-        let mut per_topic = BTreeMap::new();
+    let statistics = stats_counts.map(|(mut stats, counts)| {
         for (ch, n) in counts {
             let topic = topics
                 .get(&ch)
                 .cloned()
                 .unwrap_or_else(|| format!("channel {ch}"));
-            *per_topic.entry(topic).or_insert(0) += n;
+            *stats.per_topic.entry(topic).or_insert(0) += n;
         }
-        SessionStatistics {
-            message_count,
-            chunk_count,
-            message_start_ns: t0,
-            message_end_ns: t1,
-            per_topic,
-        }
+        stats
     });
     Ok(Some(SessionReader {
         path: path.to_owned(),
