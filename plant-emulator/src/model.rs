@@ -373,13 +373,17 @@ impl Coeffs {
         qi: f64,
         leak_area_cm2: f64,
     ) -> [f64; 3] {
-        let base1 = h[0] + (c * self.inv_a1) * qi - (c * leak_area_cm2 * self.sqrt_2g_a1) * r.leak;
-        let base2 = h[1] - (c * self.k_out_a2) * r.out;
+        let pump_part = (c * self.inv_a1) * qi;
+        let leak_part = (c * leak_area_cm2 * self.sqrt_2g_a1) * r.leak;
+        let out_part = (c * self.k_out_a2) * r.out;
         let signed_c = c * r.link_sign;
+        let base1 = (h[0] + pump_part) - leak_part;
         [
             base1 - (signed_c * self.k_link_a1) * r.link_abs,
-            base2 + (signed_c * self.k_link_a2) * r.link_abs,
-            (base1 - base2) - (signed_c * self.k_link_sum) * r.link_abs,
+            (h[1] - out_part) + (signed_c * self.k_link_a2) * r.link_abs,
+            // d(H1 - H2)/dt directly: the outlet root meets one multiply and two adds.
+            ((h[0] - h[1]) + pump_part - leak_part + out_part)
+                - (signed_c * self.k_link_sum) * r.link_abs,
         ]
     }
 
