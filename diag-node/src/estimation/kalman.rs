@@ -1085,4 +1085,52 @@ mod tests {
         assert!((0.6..1.7).contains(&ratio), "q ratio {ratio}");
         assert_eq!(est.grid.len(), 26);
     }
+
+    #[test]
+    fn ml_2d_grid_recovers_flow_and_level_process_noise() {
+        // Flow qi(k+1) = 0.9 qi(k) + 0.5 u(k) + w1, level h(k+1) = h(k) + 0.01 qi(k) + w2.
+        let (q1, q2): (f64, f64) = (0.01, 1e-4);
+        let r = SMatrix::<f64, 2, 2>::from_diagonal(&SVector::<f64, 2>::new(0.09, 0.0025));
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let w1 = Normal::new(0.0, q1.sqrt()).unwrap();
+        let w2 = Normal::new(0.0, q2.sqrt()).unwrap();
+        let v1 = Normal::new(0.0, 0.3).unwrap();
+        let v2 = Normal::new(0.0, 0.05).unwrap();
+        let (mut qi, mut h) = (0.0, 0.0);
+        let (mut u, mut y) = (Vec::new(), Vec::new());
+        for k in 0..8_000 {
+            let uk = if (k / 500) % 2 == 0 { 1.0 } else { -1.0 };
+            u.push(uk);
+            y.push(SVector::<f64, 2>::new(
+                qi + v1.sample(&mut rng),
+                h + v2.sample(&mut rng),
+            ));
+            let qn = 0.9 * qi + 0.5 * uk + w1.sample(&mut rng);
+            h += 0.01 * qi + w2.sample(&mut rng);
+            qi = qn;
+        }
+        let flow = ss_from_arx::<1>(&[0.9], &[0.5], 1, 0.0).unwrap();
+        let tank = ss_from_arx::<1>(&[1.0], &[0.01], 1, 0.0).unwrap();
+        let ss: StateSpace<2, 2> = series(&flow, &tank).unwrap();
+        let mut e1 = SMatrix::<f64, 2, 2>::zeros();
+        e1[(0, 0)] = 1.0;
+        let mut e2 = SMatrix::<f64, 2, 2>::zeros();
+        e2[(1, 1)] = 1.0;
+        let scales = log_grid(1e-4, 1.0, 9); // 2 points per decade
+        let est = estimate_process_noise(
+            &ss,
+            &r,
+            &[e1, e2],
+            &scales,
+            &u,
+            &y,
+            &SVector::<f64, 2>::zeros(),
+            200,
+        )
+        .unwrap();
+        assert_eq!(est.grid.len(), 81);
+        let (g1, g2) = (est.q[(0, 0)] / q1, est.q[(1, 1)] / q2);
+        assert!((0.4..2.5).contains(&g1), "q1 ratio {g1}");
+        assert!((0.4..2.5).contains(&g2), "q2 ratio {g2}");
+    }
 }
