@@ -191,11 +191,12 @@ pub struct RecordStats {
     pub rtr: u64,
     /// Error frames (raw only).
     pub error_frames: u64,
-    /// Chunks written to the file so far.
+    /// Chunks closed so far (with background compression up to two of them may still be on
+    /// their way to the file; exact after `finish`).
     pub chunks: u32,
-    /// Uncompressed bytes of the chunks written so far.
+    /// Uncompressed bytes of the chunks closed so far.
     pub uncompressed_bytes: u64,
-    /// Compressed bytes of the chunks written so far.
+    /// Compressed bytes of the chunks known to be written (exact after `finish`).
     pub compressed_bytes: u64,
     /// File size, bytes (after `finish`: the final size).
     pub file_bytes: u64,

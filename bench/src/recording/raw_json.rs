@@ -83,7 +83,7 @@ pub fn write_raw_json(out: &mut Vec<u8>, frame: &CanFrame, suffix: &[u8]) {
     out.extend_from_slice(b",\"error\":");
     push_bool(out, frame.error);
     out.extend_from_slice(b",\"dlc\":");
-    out.push(b'0' + frame.dlc.min(9));
+    out.extend_from_slice(itoa_buf.format(frame.dlc).as_bytes());
     out.extend_from_slice(b",\"data\":\"");
     push_base64(out, frame.payload());
     out.push(b'"');
