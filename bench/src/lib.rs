@@ -6,6 +6,7 @@
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
 //! - [`session`]: a recorded, scored lockstep session.
 
+pub mod calibrate;
 pub mod live;
 pub mod lockstep;
 pub mod perf;

@@ -13,8 +13,11 @@ use tankbench::session::{self, InputError, LockstepOptions};
 /// The plant emulator and the diagnosis node exchange CAN frames described by dbc/tank.dbc;
 /// every frame is recorded to MCAP (open it in Foxglove, or with the `mcap` Python package)
 /// and the run is scored against the emulator's ground truth in summary.json.
+///
+/// Exit codes: 0 success, 1 runtime failure (bus, file system), 2 bad input (scenario,
+/// calibration, configuration, arguments).
 #[derive(Parser)]
-#[command(name = "bench", version, about, long_about = None)]
+#[command(name = "bench", version, about, long_about)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -22,19 +25,74 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run a scenario: lockstep in one process by default (no CAN, no privileges, faster than
-    /// real time), or as separate processes over SocketCAN with --iface. Writes
-    /// OUT/session.mcap and OUT/summary.json.
+    /// Run a scenario and record it: OUT/session.mcap and OUT/summary.json.
+    ///
+    /// By default the plant emulator and the diag node run lockstep in this process over the
+    /// in-memory bus, in simulated time (no CAN, no privileges, thousands of times faster than
+    /// real time). With --iface they run as separate processes (`plant-emulator`,
+    /// `diag-node`, found next to `bench` or in TANKBENCH_BIN_DIR) on that SocketCAN
+    /// interface, paced at --speed times real time, and the bench records the bus.
     Run {
-        /// Scenario file (TOML), e.g. scenarios/pi-leak.toml.
+        /// Scenario file (TOML), e.g. scenarios/pi-leak.toml. See README for the format.
         scenario: PathBuf,
         /// Output directory.
         #[arg(long, default_value = "out")]
         out: PathBuf,
-        /// Calibration file (from `bench calibrate`); default: the scenario's, else the
-        /// bundled calibration of the default rig.
+        /// Calibration file (from `bench calibrate`); default: the scenario's
+        /// [diagnosis] calibration, else the bundled calibration of the default rig.
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
+        #[arg(long)]
+        iface: Option<String>,
+        /// With --iface: run this many times faster than real time.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+    },
+    /// Record a live bus (a real rig, or vcan0) to MCAP until Ctrl-C or SIGTERM, then finalize.
+    Record {
+        /// SocketCAN interface.
+        #[arg(long)]
+        iface: String,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+        /// The rig's DBC, attached to the recording (default: the bundled tank.dbc). Decoded
+        /// channels are written for the messages of the bundled tank.dbc.
+        #[arg(long)]
+        dbc: Option<PathBuf>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration_s: Option<f64>,
+    },
+    /// Identify the leak-free rig (theta0, AIC table and poles, Q, R, discharge coefficients)
+    /// from a leak-free scenario (run lockstep) or a recording, and write a calibration file
+    /// that the diag node loads.
+    Calibrate {
+        /// A leak-free scenario (.toml) or a session recording (.mcap).
+        input: PathBuf,
+        /// Output calibration file.
+        #[arg(long)]
+        out: PathBuf,
+        /// For a recording without a scenario in its metadata: the scenario describing the rig.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+    },
+    /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
+    /// recording, without recording, and the plant + controller alone; and peak memory.
+    Perf {
+        /// Simulated hours per run.
+        #[arg(long, default_value_t = 1.0)]
+        hours: f64,
+        /// Runs per case (the best is reported).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Run only this case in this process (used internally for clean peak-RSS figures).
+        #[arg(long)]
+        case: Option<String>,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -48,28 +106,131 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            let input = e.chain().any(|c| c.is::<InputError>() || c.is::<tankbench::scenario::ScenarioError>());
+            let input = e.chain().any(|c| {
+                c.is::<InputError>()
+                    || c.is::<tankbench::scenario::ScenarioError>()
+                    || c.is::<diag_node::diagnosis::CalibrationError>()
+                    || c.is::<diag_node::config::ConfigError>()
+            });
             ExitCode::from(if input { 2 } else { 1 })
         }
     }
 }
 
+fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
+    println!(
+        "{}: {} s simulated ({}), {} frames recorded, {} detections, {} false alarms; state {}, isolated {}, leak {:.5} cm^2 -> {}",
+        s.scenario,
+        s.duration_s,
+        s.mode,
+        s.frames.values().map(|c| c.recorded).sum::<u64>(),
+        s.detections.len(),
+        s.false_alarms.len(),
+        s.estimate.state,
+        s.estimate.isolated_fault,
+        s.estimate.leak_area_cm2,
+        out.display()
+    );
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
-        Cmd::Run { scenario, out, calibration } => {
+        Cmd::Run { scenario, out, calibration, iface, speed } => {
             let ls = Scenario::load(&scenario).map_err(InputError::from)?;
-            let cal = session::load_calibration(calibration.as_deref(), Some(&ls))?;
-            let summary = session::run_lockstep_session(&ls, LockstepOptions { out_dir: &out, calibration: cal, progress: true })
-                .with_context(|| format!("running {}", scenario.display()))?;
-            println!(
-                "{}: {} s simulated, {} frames recorded, {} detections, {} false alarms -> {}",
-                summary.scenario,
-                summary.duration_s,
-                summary.frames.values().map(|c| c.recorded).sum::<u64>(),
-                summary.detections.len(),
-                summary.false_alarms.len(),
-                out.join("session.mcap").display()
+            let summary = match iface {
+                None => {
+                    let cal = session::load_calibration(calibration.as_deref(), Some(&ls))?;
+                    session::run_lockstep_session(&ls, LockstepOptions { out_dir: &out, calibration: cal, progress: true })
+                        .with_context(|| format!("running {}", scenario.display()))?
+                }
+                Some(iface) => {
+                    // Check the calibration here so a bad file is a clear input error.
+                    session::load_calibration(calibration.as_deref(), Some(&ls))?;
+                    tankbench::live::run_socketcan(&ls, &iface, speed, &out, calibration.as_deref())
+                        .with_context(|| format!("running {} on {iface}", scenario.display()))?
+                }
+            };
+            print_summary(&summary, &out);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Record { iface, out, dbc, duration_s } => {
+            let stats = tankbench::live::record(&iface, &out, dbc.as_deref(), duration_s)?;
+            println!("{}: {} frames recorded ({} undecodable)", out.display(), stats.raw_frames, stats.undecodable());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Calibrate { input, out, scenario } => {
+            let r = tankbench::calibrate::calibrate_from_path(&input, scenario.as_deref())?;
+            let text = format!(
+                "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples after settling.\n{}",
+                input.display(),
+                r.samples,
+                r.calibration.to_toml()
             );
+            let tmp = out.with_extension("toml.tmp");
+            std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+            std::fs::rename(&tmp, &out).with_context(|| format!("writing {}", out.display()))?;
+            let c = &r.calibration;
+            println!(
+                "{}: C_db {:.5} C_do {:.5} cm^2; flow model na={} nb={} d={} (poles {:?}); height model na={} nb={} d={}; sigma_h {:.4} cm, sigma_q {:.4} cm^3/s; Kalman q {:.3}",
+                out.display(),
+                c.rig.c_db_cm2,
+                c.rig.c_do_cm2,
+                c.flow_model.na,
+                c.flow_model.nb,
+                c.flow_model.d,
+                c.flow_model.poles,
+                c.height_model.na,
+                c.height_model.nb,
+                c.height_model.d,
+                c.noise.level_sigma_cm,
+                c.noise.flow_sigma_cm3s,
+                c.thresholds.kalman_q_scale
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Perf { hours, repeat, case, json } => {
+            let tmp = std::env::temp_dir().join(format!("tankbench-perf-{}", std::process::id()));
+            std::fs::create_dir_all(&tmp)?;
+            let results = match case {
+                Some(c) => vec![tankbench::perf::run_case(&c, hours, repeat, &tmp)?],
+                None => {
+                    let exe = std::env::current_exe()?;
+                    let mut v = Vec::new();
+                    for c in tankbench::perf::CASES {
+                        let o = std::process::Command::new(&exe)
+                            .args(["perf", "--json", "--case", c, "--hours", &hours.to_string(), "--repeat", &repeat.to_string()])
+                            .output()
+                            .with_context(|| format!("running perf case {c}"))?;
+                        if !o.status.success() {
+                            anyhow::bail!("perf case {c} failed: {}", String::from_utf8_lossy(&o.stderr));
+                        }
+                        let r: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout)?;
+                        v.extend(r);
+                    }
+                    let _ = std::fs::remove_dir_all(&tmp);
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&v)?);
+                    } else {
+                        println!("| case | simulated | wall (best of {repeat}) | x real time | frames | peak RSS | MCAP size |");
+                        println!("|---|---|---|---|---|---|---|");
+                        for r in &v {
+                            println!(
+                                "| {} | {} s | {:.4} s | {:.0} | {} | {:.1} MB | {:.1} MB |",
+                                r["case"].as_str().unwrap_or(""),
+                                r["simulated_s"],
+                                r["best_wall_s"].as_f64().unwrap_or(f64::NAN),
+                                r["realtime_factor"].as_f64().unwrap_or(f64::NAN),
+                                r["frames"],
+                                r["peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
+                                r["mcap_bytes"].as_f64().unwrap_or(0.0) / 1e6
+                            );
+                        }
+                    }
+                    return Ok(ExitCode::SUCCESS);
+                }
+            };
+            let _ = std::fs::remove_dir_all(&tmp);
+            println!("{}", serde_json::to_string(&results)?);
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -26,8 +26,8 @@
 //! - an LRT on the normalised Qi residual (either sign) raises the flow-channel flag used by
 //!   the isolation (pump or flow-sensor fault).
 //!
-//! The filter starts when the loop has been near the setpoint for `arm_s` (the linearisation
-//! holds there), and its decisions wait `warmup_s` for the filter transient.
+//! The filter starts when the diagnosis arms (the loop has been near the setpoint for `arm_s`:
+//! the linearisation holds there), and its decisions wait 30 s for the filter transient.
 
 use nalgebra::{SMatrix, SVector};
 
@@ -56,6 +56,8 @@ pub struct KalmanOutput {
     pub cusum_stat: f64,
     /// LRT statistic of the H1 channel.
     pub lrt_stat: f64,
+    /// Normalised innovation squared e' S^-1 e of the latest sample (chi-square, 3 d.o.f.).
+    pub nis: f64,
 }
 
 /// Stage 3.
@@ -65,11 +67,7 @@ pub struct KalmanStage {
     flow_lrt: LrtDetector,
     cusum: Cusum,
     cusum_h: f64,
-    setpoint_cm: f64,
-    arm_band_cm: f64,
-    arm_samples: u32,
     warmup_samples: u32,
-    in_band: u32,
     since_arm: u32,
     armed: bool,
     u0: f64,
@@ -161,11 +159,7 @@ impl KalmanStage {
             flow_lrt,
             cusum,
             cusum_h: t.cusum_h,
-            setpoint_cm: ctrl.setpoint_cm,
-            arm_band_cm: t.arm_band_cm,
-            arm_samples: (t.arm_s / period_s) as u32,
             warmup_samples: (30.0 / period_s) as u32,
-            in_band: 0,
             since_arm: 0,
             armed: false,
             u0,
@@ -182,20 +176,13 @@ impl KalmanStage {
         &self.filter
     }
 
-    /// One sample.
+    /// One sample (called once the diagnosis is armed).
     pub fn update(&mut self, s: &Sample) -> KalmanOutput {
         let (Some(qi), Some(h2)) = (s.qi_cm3s, s.h2_cm.or(if self.single_tank { Some(0.0) } else { None })) else {
             return self.out;
         };
         if !self.armed {
-            if (s.h1_cm - self.setpoint_cm).abs() < self.arm_band_cm {
-                self.in_band += 1;
-            } else {
-                self.in_band = 0;
-            }
-            if self.in_band < self.arm_samples {
-                return self.out;
-            }
+            // First sample after arming: start the filter at the measured state.
             self.armed = true;
             let mut x0 = SVector::<f64, N>::zeros();
             x0[0] = qi - self.q0;
@@ -214,7 +201,7 @@ impl KalmanStage {
         self.since_arm = self.since_arm.saturating_add(1);
         let z_h = inn.normalized[1];
         let z_q = inn.normalized[0];
-        let mut out = KalmanOutput { armed: true, residual_norm: z_h, flow_residual_norm: z_q, ..self.out };
+        let mut out = KalmanOutput { armed: true, residual_norm: z_h, flow_residual_norm: z_q, nis: inn.nis, ..self.out };
         if self.since_arm > self.warmup_samples {
             let d = self.lrt.update(z_h);
             out.lrt_alarm = d.alarm && d.direction < 0;

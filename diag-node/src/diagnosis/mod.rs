@@ -103,8 +103,35 @@ pub enum DiagnosisError {
     Design { stage: &'static str, reason: String },
 }
 
+/// The diagnosis arms once the level has stayed within `arm_band_cm` of the setpoint for
+/// `arm_s`: the operating point the linearised models (eqs. 5-7) and the calibration refer to.
+/// Stage 1 runs from the first sample; stages 2-5 from arming on. Arming latches.
+#[derive(Clone, Debug)]
+struct ArmGate {
+    setpoint_cm: f64,
+    band_cm: f64,
+    need: u32,
+    in_band: u32,
+    armed: bool,
+}
+
+impl ArmGate {
+    fn update(&mut self, s: &Sample) -> bool {
+        if !self.armed {
+            if (s.h1_cm - self.setpoint_cm).abs() < self.band_cm {
+                self.in_band += 1;
+            } else {
+                self.in_band = 0;
+            }
+            self.armed = self.in_band >= self.need;
+        }
+        self.armed
+    }
+}
+
 /// The whole pipeline.
 pub struct Diagnosis {
+    arm: ArmGate,
     limits: limits::LimitChecks,
     slope: slope::SlopeCheck,
     kalman: kalman_stage::KalmanStage,
@@ -118,11 +145,19 @@ impl Diagnosis {
     /// Build every stage from the calibration, for the given controller and sample period.
     pub fn new(cal: &Calibration, ctrl: &ControllerParams, period_s: f64) -> Result<Self, DiagnosisError> {
         cal.validate()?;
+        let t = &cal.thresholds;
         Ok(Diagnosis {
+            arm: ArmGate {
+                setpoint_cm: ctrl.setpoint_cm,
+                band_cm: t.arm_band_cm,
+                need: (t.arm_s / period_s).round() as u32,
+                in_band: 0,
+                armed: false,
+            },
             limits: limits::LimitChecks::new(cal, period_s),
             slope: slope::SlopeCheck::new(cal, period_s),
             kalman: kalman_stage::KalmanStage::new(cal, ctrl, period_s)?,
-            rls: rls_stage::RlsStage::new(cal, ctrl, period_s)?,
+            rls: rls_stage::RlsStage::new(cal, period_s)?,
             ekf: ekf_stage::EkfStage::new(cal, period_s)?,
             fusion: fusion::Fusion::new(cal),
             report: DiagReport::default(),
@@ -132,6 +167,15 @@ impl Diagnosis {
     /// Run the stages in order on one sample and fuse them.
     pub fn update(&mut self, s: &Sample) -> &DiagReport {
         let limit = self.limits.update(s);
+        self.rls.observe_input(s.u_pct);
+        if !self.arm.update(s) {
+            self.report = DiagReport {
+                t_s: s.t_s,
+                flags: StageFlags { limit: limit.alarm, ..StageFlags::default() },
+                ..self.report
+            };
+            return &self.report;
+        }
         let slope = self.slope.update(s);
         let kf = self.kalman.update(s);
         let rls = self.rls.update(s);
@@ -159,6 +203,11 @@ impl Diagnosis {
             a_hat: rls.a_hat,
         };
         &self.report
+    }
+
+    /// True once stages 2-5 run.
+    pub fn armed(&self) -> bool {
+        self.arm.armed
     }
 
     /// The latest report.

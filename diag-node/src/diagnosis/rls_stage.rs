@@ -18,7 +18,6 @@
 //! positive definite, plus a trace bound: see [`crate::estimation::rls`]).
 
 use super::{Calibration, DiagnosisError, Sample};
-use crate::control::ControllerParams;
 use crate::estimation::rls::Rls;
 
 /// What stage 4 says after a sample.
@@ -54,11 +53,6 @@ pub struct RlsStage {
     prev_qi: Option<f64>,
     prev_h1: Option<f64>,
     gain_change: f64,
-    setpoint_cm: f64,
-    arm_band_cm: f64,
-    arm_samples: u32,
-    in_band: u32,
-    armed: bool,
     warmup: u32,
     since_arm: u32,
     off_since: u32,
@@ -75,7 +69,7 @@ fn theta3(v: &[f64], what: &str) -> Result<[f64; 3], DiagnosisError> {
 
 impl RlsStage {
     /// Build both estimators from theta0 of the calibration.
-    pub fn new(cal: &Calibration, ctrl: &ControllerParams, period_s: f64) -> Result<Self, DiagnosisError> {
+    pub fn new(cal: &Calibration, period_s: f64) -> Result<Self, DiagnosisError> {
         let t = &cal.thresholds;
         let flow_theta0 = theta3(&cal.rls.flow_theta0, "rls.flow_theta0")?;
         let height_theta0 = theta3(&cal.rls.height_theta0, "rls.height_theta0")?;
@@ -100,11 +94,6 @@ impl RlsStage {
             prev_qi: None,
             prev_h1: None,
             gain_change: t.rls_gain_change,
-            setpoint_cm: ctrl.setpoint_cm,
-            arm_band_cm: t.arm_band_cm,
-            arm_samples: (t.arm_s / period_s) as u32,
-            in_band: 0,
-            armed: false,
             warmup: (120.0 / period_s) as u32,
             since_arm: 0,
             off_since: 0,
@@ -119,30 +108,20 @@ impl RlsStage {
         self.u_hist[(self.head + n - 1 - lag.min(n - 1)) % n]
     }
 
-    /// One sample.
-    pub fn update(&mut self, s: &Sample) -> RlsOutput {
-        // Input history is kept from the start, so the delayed regressors are right at arming.
+    /// Every sample, armed or not: the input history, so the delayed regressors are right
+    /// from the first armed sample.
+    pub fn observe_input(&mut self, u_pct: f64) {
         let n = self.u_hist.len();
-        self.u_hist[self.head] = s.u_pct;
+        self.u_hist[self.head] = u_pct;
         self.head = (self.head + 1) % n;
+    }
+
+    /// One sample (called once the diagnosis is armed, after [`RlsStage::observe_input`]).
+    pub fn update(&mut self, s: &Sample) -> RlsOutput {
         let Some(qi) = s.qi_cm3s else {
             self.prev_qi = None;
             return self.out;
         };
-        if !self.armed {
-            if (s.h1_cm - self.setpoint_cm).abs() < self.arm_band_cm {
-                self.in_band += 1;
-            } else {
-                self.in_band = 0;
-            }
-            self.prev_qi = Some(qi);
-            self.prev_h1 = Some(s.h1_cm);
-            if self.in_band < self.arm_samples {
-                return self.out;
-            }
-            self.armed = true;
-            self.out.armed = true;
-        }
         // The newest input is u(k) (sent in reaction to this sample): u(k-1-d) is lag d+1.
         if let Some(q_prev) = self.prev_qi {
             let phi = [q_prev, self.u_lag(self.d_flow + 1), 1.0];
