@@ -7,9 +7,12 @@
 //! - [`session`]: a recorded, scored lockstep session.
 
 pub mod calibrate;
+pub mod campaign;
+pub mod candump;
 pub mod live;
 pub mod lockstep;
 pub mod perf;
+pub mod replay;
 pub mod recording;
 pub mod scenario;
 pub mod score;

@@ -78,6 +78,60 @@ enum Cmd {
         #[arg(long)]
         scenario: Option<PathBuf>,
     },
+    /// Run the diagnosis offline over a recording (MCAP, or a candump -L log with --candump),
+    /// with the same code as the live diag node. For a lockstep session it reproduces the
+    /// recorded DiagStatus frames exactly, and says so.
+    Replay {
+        /// Recording (.mcap), or a candump -L log with --candump.
+        input: PathBuf,
+        /// The input is a candump -L log (e.g. from `candump -L vcan0 > log`).
+        #[arg(long)]
+        candump: bool,
+        /// Calibration file (default: the recorded scenario's, else the bundled one).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Scenario describing the run (default: the one recorded in the MCAP metadata).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Write the replay's summary.json here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Export a recording to another format: candump -L (for canplayer, cantools, python-can).
+    Export {
+        /// Recording (.mcap).
+        input: PathBuf,
+        /// Write candump -L format (`(1436509052.249713) vcan0 123#DEADBEEF`).
+        #[arg(long)]
+        candump: bool,
+        /// Output file (default: stdout).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Interface name to write (default: the recorded one).
+        #[arg(long)]
+        iface: Option<String>,
+    },
+    /// Monte-Carlo sweep: leak sizes x the four controllers x seeds, leak-free runs and the
+    /// other fault kinds, in parallel on all cores. Writes OUT/campaign.md and OUT/campaign.csv:
+    /// per stage and controller, detection rate, delay, false alarms per hour, leak-size
+    /// error, degree and isolation accuracy.
+    Campaign {
+        /// Output directory.
+        #[arg(long, default_value = "out/campaign")]
+        out: PathBuf,
+        /// Seeds per (controller, leak size) cell.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Leak-free simulated hours per controller.
+        #[arg(long, default_value_t = 10.0)]
+        leak_free_hours: f64,
+        /// Worker threads (0 = all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Calibration file (default: the bundled one).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+    },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
     /// recording, without recording, and the plant + controller alone; and peak memory.
     Perf {
@@ -186,6 +240,30 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 c.noise.flow_sigma_cm3s,
                 c.thresholds.kalman_q_scale
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Replay { input, candump, calibration, scenario, out } => {
+            tankbench::replay::run_replay(&tankbench::replay::ReplayOptions { input, candump, calibration, scenario, out })
+        }
+        Cmd::Export { input, candump, out, iface } => {
+            if !candump {
+                return Err(InputError::Other("bench export: choose a format (--candump)".into()).into());
+            }
+            let n = tankbench::candump::export_candump(&input, out.as_deref(), iface.as_deref())?;
+            if out.is_some() {
+                eprintln!("{n} frames exported");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Campaign { out, seeds, leak_free_hours, threads, calibration } => {
+            let table = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
+                out_dir: out,
+                seeds,
+                leak_free_hours,
+                threads,
+                calibration,
+            })?;
+            println!("{table}");
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Perf { hours, repeat, case, json } => {
