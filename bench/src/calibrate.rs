@@ -245,8 +245,11 @@ pub fn identify(
     // theta0 of stage 4: first-order models with offset (eqs. 20-21 as in the paper).
     let f1 = best_first_order(&d.qi_cm3s, &d.u_pct, 1..=20, "qi_cm3s")?;
     let h1 = best_first_order(&d.h1_cm, &d.u_pct, 1..=40, "h1_cm")?;
+    // Stage 4 estimates the flow model in output-error form (qi = b x + c on the input
+    // filtered by the calibrated pole): fit theta0's b and c the same way.
+    let (b_oe, c_oe) = output_error_fit(&d.qi_cm3s, &d.u_pct, f1.a[0], f1.d.saturating_sub(1));
     cal.rls = RlsTheta0 {
-        flow_theta0: vec![f1.a[0], f1.b[0], f1.c],
+        flow_theta0: vec![f1.a[0], b_oe, c_oe],
         flow_delay: f1.d.saturating_sub(1),
         height_theta0: vec![h1.a[0], h1.b[0], h1.c],
         height_delay: h1.d,
@@ -329,6 +332,29 @@ fn best_first_order(y: &[f64], u: &[f64], d: std::ops::RangeInclusive<usize>, ou
     let t = arx::select_order(y, u, &grid, true, &check).map_err(|e| anyhow::anyhow!("first-order {output} model: {e}"))?;
     let best = t.best_row().with_context(|| format!("first-order {output} model: no candidate"))?;
     Ok(model_from_row(best, output))
+}
+
+/// Least squares of `y(k) = b x(k) + c` with `x(k) = a x(k-1) + u(k-1-d)` (the filtered input
+/// of stage 4's flow model), after a start-up of 200 samples.
+fn output_error_fit(y: &[f64], u: &[f64], a: f64, d: usize) -> (f64, f64) {
+    let mut x = 0.0;
+    let (mut sxx, mut sx, mut sxy, mut sy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for k in 0..y.len() {
+        let uk = if k > d { u[k - 1 - d] } else { u[0] };
+        x = a * x + uk;
+        if k >= 200 {
+            sxx += x * x;
+            sx += x;
+            sxy += x * y[k];
+            sy += y[k];
+            n += 1.0;
+        }
+    }
+    let det = n * sxx - sx * sx;
+    if det.abs() < 1e-12 {
+        return (0.0, sy / n.max(1.0));
+    }
+    ((n * sxy - sx * sy) / det, (sxx * sy - sx * sxy) / det)
 }
 
 /// The process-noise scale (Q = q x shape) that maximises the Gaussian likelihood of the

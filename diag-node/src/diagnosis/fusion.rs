@@ -25,7 +25,9 @@
 //!   sensor** of tank 1 (gain or bias: at one operating point the two are the same
 //!   fingerprint).
 //!
-//! A candidate must hold for `iso_persist_s` (10 s) before it is declared.
+//! A level step flagged by stage 1 (a jump no water flow can make) marks the following
+//! stage-2 window as the sensor's. A candidate must hold for the stage-2 window plus 10 s
+//! before it is declared, so a transient inside one window cannot latch a wrong class.
 
 use serde::Serialize;
 
@@ -139,6 +141,8 @@ pub struct Fusion {
     last_evidence_s: f64,
     possible_clear_s: f64,
     iso_persist_s: f64,
+    last_level_step_s: f64,
+    step_blanking_s: f64,
 }
 
 impl Fusion {
@@ -153,7 +157,10 @@ impl Fusion {
             candidate_since_s: 0.0,
             last_evidence_s: f64::NEG_INFINITY,
             possible_clear_s: 60.0,
-            iso_persist_s: 10.0,
+            // Longer than the stage-2 window, so a transient inside the window cannot latch.
+            iso_persist_s: cal.thresholds.slope_window_s + 10.0,
+            last_level_step_s: f64::NEG_INFINITY,
+            step_blanking_s: cal.thresholds.slope_window_s + 5.0,
         }
     }
 
@@ -192,13 +199,16 @@ impl Fusion {
         &mut self,
         t_s: f64,
         flags: &StageFlags,
-        _limit: &LimitOutput,
+        limit: &LimitOutput,
         slope: &SlopeOutput,
         kf: &KalmanOutput,
         rls: &RlsOutput,
         ekf: &EkfOutput,
     ) -> FusionOutput {
         let evidence = flags.limit || flags.slope || flags.kalman_lrt || flags.cusum;
+        if limit.violations & super::limits::V_H1_STEP != 0 {
+            self.last_level_step_s = t_s;
+        }
         if evidence {
             self.last_evidence_s = t_s;
         }
@@ -212,7 +222,12 @@ impl Fusion {
         }
         // Isolation runs once any stage has raised evidence.
         if self.state != DiagState::Normal || flags.rls || kf.flow_alarm {
-            let c = self.classify(slope, kf, rls);
+            let mut c = self.classify(slope, kf, rls);
+            // Water cannot leave a tank in a jump: a level step inside the stage-2 window is
+            // the sensor's, and the window's excess is not a leak.
+            if c == IsolatedFault::TankLeak && t_s - self.last_level_step_s < self.step_blanking_s {
+                c = IsolatedFault::LevelSensor;
+            }
             if c != self.candidate {
                 self.candidate = c;
                 self.candidate_since_s = t_s;
@@ -261,7 +276,7 @@ mod tests {
         let (s, k, r, e) = outputs(eps1, eps12, flow_alarm);
         let flags = StageFlags { slope: s.alarm, kalman_lrt: k.lrt_alarm, cusum: k.cusum_alarm, ekf: e.alarm, ..Default::default() };
         let mut out = f.update(0.0, &flags, &LimitOutput::default(), &s, &k, &r, &e);
-        for i in 1..=200 {
+        for i in 1..=400 {
             out = f.update(i as f64 * 0.1, &flags, &LimitOutput::default(), &s, &k, &r, &e);
         }
         out

@@ -22,6 +22,8 @@ pub const V_QI: u8 = 4;
 pub const V_U: u8 = 8;
 pub const V_H1_RATE: u8 = 16;
 pub const V_QI_RATE: u8 = 32;
+/// H1 jumped between two samples by more than physics and noise allow (a level-sensor step).
+pub const V_H1_STEP: u8 = 64;
 
 /// Stage 1.
 #[derive(Clone, Debug)]
@@ -33,6 +35,7 @@ pub struct LimitChecks {
     qi_max_cm3s: f64,
     h1_rate_max_cm_s: f64,
     qi_rate_max_cm3s2: f64,
+    h1_step_max_cm: f64,
     span: usize,
     span_s: f64,
     persist: u32,
@@ -66,6 +69,8 @@ impl LimitChecks {
             qi_max_cm3s: 1.2 * q_max,
             h1_rate_max_cm_s: q_max / rig.area1_cm2 + noise_h,
             qi_rate_max_cm3s2: slew + noise_q,
+            // 8 sigma of the difference of two noisy samples plus the fastest fill in one period.
+            h1_step_max_cm: 8.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm + q_max / rig.area1_cm2 * period_s,
             span,
             span_s,
             persist: 3,
@@ -103,6 +108,12 @@ impl LimitChecks {
         if !(0.0..=100.0).contains(&s.u_pct) {
             v |= V_U;
         }
+        if self.k >= 1 {
+            let prev = self.h1_hist[(self.k + n - 1) % n];
+            if (s.h1_cm - prev).abs() > self.h1_step_max_cm {
+                v |= V_H1_STEP;
+            }
+        }
         if self.k >= self.span {
             // The rate per second over `span` samples of the sensor grid.
             let dh = (s.h1_cm - self.h1_hist[old]) / self.span_s;
@@ -119,7 +130,8 @@ impl LimitChecks {
         if v != 0 {
             self.run += 1;
             self.quiet = 0;
-            if self.run >= self.persist {
+            // A step is a single event: it alarms at once; the others must persist.
+            if self.run >= self.persist || v & V_H1_STEP != 0 {
                 self.alarm = true;
             }
         } else {

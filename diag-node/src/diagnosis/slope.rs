@@ -53,7 +53,6 @@ pub struct SlopeCheck {
     single_tank: bool,
     n: usize,
     quarter: usize,
-    span_s: f64,
     // Ring buffers of per-sample values.
     h1: Vec<f64>,
     h2: Vec<f64>,
@@ -63,11 +62,11 @@ pub struct SlopeCheck {
     k: usize,
     filled: usize,
     // Running sums over the window.
-    sum_qi: f64,
-    sum_qlink: f64,
-    sum_qout2: f64,
     sigma: f64,
     threshold: f64,
+    period_s: f64,
+    eval_every: usize,
+    since_eval: usize,
     persist: u32,
     run: u32,
     alarm: bool,
@@ -101,7 +100,6 @@ impl SlopeCheck {
             single_tank: r.single_tank,
             n,
             quarter,
-            span_s,
             h1: vec![0.0; n],
             h2: vec![0.0; n],
             qi: vec![0.0; n],
@@ -109,11 +107,11 @@ impl SlopeCheck {
             qout2: vec![0.0; n],
             k: 0,
             filled: 0,
-            sum_qi: 0.0,
-            sum_qlink: 0.0,
-            sum_qout2: 0.0,
             sigma,
             threshold: cal.thresholds.slope_sigma * sigma,
+            period_s,
+            eval_every: 5,
+            since_eval: 0,
             persist: (quarter as u32).max(1),
             run: 0,
             alarm: false,
@@ -126,16 +124,56 @@ impl SlopeCheck {
     pub fn reset(&mut self) {
         self.filled = 0;
         self.k = 0;
-        self.sum_qi = 0.0;
-        self.sum_qlink = 0.0;
-        self.sum_qout2 = 0.0;
         self.run = 0;
+        self.since_eval = 0;
         self.out.valid = false;
     }
 
     /// The latest output.
     pub fn output(&self) -> &SlopeOutput {
         &self.out
+    }
+
+    /// The mass balances over the window, exact for any trajectory: the level change is the
+    /// mean over the q pairs (i, i + s) of H(i + s) - H(i) (first and last quarter, s = n - q),
+    /// and the flows are integrated over exactly the same intervals (trapezoid rule per sample
+    /// interval, weighted by how many pairs span it). Returns (eps1, eps12) in cm^3/s.
+    fn evaluate(&self) -> (f64, f64) {
+        let n = self.n;
+        let q = self.quarter;
+        let s = n - q;
+        let start = self.k % n; // oldest sample
+        let at = |v: &Vec<f64>, i: usize| v[(start + i) % n];
+        // Interval weights: w(j) = #{i in [0, q): i <= j < i + s} / q, for interval j..j+1.
+        let (mut in1, mut in12) = (0.0, 0.0);
+        for j in 0..n - 1 {
+            let lo = (j + 1).saturating_sub(s);
+            let hi = j.min(q - 1);
+            if hi < lo {
+                continue;
+            }
+            let w = (hi - lo + 1) as f64;
+            let qi = 0.5 * (at(&self.qi, j) + at(&self.qi, j + 1));
+            let ql = 0.5 * (at(&self.qlink, j) + at(&self.qlink, j + 1));
+            let qo = 0.5 * (at(&self.qout2, j) + at(&self.qout2, j + 1));
+            in1 += w * (qi - ql);
+            in12 += w * (qi - qo);
+        }
+        let dt = self.period_s;
+        let span_s = s as f64 * dt;
+        let inv_q = 1.0 / q as f64;
+        in1 *= dt * inv_q;
+        in12 *= dt * inv_q;
+        let (mut dh1, mut dh2) = (0.0, 0.0);
+        for i in 0..q {
+            dh1 += at(&self.h1, i + s) - at(&self.h1, i);
+            dh2 += at(&self.h2, i + s) - at(&self.h2, i);
+        }
+        dh1 *= inv_q;
+        dh2 *= inv_q;
+        let eps1 = (in1 - self.area1 * dh1) / span_s;
+        let eps12 = if self.single_tank { f64::NAN } else { (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s };
+        (eps1, eps12)
     }
 
     /// Add one sample. Samples without Qi reset the window (no stale value is reused).
@@ -153,11 +191,7 @@ impl SlopeCheck {
         };
         let qout2 = self.c_do * (self.two_g * h2.max(0.0)).sqrt();
         let slot = self.k % self.n;
-        if self.filled == self.n {
-            self.sum_qi -= self.qi[slot];
-            self.sum_qlink -= self.qlink[slot];
-            self.sum_qout2 -= self.qout2[slot];
-        } else {
+        if self.filled < self.n {
             self.filled += 1;
         }
         self.h1[slot] = s.h1_cm;
@@ -165,38 +199,19 @@ impl SlopeCheck {
         self.qi[slot] = qi;
         self.qlink[slot] = qlink;
         self.qout2[slot] = qout2;
-        self.sum_qi += qi;
-        self.sum_qlink += qlink;
-        self.sum_qout2 += qout2;
         self.k += 1;
         if self.filled < self.n {
             return self.out;
         }
-        // Oldest sample is at k % n (the slot written next).
-        let start = self.k % self.n;
-        let q = self.quarter;
-        let (mut h1a, mut h1b, mut h2a, mut h2b) = (0.0, 0.0, 0.0, 0.0);
-        for i in 0..q {
-            let a = (start + i) % self.n;
-            let b = (start + self.n - q + i) % self.n;
-            h1a += self.h1[a];
-            h1b += self.h1[b];
-            h2a += self.h2[a];
-            h2b += self.h2[b];
+        // Evaluate every `eval_every` samples (the windows overlap heavily anyway).
+        self.since_eval += 1;
+        if self.since_eval < self.eval_every {
+            return self.out;
         }
-        let inv_q = 1.0 / q as f64;
-        let slope1 = (h1b - h1a) * inv_q / self.span_s;
-        let slope2 = (h2b - h2a) * inv_q / self.span_s;
-        let inv_n = 1.0 / self.n as f64;
-        let q_out = self.sum_qi * inv_n - self.area1 * slope1;
-        let eps1 = q_out - self.sum_qlink * inv_n;
-        let eps12 = if self.single_tank {
-            f64::NAN
-        } else {
-            q_out - (self.sum_qout2 * inv_n + self.area2 * slope2)
-        };
+        self.since_eval = 0;
+        let (eps1, eps12) = self.evaluate();
         if eps1 > self.threshold {
-            self.run += 1;
+            self.run += self.eval_every as u32;
             self.quiet = 0;
             if self.run >= self.persist {
                 self.alarm = true;
@@ -204,7 +219,7 @@ impl SlopeCheck {
         } else {
             self.run = 0;
             if eps1 < 0.5 * self.threshold {
-                self.quiet += 1;
+                self.quiet += self.eval_every;
                 if self.quiet >= self.n {
                     self.alarm = false;
                 }
