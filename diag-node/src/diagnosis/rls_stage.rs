@@ -68,6 +68,7 @@ pub struct RlsStage {
     persist: u32,
     lambda: f64,
     err_var: f64,
+    q_min: f64,
     out: RlsOutput,
 }
 
@@ -113,6 +114,7 @@ impl RlsStage {
             persist: (10.0 / period_s) as u32,
             lambda: t.rls_lambda,
             err_var: cal.noise.flow_sigma_cm3s.powi(2),
+            q_min: 5.0 * cal.rig.pump_gain_cm3s_per_pct,
             out: RlsOutput::default(),
         })
     }
@@ -161,9 +163,10 @@ impl RlsStage {
         let var_q = self.err_var * (x * x * p[(0, 0)] + 2.0 * x * p[(0, 1)] + p[(1, 1)]);
         let ratio = if q_ref.abs() > 1e-6 { q_now / q_ref } else { 1.0 };
         let sigma_ratio = if q_ref.abs() > 1e-6 { var_q.max(0.0).sqrt() / q_ref.abs() } else { 0.0 };
+        // With the pump nearly idle (single tank at rest) the flow says nothing about its gain.
         let off_now = self.since_arm > self.warmup
             && ratio.is_finite()
-            && q_ref.abs() > 1e-6
+            && q_ref.abs() > self.q_min
             && (ratio - 1.0).abs() > self.gain_change
             && (ratio - 1.0).abs() > 4.0 * sigma_ratio;
         if off_now {
