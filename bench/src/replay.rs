@@ -1,23 +1,964 @@
-//! `bench replay`: the diagnosis offline over a recording (being written).
+//! `bench replay`: the diagnosis offline over a recording, with the same code as the live
+//! diag node (a fresh [`DiagNode`]), and the check that a lockstep session replays exactly.
+//!
+//! The recording's frames are split by sender (the `BO_` sender in tank.dbc): the diag
+//! node's own frames (PumpCmd, DiagStatus, DiagEstimate, DiagCounters, DiagHeartbeat) are the
+//! reference and are not fed to the node; every other frame (plant, ground truth, bench) is
+//! delivered in recording order. The order of the lockstep run ([`crate::lockstep`]) is
+//! reproduced: before the frames of time `t` are delivered the node is polled at each of its
+//! wake-ups `w <= t` (at `w` itself, as the lockstep loop does), and after the last frame it
+//! is polled up to the end of the run. A frame whose time is earlier than the one before it
+//! (a live capture's clock stepping back) is delivered at the later time and counted.
+//!
+//! Time base (`start_ns` of the node's timers):
+//! - lockstep recordings (metadata `tankbench.mode = "lockstep"`): 0, as in the run; the
+//!   replay then reproduces every diag frame bit for bit, or it is a bug (exit code 1);
+//! - SocketCAN recordings and candump logs: the time of the log's first frame (any sender).
+//!   A live node's timers started near its first frame, so its frames are matched only
+//!   approximately and the match rate is reported. A candump export of a lockstep session
+//!   starts at 0 (the lockstep run sends its first frames at t = 0), so this rule gives 0
+//!   and the replay is exact again (microsecond timestamps lose nothing on the lockstep's
+//!   millisecond grid).
+//!
+//! The run ends at `start_ns` + the scenario's duration when the time base is 0 (simulated
+//! time), otherwise at the last frame of the recording.
 
-use std::path::PathBuf;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use diag_node::DiagNode;
+use diag_node::diagnosis::Calibration;
+use tankbench_dbc::generic::Database;
+use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, PumpCmd};
+use tankbench_dbc::{CanFrame, Node, TimedFrame};
+
+use crate::candump::CandumpReader;
+use crate::recording::{RecordError, read_session};
+use crate::scenario::{LoadedScenario, Scenario};
+use crate::score::{Scorer, Summary};
+use crate::session::{self, InputError};
 
 /// What to replay.
 #[derive(Clone, Debug)]
 pub struct ReplayOptions {
     /// A session recording (.mcap) or, with `candump`, a candump -L log.
     pub input: PathBuf,
+    /// `input` is a candump -L log.
     pub candump: bool,
     /// Calibration (default: the recording's scenario's, else the bundled one).
     pub calibration: Option<PathBuf>,
     /// Scenario describing the run (default: the one recorded in the MCAP metadata).
     pub scenario: Option<PathBuf>,
-    /// Write the replay's summary.json here.
+    /// Write the replay's summary.json here (a `.json` path, else a directory that gets
+    /// `summary.json`).
     pub out: Option<PathBuf>,
 }
 
-/// Run the replay; prints a report and returns the process exit code.
+/// Where the frames came from, which decides the time base and whether exactness is owed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReplaySource {
+    /// An MCAP session of an in-process lockstep run: simulated time from 0, exact replay.
+    Lockstep,
+    /// An MCAP recording of a SocketCAN bus (`bench run --iface`, `bench record`).
+    SocketCan,
+    /// A candump -L log.
+    Candump,
+}
+
+impl ReplaySource {
+    /// `lockstep`, `socketcan` or `candump`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReplaySource::Lockstep => "lockstep",
+            ReplaySource::SocketCan => "socketcan",
+            ReplaySource::Candump => "candump",
+        }
+    }
+}
+
+/// Messages whose whole `(t_ns, frame)` sequence is compared.
+pub const COMPARED: [&str; 3] = [DiagStatus::NAME, DiagEstimate::NAME, PumpCmd::NAME];
+
+/// The first difference between the recorded and the replayed sequence of one message.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Mismatch {
+    /// 0-based index of the frame in the message's sequence.
+    pub index: u64,
+    /// The recorded frame there (`None`: the recording has fewer frames).
+    pub recorded: Option<TimedFrame>,
+    /// The replayed frame there (`None`: the replay sent fewer frames).
+    pub replayed: Option<TimedFrame>,
+}
+
+/// Recorded versus replayed frames of one diag-node message.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MessageComparison {
+    /// DBC message name.
+    pub name: &'static str,
+    /// Frames in the recording.
+    pub recorded: u64,
+    /// Frames the replayed node sent.
+    pub replayed: u64,
+    /// True when the `(t_ns, frame)` sequences are compared ([`COMPARED`]); else counts only.
+    pub sequence_checked: bool,
+    /// Same index, same time and same bytes.
+    pub exact: u64,
+    /// Same index and same bytes (time ignored).
+    pub same_payload: u64,
+    /// First frame that is not exact.
+    pub first_mismatch: Option<Mismatch>,
+}
+
+impl MessageComparison {
+    /// Both sequences have the same length and (when compared) are identical.
+    pub fn is_exact(&self) -> bool {
+        self.recorded == self.replayed && (!self.sequence_checked || self.exact == self.recorded)
+    }
+}
+
+/// What a replay found.
+#[derive(Clone, Debug)]
+pub struct ReplayReport {
+    /// Where the frames came from.
+    pub source: ReplaySource,
+    /// The node's time base, ns.
+    pub start_ns: u64,
+    /// Where the replay stopped polling, ns.
+    pub end_ns: u64,
+    /// Frames delivered to the node.
+    pub input_frames: u64,
+    /// Input frames whose time went backwards (delivered at the previous frame's time).
+    pub out_of_order_frames: u64,
+    /// Per diag-node message, in tank.dbc order.
+    pub messages: Vec<MessageComparison>,
+    /// The replay scored: input frames and the replayed diag frames.
+    pub summary: Summary,
+    /// A recording cut short (crashed recorder): frames up to its last complete chunk.
+    pub truncated: Option<String>,
+}
+
+impl ReplayReport {
+    /// Every diag-node message replayed exactly (counts, and sequences of [`COMPARED`]).
+    pub fn is_exact(&self) -> bool {
+        self.messages.iter().all(MessageComparison::is_exact)
+    }
+
+    /// The comparison of message `name`.
+    pub fn message(&self, name: &str) -> Option<&MessageComparison> {
+        self.messages.iter().find(|m| m.name == name)
+    }
+}
+
+/// Why a replay could not run to the end.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The node's next wake-up did not move past a poll: replaying on would never end.
+    #[error("{path}: the diag node's wake-up is stuck at {t_ns} ns after a poll (a node bug)")]
+    Stuck {
+        /// The recording.
+        path: PathBuf,
+        /// The wake-up time.
+        t_ns: u64,
+    },
+}
+
+/// One diag-node message followed through the replay.
+struct TrackedMsg {
+    id: u32,
+    extended: bool,
+    /// Frames waiting for their counterpart (the lag between the two sides).
+    recorded_q: VecDeque<TimedFrame>,
+    replayed_q: VecDeque<TimedFrame>,
+    pairs: u64,
+    cmp: MessageComparison,
+}
+
+impl TrackedMsg {
+    fn push_recorded(&mut self, tf: TimedFrame) {
+        self.cmp.recorded += 1;
+        if self.cmp.sequence_checked {
+            self.recorded_q.push_back(tf);
+            self.drain_pairs();
+        }
+    }
+
+    fn push_replayed(&mut self, tf: TimedFrame) {
+        self.cmp.replayed += 1;
+        if self.cmp.sequence_checked {
+            self.replayed_q.push_back(tf);
+            self.drain_pairs();
+        }
+    }
+
+    fn drain_pairs(&mut self) {
+        while !self.recorded_q.is_empty() && !self.replayed_q.is_empty() {
+            let (Some(r), Some(p)) = (self.recorded_q.pop_front(), self.replayed_q.pop_front())
+            else {
+                break;
+            };
+            let same_payload = r.frame == p.frame;
+            if same_payload {
+                self.cmp.same_payload += 1;
+            }
+            if same_payload && r.t_ns == p.t_ns {
+                self.cmp.exact += 1;
+            } else if self.cmp.first_mismatch.is_none() {
+                self.cmp.first_mismatch = Some(Mismatch {
+                    index: self.pairs,
+                    recorded: Some(r),
+                    replayed: Some(p),
+                });
+            }
+            self.pairs += 1;
+        }
+    }
+
+    fn finish(mut self) -> MessageComparison {
+        if self.cmp.first_mismatch.is_none() {
+            let recorded = self.recorded_q.front().copied();
+            let replayed = self.replayed_q.front().copied();
+            if recorded.is_some() || replayed.is_some() {
+                self.cmp.first_mismatch = Some(Mismatch {
+                    index: self.pairs,
+                    recorded,
+                    replayed,
+                });
+            }
+        }
+        self.cmp
+    }
+}
+
+/// What [`Replayer::finish`] returns.
+#[derive(Clone, Debug)]
+pub struct ReplayOutcome {
+    /// Per diag-node message, in tank.dbc order.
+    pub messages: Vec<MessageComparison>,
+    /// The replay scored.
+    pub summary: Summary,
+    /// Frames delivered to the node.
+    pub input_frames: u64,
+    /// Input frames whose time went backwards.
+    pub out_of_order_frames: u64,
+}
+
+/// The replay engine: feed it every frame of a recording in recording order with
+/// [`Replayer::push`], then call [`Replayer::finish`]. Sans-IO like the node it drives, and
+/// constant memory: only the lag between recorded and replayed diag frames is queued.
+pub struct Replayer {
+    node: DiagNode,
+    tx: Vec<CanFrame>,
+    scorer: Scorer,
+    tracked: Vec<TrackedMsg>,
+    last_t_ns: Option<u64>,
+    input_frames: u64,
+    out_of_order: u64,
+    start_ns: u64,
+}
+
+/// True when tank.dbc names the diag node as the message's sender.
+pub fn is_diag_output(meta: &msg::MessageMeta) -> bool {
+    meta.senders.contains(&"DiagNode")
+}
+
+impl Replayer {
+    /// A fresh diag node for `scenario` (bundled DBC bindings) with its timers starting at
+    /// `start_ns`, and a scorer for the scenario's ground truth.
+    pub fn new(
+        scenario: &Scenario,
+        cal: Calibration,
+        start_ns: u64,
+    ) -> Result<Self, diag_node::config::ConfigError> {
+        let node = DiagNode::new(scenario.node_config(), Database::bundled(), cal, start_ns)?;
+        let tracked = msg::MESSAGES
+            .iter()
+            .filter(|m| is_diag_output(m))
+            .map(|m| TrackedMsg {
+                id: m.id,
+                extended: m.extended,
+                recorded_q: VecDeque::new(),
+                replayed_q: VecDeque::new(),
+                pairs: 0,
+                cmp: MessageComparison {
+                    name: m.name,
+                    recorded: 0,
+                    replayed: 0,
+                    sequence_checked: COMPARED.contains(&m.name),
+                    exact: 0,
+                    same_payload: 0,
+                    first_mismatch: None,
+                },
+            })
+            .collect();
+        Ok(Replayer {
+            node,
+            tx: Vec::with_capacity(16),
+            scorer: session::scorer_for(scenario, "replay"),
+            tracked,
+            last_t_ns: None,
+            input_frames: 0,
+            out_of_order: 0,
+            start_ns,
+        })
+    }
+
+    /// The node's time base, ns.
+    pub fn start_ns(&self) -> u64 {
+        self.start_ns
+    }
+
+    /// The node being replayed (its report, counters).
+    pub fn node(&self) -> &DiagNode {
+        &self.node
+    }
+
+    #[inline]
+    fn tracked_index(&self, f: &CanFrame) -> Option<usize> {
+        if f.rtr || f.error {
+            return None;
+        }
+        self.tracked
+            .iter()
+            .position(|t| t.id == f.id && t.extended == f.extended)
+    }
+
+    /// The node's frames sent at `t_ns`: scored, and compared when tracked.
+    #[inline]
+    fn emit(&mut self, t_ns: u64) {
+        for f in self.tx.drain(..) {
+            self.scorer.observe(t_ns, &f);
+            if f.rtr || f.error {
+                continue;
+            }
+            if let Some(t) = self
+                .tracked
+                .iter_mut()
+                .find(|t| t.id == f.id && t.extended == f.extended)
+            {
+                t.push_replayed(TimedFrame { t_ns, frame: f });
+            }
+        }
+    }
+
+    /// Poll the node at each of its wake-ups up to `t_ns` (at the wake-up time itself, as the
+    /// lockstep loop does).
+    fn poll_through(&mut self, t_ns: u64) -> Result<(), u64> {
+        loop {
+            let w = self.node.next_wakeup_ns();
+            if w > t_ns {
+                return Ok(());
+            }
+            self.node.poll(w, &mut self.tx);
+            self.emit(w);
+            if self.node.next_wakeup_ns() <= w {
+                return Err(w);
+            }
+        }
+    }
+
+    /// One frame of the recording, in recording order. A diag-node frame is kept as the
+    /// reference; any other frame is delivered to the node after polling it up to the
+    /// frame's time. `Err(t)`: the node's wake-up got stuck at `t`.
+    pub fn push(&mut self, tf: &TimedFrame) -> Result<(), u64> {
+        if let Some(i) = self.tracked_index(&tf.frame) {
+            self.tracked[i].push_recorded(*tf);
+            return Ok(());
+        }
+        let t = match self.last_t_ns {
+            Some(last) if tf.t_ns < last => {
+                self.out_of_order += 1;
+                last
+            }
+            _ => tf.t_ns,
+        };
+        self.poll_through(t)?;
+        self.last_t_ns = Some(t);
+        self.input_frames += 1;
+        self.scorer.observe(t, &tf.frame);
+        self.node.on_frame(t, &tf.frame, &mut self.tx);
+        self.emit(t);
+        Ok(())
+    }
+
+    /// Poll the node up to `end_ns`, compare, score. `Err(t)`: the wake-up got stuck at `t`.
+    pub fn finish(mut self, end_ns: u64) -> Result<ReplayOutcome, u64> {
+        self.poll_through(end_ns)?;
+        let duration_s = end_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
+        Ok(ReplayOutcome {
+            messages: self.tracked.into_iter().map(TrackedMsg::finish).collect(),
+            summary: self.scorer.finish(duration_s),
+            input_frames: self.input_frames,
+            out_of_order_frames: self.out_of_order,
+        })
+    }
+}
+
+/// The frames of the input, streamed.
+enum Frames {
+    Mcap(Box<crate::recording::FrameStream>),
+    Candump(CandumpReader),
+}
+
+impl Frames {
+    /// The next frame; `Ok(None)` at the end. A truncated MCAP ends the stream with its
+    /// message in `truncated`.
+    fn next_frame(&mut self, truncated: &mut Option<String>) -> anyhow::Result<Option<TimedFrame>> {
+        match self {
+            Frames::Mcap(s) => match s.next() {
+                None => Ok(None),
+                Some(Ok(tf)) => Ok(Some(tf)),
+                Some(Err(e @ RecordError::Truncated { .. })) => {
+                    *truncated = Some(e.to_string());
+                    Ok(None)
+                }
+                Some(Err(e)) => Err(e.into()),
+            },
+            Frames::Candump(r) => match r.next() {
+                None => Ok(None),
+                Some(Ok(rec)) => Ok(Some(rec.frame)),
+                Some(Err(e)) => Err(InputError::Other(e.to_string()).into()),
+            },
+        }
+    }
+}
+
+/// The scenario of a replay: `--scenario`, else the recording's `scenario` metadata.
+fn resolve_scenario(
+    opts: &ReplayOptions,
+    metadata: Option<&std::collections::BTreeMap<String, String>>,
+) -> Result<LoadedScenario, InputError> {
+    if let Some(p) = &opts.scenario {
+        return Ok(Scenario::load(p)?);
+    }
+    let Some(text) = metadata.and_then(|m| m.get("toml")) else {
+        let what = if opts.candump {
+            "a candump log carries no scenario"
+        } else {
+            "the recording has no scenario metadata"
+        };
+        return Err(InputError::Other(format!(
+            "{}: {what}; pass --scenario FILE (the scenario the run used)",
+            opts.input.display()
+        )));
+    };
+    let label = PathBuf::from(format!("{} (recorded scenario)", opts.input.display()));
+    let scenario = Scenario::parse(text, &label)?;
+    // The recorded scenario path, so a relative `[diagnosis] calibration` resolves as in the run.
+    let path = metadata
+        .and_then(|m| m.get("path"))
+        .map(PathBuf::from)
+        .unwrap_or_else(|| opts.input.clone());
+    Ok(LoadedScenario {
+        scenario,
+        text: text.clone(),
+        path,
+    })
+}
+
+/// Run the diagnosis over the recording and compare; see the module docs.
+pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
+    std::fs::metadata(&opts.input).map_err(|source| InputError::Read {
+        path: opts.input.clone(),
+        source,
+    })?;
+    let (source, scenario_meta, mut frames) = if opts.candump {
+        (
+            ReplaySource::Candump,
+            None,
+            Frames::Candump(
+                CandumpReader::open(&opts.input).map_err(|e| InputError::Other(e.to_string()))?,
+            ),
+        )
+    } else {
+        let reader = read_session(&opts.input)?;
+        let lockstep = reader
+            .metadata_record("tankbench")
+            .and_then(|m| m.get("mode"))
+            .is_some_and(|m| m == "lockstep");
+        let source = if lockstep {
+            ReplaySource::Lockstep
+        } else {
+            ReplaySource::SocketCan
+        };
+        (
+            source,
+            reader.metadata_record("scenario").cloned(),
+            Frames::Mcap(Box::new(reader.frames())),
+        )
+    };
+    let ls = resolve_scenario(opts, scenario_meta.as_ref())?;
+    let cal = session::load_calibration(opts.calibration.as_deref(), Some(&ls))?;
+    let mut truncated = None;
+    let first = frames
+        .next_frame(&mut truncated)
+        .with_context(|| format!("reading {}", opts.input.display()))?;
+    let Some(first) = first else {
+        return Err(
+            InputError::Other(format!("{}: no frames to replay", opts.input.display())).into(),
+        );
+    };
+    let start_ns = match source {
+        ReplaySource::Lockstep => 0,
+        ReplaySource::SocketCan | ReplaySource::Candump => first.t_ns,
+    };
+    let mut replayer = Replayer::new(&ls.scenario, cal, start_ns)
+        .with_context(|| format!("building the diag node for {}", ls.path.display()))?;
+    let stuck = |t_ns| ReplayError::Stuck {
+        path: opts.input.clone(),
+        t_ns,
+    };
+    let mut last_t_ns = first.t_ns;
+    replayer.push(&first).map_err(stuck)?;
+    while let Some(tf) = frames
+        .next_frame(&mut truncated)
+        .with_context(|| format!("reading {}", opts.input.display()))?
+    {
+        last_t_ns = last_t_ns.max(tf.t_ns);
+        replayer.push(&tf).map_err(stuck)?;
+    }
+    if let Some(t) = &truncated {
+        tracing::warn!("{t}; replayed the frames before it");
+    }
+    let end_ns = if start_ns == 0 {
+        last_t_ns.max((ls.scenario.duration_s * 1e9).round() as u64)
+    } else {
+        last_t_ns
+    };
+    let outcome = replayer.finish(end_ns).map_err(stuck)?;
+    let mut summary = outcome.summary;
+    summary.mode = format!("replay-{}", source.as_str());
+    Ok(ReplayReport {
+        source,
+        start_ns,
+        end_ns,
+        input_frames: outcome.input_frames,
+        out_of_order_frames: outcome.out_of_order_frames,
+        messages: outcome.messages,
+        summary,
+        truncated,
+    })
+}
+
+/// A frame decoded for a report: `t=12.300000000 s DiagStatus {...}`, or its bytes.
+pub fn describe(tf: Option<&TimedFrame>) -> String {
+    let Some(tf) = tf else {
+        return "(none)".to_owned();
+    };
+    let mut buf = Vec::with_capacity(256);
+    let body = match msg::write_json(&tf.frame, &mut buf) {
+        Ok(name) => format!("{name} {}", String::from_utf8_lossy(&buf)),
+        Err(_) => format!("0x{:X} {:02X?}", tf.frame.id, tf.frame.payload()),
+    };
+    format!(
+        "t={}.{:09} s {body}",
+        tf.t_ns / 1_000_000_000,
+        tf.t_ns % 1_000_000_000
+    )
+}
+
+/// The report's lines (what `bench replay` prints).
+pub fn report_lines(r: &ReplayReport, input: &Path) -> Vec<String> {
+    let mut out = vec![format!(
+        "replay of {} ({}; node time base {} ns; {} input frames{}; {:.1} s)",
+        input.display(),
+        r.source.as_str(),
+        r.start_ns,
+        r.input_frames,
+        if r.out_of_order_frames > 0 {
+            format!(", {} out of order", r.out_of_order_frames)
+        } else {
+            String::new()
+        },
+        r.end_ns.saturating_sub(r.start_ns) as f64 * 1e-9
+    )];
+    if let Some(t) = &r.truncated {
+        out.push(format!("warning: {t}"));
+    }
+    for m in &r.messages {
+        if !m.sequence_checked {
+            out.push(format!(
+                "{}: {} recorded, {} replayed{}",
+                m.name,
+                m.recorded,
+                m.replayed,
+                if m.recorded == m.replayed {
+                    " (same count)"
+                } else {
+                    " (COUNT DIFFERS)"
+                }
+            ));
+        } else if m.is_exact() {
+            out.push(format!(
+                "exact match: {}/{} {} frames",
+                m.exact, m.recorded, m.name
+            ));
+        } else {
+            let pct = |n: u64| {
+                if m.recorded > 0 {
+                    100.0 * n as f64 / m.recorded as f64
+                } else {
+                    0.0
+                }
+            };
+            out.push(format!(
+                "{}: {} recorded, {} replayed; exact (time and bytes) {}/{} ({:.1} %), same bytes at the same index {} ({:.1} %)",
+                m.name,
+                m.recorded,
+                m.replayed,
+                m.exact,
+                m.recorded,
+                pct(m.exact),
+                m.same_payload,
+                pct(m.same_payload)
+            ));
+            if let Some(mm) = &m.first_mismatch {
+                out.push(format!(
+                    "  first mismatch, {} frame #{}: recorded {} / replayed {}",
+                    m.name,
+                    mm.index,
+                    describe(mm.recorded.as_ref()),
+                    describe(mm.replayed.as_ref())
+                ));
+            }
+        }
+    }
+    let s = &r.summary;
+    if s.detections.is_empty() {
+        out.push("detections: none".to_owned());
+    }
+    for d in &s.detections {
+        out.push(format!(
+            "detection: {} at {:.1} s (delay {:.1} s)",
+            d.stage, d.t_s, d.delay_s
+        ));
+    }
+    out.push(format!(
+        "false alarms: {}{}",
+        s.false_alarms.len(),
+        s.false_alarms
+            .iter()
+            .take(5)
+            .map(|f| format!(" {}@{:.1}s", f.stage, f.t_s))
+            .collect::<String>()
+    ));
+    out.push(format!(
+        "final: state {}, isolated {}, degree {}, leak {:.5} cm^2 (true {:.5}), leak flow {:.3} cm^3/s (true {:.3})",
+        s.estimate.state,
+        s.estimate.isolated_fault,
+        s.estimate.degree,
+        s.estimate.leak_area_cm2,
+        s.estimate.true_leak_area_cm2,
+        s.estimate.leak_flow_cm3s,
+        s.estimate.true_leak_flow_cm3s
+    ));
+    out
+}
+
+/// Where `--out` puts summary.json: a `.json` path as is, else `DIR/summary.json`.
+fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
+    if out.extension().is_some_and(|e| e == "json") {
+        if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        Ok(out.to_path_buf())
+    } else {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        Ok(out.join("summary.json"))
+    }
+}
+
+/// Run the replay; prints a report and returns the process exit code: 1 when a lockstep
+/// session does not replay exactly (a bug), else 0.
 pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode> {
-    let _ = opts;
-    anyhow::bail!("bench replay: being written")
+    let report = replay(opts)?;
+    for l in report_lines(&report, &opts.input) {
+        println!("{l}");
+    }
+    if let Some(out) = &opts.out {
+        let path = summary_path(out)?;
+        session::write_summary(&path, &report.summary)?;
+        println!("summary: {}", path.display());
+    }
+    if report.source == ReplaySource::Lockstep && !report.is_exact() {
+        eprintln!(
+            "error: {}: the lockstep session did not replay exactly (a determinism bug, or a different calibration: pass the run's --calibration)",
+            opts.input.display()
+        );
+        return Ok(ExitCode::from(1));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::OnceLock;
+
+    const PI_LEAK_300S: &str = r#"
+name = "replay-pi-leak"
+duration_s = 300
+seed = 11
+
+[controller]
+kind = "pi"
+setpoint_cm = 30
+
+[[fault]]
+kind = "leak"
+at_s = 150
+area_cm2 = 0.02
+"#;
+
+    fn unique_dir(tag: &str) -> PathBuf {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static N: AtomicU32 = AtomicU32::new(0);
+        let d = std::env::temp_dir().join(format!(
+            "tankbench-replay-{}-{}-{tag}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    struct Session {
+        dir: PathBuf,
+        scenario: PathBuf,
+        mcap: PathBuf,
+        summary: Summary,
+    }
+
+    /// One recorded 300 s PI session with a leak at 150 s, shared by the tests.
+    fn session() -> &'static Session {
+        static S: OnceLock<Session> = OnceLock::new();
+        S.get_or_init(|| {
+            let dir = unique_dir("session");
+            let scenario = dir.join("pi-leak-300.toml");
+            std::fs::write(&scenario, PI_LEAK_300S).unwrap();
+            let ls = Scenario::load(&scenario).unwrap();
+            let cal = session::load_calibration(None, Some(&ls)).unwrap();
+            let summary = session::run_lockstep_session(
+                &ls,
+                session::LockstepOptions {
+                    out_dir: &dir,
+                    calibration: cal,
+                    progress: false,
+                },
+            )
+            .unwrap();
+            Session {
+                mcap: dir.join("session.mcap"),
+                dir,
+                scenario,
+                summary,
+            }
+        })
+    }
+
+    fn opts(input: &Path) -> ReplayOptions {
+        ReplayOptions {
+            input: input.to_path_buf(),
+            candump: false,
+            calibration: None,
+            scenario: None,
+            out: None,
+        }
+    }
+
+    fn assert_exact(r: &ReplayReport) {
+        for m in &r.messages {
+            assert!(m.is_exact(), "{m:?}");
+            assert!(m.recorded > 0, "{m:?}");
+        }
+        // 300 s at 100 ms, from t = 0 to t = 300 s inclusive.
+        let st = r.message(DiagStatus::NAME).unwrap();
+        assert_eq!(st.recorded, 3001);
+        assert_eq!(st.exact, 3001);
+        assert_eq!(
+            r.message(DiagEstimate::NAME).unwrap().exact,
+            r.message(DiagEstimate::NAME).unwrap().recorded
+        );
+        assert_eq!(
+            r.message(PumpCmd::NAME).unwrap().exact,
+            r.message(PumpCmd::NAME).unwrap().recorded
+        );
+    }
+
+    #[test]
+    fn lockstep_session_replays_every_diag_status_frame_exactly() {
+        let s = session();
+        let r = replay(&opts(&s.mcap)).unwrap();
+        assert_eq!(r.source, ReplaySource::Lockstep);
+        assert_eq!(r.start_ns, 0);
+        assert_eq!(r.end_ns, 300_000_000_000);
+        assert!(r.truncated.is_none());
+        assert_eq!(r.out_of_order_frames, 0);
+        assert_exact(&r);
+        assert!(r.is_exact());
+        let lines = report_lines(&r, &s.mcap);
+        assert!(
+            lines
+                .iter()
+                .any(|l| l == "exact match: 3001/3001 DiagStatus frames"),
+            "{lines:#?}"
+        );
+    }
+
+    #[test]
+    fn replayed_scoring_finds_the_recorded_detections_and_estimate() {
+        let s = session();
+        let r = replay(&opts(&s.mcap)).unwrap();
+        assert!(
+            !s.summary.detections.is_empty(),
+            "the 0.02 cm^2 leak is detected in the run"
+        );
+        assert_eq!(r.summary.detections, s.summary.detections);
+        assert_eq!(r.summary.false_alarms, s.summary.false_alarms);
+        assert_eq!(r.summary.estimate, s.summary.estimate);
+        assert_eq!(r.summary.faults, s.summary.faults);
+        assert_eq!(r.summary.mode, "replay-lockstep");
+    }
+
+    #[test]
+    fn candump_export_of_the_session_replays_exactly_from_time_base_zero() {
+        let s = session();
+        let log = s.dir.join("session.log");
+        let n = crate::candump::export_candump(&s.mcap, Some(&log), None).unwrap();
+        assert!(n > 10_000, "{n} frames");
+        let mut o = opts(&log);
+        o.candump = true;
+        o.scenario = Some(s.scenario.clone());
+        let r = replay(&o).unwrap();
+        assert_eq!(r.source, ReplaySource::Candump);
+        assert_eq!(r.start_ns, 0, "the lockstep run's first frame is at t = 0");
+        assert_exact(&r);
+        assert_eq!(r.summary.detections, s.summary.detections);
+    }
+
+    #[test]
+    fn summary_json_is_written_where_out_says() {
+        let s = session();
+        let dir = unique_dir("out");
+        let mut o = opts(&s.mcap);
+        o.out = Some(dir.join("sub"));
+        assert_eq!(run_replay(&o).unwrap(), ExitCode::SUCCESS);
+        let text = std::fs::read_to_string(dir.join("sub/summary.json")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["mode"], "replay-lockstep");
+        assert_eq!(v["scenario"], "replay-pi-leak");
+        o.out = Some(dir.join("r.json"));
+        run_replay(&o).unwrap();
+        assert!(dir.join("r.json").is_file());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn replay_with_another_scenario_reports_the_first_mismatch_and_exits_1() {
+        let s = session();
+        let dir = unique_dir("other");
+        let other = dir.join("other.toml");
+        std::fs::write(
+            &other,
+            PI_LEAK_300S.replace("setpoint_cm = 30", "setpoint_cm = 25"),
+        )
+        .unwrap();
+        let mut o = opts(&s.mcap);
+        o.scenario = Some(other);
+        let r = replay(&o).unwrap();
+        assert!(!r.is_exact());
+        let pump = r.message(PumpCmd::NAME).unwrap();
+        let mm = pump
+            .first_mismatch
+            .as_ref()
+            .expect("a different setpoint changes the pump commands");
+        assert_ne!(mm.recorded, mm.replayed);
+        let lines = report_lines(&r, &s.mcap).join("\n");
+        assert!(lines.contains("first mismatch, PumpCmd frame #"), "{lines}");
+        assert!(lines.contains("recorded t="), "{lines}");
+        assert_eq!(run_replay(&o).unwrap(), ExitCode::from(1));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn recording_without_scenario_needs_scenario_flag_and_names_the_file() {
+        use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+        let dir = unique_dir("noscenario");
+        let mcap = dir.join("bare.mcap");
+        let mut rec = SessionRecorder::create(
+            &mcap,
+            RecorderOptions::new(RecordingMode::SocketCan, "vcan0"),
+        )
+        .unwrap();
+        rec.record(5_000_000_000, &CanFrame::new(0x100, &[0; 8]))
+            .unwrap();
+        rec.finish().unwrap();
+        let err = replay(&opts(&mcap)).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains(&mcap.display().to_string()), "{msg}");
+        assert!(msg.contains("pass --scenario"), "{msg}");
+        assert!(
+            err.chain().any(|c| c.is::<InputError>()),
+            "exit code 2: {msg}"
+        );
+
+        let log = dir.join("bare.log");
+        std::fs::write(&log, "(5.000000) vcan0 100#0000000000000000\n").unwrap();
+        let mut o = opts(&log);
+        o.candump = true;
+        let msg = format!("{:#}", replay(&o).unwrap_err());
+        assert!(
+            msg.contains("bare.log") && msg.contains("pass --scenario"),
+            "{msg}"
+        );
+
+        // A malformed candump log is an input error naming file:line.
+        std::fs::write(&log, "(5.000000) vcan0 100##0\n").unwrap();
+        o.scenario = Some(session().scenario.clone());
+        let err = replay(&o).unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("bare.log:1:") && msg.contains("CAN FD"),
+            "{msg}"
+        );
+        assert!(err.chain().any(|c| c.is::<InputError>()), "{msg}");
+        let msg = format!(
+            "{:#}",
+            replay(&opts(&dir.join("missing.mcap"))).unwrap_err()
+        );
+        assert!(msg.contains("missing.mcap"), "{msg}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn socketcan_recording_replays_from_its_first_frame_time() {
+        // A live-style recording: epoch timestamps; the node's timers start at the first frame.
+        let s = session();
+        let dir = unique_dir("live");
+        let live = dir.join("live.mcap");
+        let t0 = 1_700_000_000_000_000_000u64;
+        {
+            use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+            let mut rec = SessionRecorder::create(
+                &live,
+                RecorderOptions::new(RecordingMode::SocketCan, "vcan0"),
+            )
+            .unwrap();
+            for tf in crate::recording::read_frames_streaming(&s.mcap) {
+                let tf = tf.unwrap();
+                rec.record(t0 + tf.t_ns, &tf.frame).unwrap();
+            }
+            rec.finish().unwrap();
+        }
+        let mut o = opts(&live);
+        o.scenario = Some(s.scenario.clone());
+        let r = replay(&o).unwrap();
+        assert_eq!(r.source, ReplaySource::SocketCan);
+        assert_eq!(r.start_ns, t0);
+        // Shifted by a constant, the same node produces the same frames at shifted times.
+        assert!(r.is_exact(), "{:#?}", r.messages);
+        assert_eq!(run_replay(&o).unwrap(), ExitCode::SUCCESS);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
