@@ -557,6 +557,27 @@ fn any_delay(s: &Summary) -> Option<f64> {
     min_delay(s, STAGE_ROWS[..9].iter().copied())
 }
 
+/// A row of the detection table.
+#[derive(Clone, Copy)]
+enum DetRow {
+    /// One stage flag or state.
+    Stage(&'static str),
+    /// Reached leak_detected or beyond.
+    Reached,
+    /// The first of the stages and leak states.
+    Any,
+}
+
+impl DetRow {
+    fn delay(self, s: &Summary) -> Option<f64> {
+        match self {
+            DetRow::Stage(st) => delay(s, st),
+            DetRow::Reached => reached_detected(s),
+            DetRow::Any => any_delay(s),
+        }
+    }
+}
+
 fn false_alarms_of(s: &Summary, stage: &str) -> usize {
     s.false_alarms.iter().filter(|f| f.stage == stage).count()
 }
@@ -912,7 +933,8 @@ fn markdown(
     );
     let _ = writeln!(
         md,
-        "- Leak-free: {} h per controller in runs of ≤ {} h.",
+        "- Leak-free: {} h per controller in runs of ≤ {} h. Every run starts from empty tanks: the fill transient \
+         is part of the leak-free time.",
         opts.leak_free_hours,
         plan.leak_free_run_s / 3600.0
     );
@@ -1069,26 +1091,17 @@ fn markdown(
             .join(" / ")
     );
     header(&mut md, "stage", names);
-    type Pick = fn(&Summary) -> Option<f64>;
-    let mut det_rows: Vec<(String, Box<dyn Fn(&Summary) -> Option<f64>>)> = STAGE_ROWS
+    let mut det_rows: Vec<(String, DetRow)> = STAGE_ROWS
         .iter()
-        .map(|&st| {
-            (
-                st.to_string(),
-                Box::new(move |s: &Summary| delay(s, st)) as Box<dyn Fn(&Summary) -> Option<f64>>,
-            )
-        })
+        .map(|&st| (st.to_string(), DetRow::Stage(st)))
         .collect();
-    det_rows.push((
-        "**reached leak_detected**".into(),
-        Box::new(reached_detected as Pick),
-    ));
-    det_rows.push(("**any**".into(), Box::new(any_delay as Pick)));
-    for (label, pick) in &det_rows {
+    det_rows.push(("**reached leak_detected**".into(), DetRow::Reached));
+    det_rows.push(("**any**".into(), DetRow::Any));
+    for (label, which) in &det_rows {
         let cells = (0..n_ctrl).map(|i| {
             let d: Vec<f64> = cols.leak[i]
                 .iter()
-                .filter_map(|r| pick(&r.summary))
+                .filter_map(|r| which.delay(&r.summary))
                 .collect();
             match pct_of(d.len(), cols.leak[i].len()) {
                 None => "–".into(),
@@ -1173,6 +1186,34 @@ fn markdown(
         &mut md,
         "runs with any false alarm",
         cells.collect::<Vec<_>>(),
+    );
+    // The fault runs before their onset: more fault-free time, scored the same way.
+    let pre = |i: usize, count: &dyn Fn(&Summary) -> usize| -> String {
+        let mine: Vec<&RunResult> = runs
+            .iter()
+            .filter(|r| r.spec.controller == plan.controllers[i] && r.spec.onset_s.is_some())
+            .collect();
+        let h: f64 = mine.iter().filter_map(|r| r.spec.onset_s).sum::<f64>() / 3600.0;
+        let n: usize = mine.iter().map(|r| count(&r.summary)).sum();
+        if h > 0.0 {
+            format!("{:.2} ({n} in {h:.1} h)", n as f64 / h)
+        } else {
+            "–".into()
+        }
+    };
+    row(
+        &mut md,
+        "fault runs before the onset: declared",
+        (0..n_ctrl)
+            .map(|i| pre(i, &declared_false_alarms))
+            .collect::<Vec<_>>(),
+    );
+    row(
+        &mut md,
+        "fault runs before the onset: any",
+        (0..n_ctrl)
+            .map(|i| pre(i, &|s: &Summary| s.false_alarms.len()))
+            .collect::<Vec<_>>(),
     );
     md.push('\n');
 
