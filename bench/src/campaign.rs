@@ -1674,4 +1674,138 @@ mod tests {
         let _ = std::fs::remove_dir_all(&d1);
         let _ = std::fs::remove_dir_all(&d2);
     }
+
+    fn detection(stage: &str, delay_s: f64) -> crate::score::Detection {
+        crate::score::Detection {
+            stage: stage.into(),
+            t_s: 700.0 + delay_s,
+            delay_s,
+        }
+    }
+
+    fn false_alarm(stage: &str) -> crate::score::FalseAlarm {
+        crate::score::FalseAlarm {
+            stage: stage.into(),
+            t_s: 100.0,
+        }
+    }
+
+    /// Hand-built summaries with known outcomes: the table must say exactly what they hold.
+    #[test]
+    fn table_cells_follow_hand_built_summaries() {
+        let plan = CampaignPlan {
+            controllers: vec![ControllerKind::Pi],
+            leak_pcts: vec![10.0, 45.0],
+            other_faults: vec![(FaultKind::Pump, 0.85)],
+            progress: false,
+            ..CampaignPlan::default()
+        };
+        let specs = plan_runs(&plan, 1, 2.0).unwrap();
+        assert_eq!(specs.len(), 4);
+        let cal = Calibration::bundled();
+        let runs: Vec<RunResult> = specs
+            .into_iter()
+            .map(|spec| {
+                let mut s = Summary::default();
+                match (spec.kind, spec.leak_pct) {
+                    // 10 %: the fusion jumped to leak_isolated_sized (no leak_detected edge).
+                    (RunKind::Fault(FaultKind::Leak), Some(p)) if p == 10.0 => {
+                        s.detections = vec![
+                            detection("slope", 5.0),
+                            detection("leak_isolated_sized", 30.0),
+                        ];
+                        s.estimate.leak_area_cm2 = 1.05 * spec.magnitude;
+                        s.estimate.degree = "medium".into();
+                        s.estimate.isolated_fault = "tank_leak".into();
+                    }
+                    // 45 %: detected at 2 s, area 20 % off, degree wrong.
+                    (RunKind::Fault(FaultKind::Leak), _) => {
+                        s.detections =
+                            vec![detection("cusum", 2.0), detection("leak_detected", 2.0)];
+                        s.estimate.leak_area_cm2 = 1.2 * spec.magnitude;
+                        s.estimate.degree = "large".into();
+                        s.estimate.isolated_fault = "tank_leak".into();
+                    }
+                    (RunKind::LeakFree, _) => {
+                        s.false_alarms = vec![false_alarm("ekf"), false_alarm("other_fault")];
+                        s.estimate.isolated_fault = "pump".into();
+                    }
+                    _ => s.estimate.isolated_fault = "level_sensor".into(),
+                }
+                RunResult { spec, summary: s }
+            })
+            .collect();
+        let opts = tiny_opts(Path::new("unused"));
+        let md = markdown(
+            &plan,
+            &CampaignOptions {
+                leak_free_hours: 2.0,
+                ..opts
+            },
+            &cal,
+            &runs,
+            1.0,
+            1,
+        )
+        .unwrap();
+        let line = |start: &str| -> String {
+            md.lines()
+                .find(|l| l.starts_with(start))
+                .unwrap_or_else(|| panic!("no row {start:?} in\n{md}"))
+                .to_string()
+        };
+        assert!(
+            line("| 0 declared false alarms")
+                .contains("**MISS** 1 in 2.0 h, 1 over (all edges: 2)"),
+            "{md}"
+        );
+        assert!(line("| every leak").contains("PASS 100.0 % (2/2)"), "{md}");
+        // Nearest-rank p95 of {2, 30} is 30.
+        assert!(
+            line("| p95 delay").contains("PASS 30.0 s (30.0 s to spare)"),
+            "{md}"
+        );
+        assert!(
+            line("| leak area within 10 %")
+                .contains("**MISS** 50.0 % within 10 % (1/2), 50.0 pts short"),
+            "{md}"
+        );
+        assert!(
+            line("| degree right ≥ 95 %").contains("**MISS** 50.0 % (1/2), 45.0 pts short"),
+            "{md}"
+        );
+        assert!(
+            line("| isolation ≥ 95 %: leak").contains("PASS 100.0 % (2/2)"),
+            "{md}"
+        );
+        assert!(
+            line("| isolation ≥ 95 %: pump").contains("**MISS** 0.0 % (0/1)"),
+            "{md}"
+        );
+        assert!(
+            line("| **reached leak_detected**").contains("100 %, 16.0 / 30.0"),
+            "{md}"
+        );
+        assert!(
+            line("| leak_detected |").contains("50 %, 2.0 / 2.0"),
+            "{md}"
+        );
+        // The detection table has its ekf row first (0 %), then the false-alarm table's.
+        assert!(md.lines().any(|l| l == "| ekf | 0.50 (1) |"), "{md}");
+        assert_eq!(line("| pump |"), "| pump | 0 | 0 | **0** | 1 | 0 | 0 |");
+        assert_eq!(
+            line("| leak_free |"),
+            "| leak_free | **0** | 0 | 1 | 0 | 0 | 0 |"
+        );
+        let csv = csv_table(&runs, &cal);
+        let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+        let col = |name: &str| rows[0].iter().position(|h| *h == name).unwrap();
+        assert_eq!(rows.len(), 5);
+        assert_eq!(rows[1][col("delay_reached_leak_detected_s")], "30");
+        assert_eq!(rows[1][col("delay_leak_detected_s")], "");
+        assert_eq!(rows[1][col("true_degree")], "medium");
+        assert_eq!(rows[2][col("degree_right")], "false");
+        assert_eq!(rows[3][col("false_alarms_declared")], "1");
+        assert_eq!(rows[4][col("isolation_right")], "false");
+    }
 }
