@@ -1709,7 +1709,7 @@ mod tests {
                 let mut s = Summary::default();
                 match (spec.kind, spec.leak_pct) {
                     // 10 %: the fusion jumped to leak_isolated_sized (no leak_detected edge).
-                    (RunKind::Fault(FaultKind::Leak), Some(p)) if p == 10.0 => {
+                    (RunKind::Fault(FaultKind::Leak), Some(10.0)) => {
                         s.detections = vec![
                             detection("slope", 5.0),
                             detection("leak_isolated_sized", 30.0),
