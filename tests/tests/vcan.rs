@@ -1,0 +1,678 @@
+//! End-to-end tests on a real SocketCAN bus (vcan0), with the nodes as separate processes and
+//! the can-utils / python-can tools beside them. Each test returns early with "skipped: needs
+//! vcan0 (TANKBENCH_VCAN=1)" unless `TANKBENCH_VCAN=1` (set by `tests/vcan/run` in the guest).
+//!
+//! The tests share vcan0, so they run one at a time (a process-wide lock). The pace is
+//! `TANKBENCH_VCAN_SPEED` times real time (default 5; the guest is TCG-emulated and at 10 the
+//! debug-built nodes fall behind: about 40 % of the sensor frames are sent).
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use tankbench::recording::read_session;
+use tankbench_dbc::CanFrame;
+use tankbench_dbc::msg::{DiagStatus, PlantHeartbeat, PumpCmd, TruthState};
+use tankbench_tests::{
+    Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap, read_summary,
+    signal, skip_without_vcan, spawn_captured, write_scenario, ws_path,
+};
+
+const IFACE: &str = "vcan0";
+const SIGINT: i32 = 2;
+const SIGTERM: i32 = 15;
+
+static BUS: Mutex<()> = Mutex::new(());
+
+/// Exclusive use of vcan0 for one test.
+fn bus_lock() -> MutexGuard<'static, ()> {
+    BUS.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn speed() -> f64 {
+    std::env::var("TANKBENCH_VCAN_SPEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|s: &f64| *s > 0.0)
+        .unwrap_or(5.0)
+}
+
+/// Wall time of `bench_s` bench seconds at [`speed`].
+fn wall(bench_s: f64) -> Duration {
+    Duration::from_secs_f64(bench_s / speed())
+}
+
+/// CAN receivers registered on `iface` (from /proc/net/can/rcvlist_all), if readable.
+fn receivers(iface: &str) -> Option<usize> {
+    let text = std::fs::read_to_string("/proc/net/can/rcvlist_all").ok()?;
+    Some(
+        text.lines()
+            .filter(|l| l.split_whitespace().next() == Some(iface))
+            .count(),
+    )
+}
+
+/// Waits until a receiver beyond the `before` ones is registered on `iface` (so a frame sent
+/// now cannot be missed); without procfs, waits one second.
+fn wait_for_receiver(iface: &str, before: Option<usize>, what: &str) {
+    let Some(before) = before else {
+        std::thread::sleep(Duration::from_secs(1));
+        return;
+    };
+    let t0 = Instant::now();
+    while receivers(iface).unwrap_or(0) <= before {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "{what} did not open {iface} within 30 s"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Starts `bench record --iface vcan0 --out PATH` and waits until it listens.
+fn start_record(path: &Path) -> Running {
+    let before = receivers(IFACE);
+    let mut c = command("bench");
+    c.args(["record", "--iface", IFACE, "--out"]).arg(path);
+    let r = spawn_captured(&mut c).expect("start bench record");
+    wait_for_receiver(IFACE, before, "bench record");
+    r
+}
+
+/// SIGINT to `bench record`, then its output (it must finalize and exit 0).
+fn stop_record(r: Running) {
+    signal(&r.child, SIGINT);
+    r.wait(Duration::from_secs(60))
+        .expect("bench record exits after SIGINT")
+        .assert_success("bench record (SIGINT)");
+}
+
+fn start_plant(extra: &[&str]) -> Running {
+    let before = receivers(IFACE);
+    let mut c = command("plant-emulator");
+    c.args(["--iface", IFACE, "--speed", &speed().to_string()])
+        .args(extra);
+    let r = spawn_captured(&mut c).expect("start plant-emulator");
+    wait_for_receiver(IFACE, before, "plant-emulator");
+    r
+}
+
+fn start_diag(extra: &[&str]) -> Running {
+    let before = receivers(IFACE);
+    let mut c = command("diag-node");
+    c.args([
+        "--iface",
+        IFACE,
+        "--speed",
+        &speed().to_string(),
+        "--controller",
+        "pi",
+        "--setpoint-cm",
+        "30",
+    ])
+    .args(extra);
+    let r = spawn_captured(&mut c).expect("start diag-node");
+    wait_for_receiver(IFACE, before, "diag-node");
+    r
+}
+
+/// Stops a node we started (SIGTERM, then SIGKILL after 10 s) and ignores its status.
+fn stop(r: Running) {
+    signal(&r.child, SIGTERM);
+    let _ = r.wait(Duration::from_secs(10));
+}
+
+fn scenario_text(name: &str, ctrl: &str, duration_s: u32, fault: &str) -> String {
+    format!(
+        "name = \"{name}\"\nduration_s = {duration_s}\nseed = 5\n\n[controller]\nkind = \"{ctrl}\"\nsetpoint_cm = 30\n{fault}"
+    )
+}
+
+/// `bench run SCENARIO --iface vcan0 --speed S` with a generous timeout.
+fn run_on_vcan(scenario: &Path, out: &Path, duration_s: f64) -> tankbench_tests::Output {
+    let speed_s = speed().to_string();
+    let o = bench_run(
+        scenario,
+        out,
+        &["--iface", IFACE, "--speed", &speed_s],
+        wall(duration_s) * 3 + Duration::from_secs(60),
+    );
+    o.assert_success(&format!("bench run {} --iface vcan0", scenario.display()));
+    o
+}
+
+#[test]
+fn vcan_each_controller_holds_the_setpoint() {
+    if skip_without_vcan("vcan_each_controller_holds_the_setpoint") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-ctrl");
+    let mut failures = Vec::new();
+    for (ctrl, max_err_cm) in [("onoff", 2.5), ("p", 1.0), ("pi", 1.0), ("pid", 1.0)] {
+        let sc = write_scenario(
+            &tmp,
+            &format!("{ctrl}.toml"),
+            &scenario_text(ctrl, ctrl, 150, ""),
+        );
+        let out = tmp.join(ctrl);
+        let o = run_on_vcan(&sc, &out, 150.0);
+        let s = read_summary(&out);
+        println!(
+            "{ctrl}: {} ({:.1} s wall)",
+            o.stdout.trim(),
+            o.wall.as_secs_f64()
+        );
+        if s["mode"] != "socketcan" {
+            failures.push(format!("{ctrl}: mode {}", s["mode"]));
+        }
+        let settled = s["control"]["settled_at_s"].as_f64();
+        if !settled.is_some_and(|t| t < 120.0) {
+            failures.push(format!("{ctrl}: settled_at_s {settled:?}"));
+        }
+        let e = s["control"]["max_abs_error_cm"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        if e.is_nan() || e >= max_err_cm {
+            failures.push(format!("{ctrl}: max |e| after settling {e} cm"));
+        }
+        for (name, c) in s["frames"].as_object().expect("frames") {
+            let sent = c["sent"].as_u64().unwrap_or(0);
+            let rec = c["recorded"].as_u64().unwrap_or(0);
+            if sent != rec {
+                println!("{ctrl}: {name}: sent {sent}, recorded {rec}");
+            }
+            // The nodes may send a frame or two after the bench stopped recording.
+            if sent.abs_diff(rec) > 2 || rec == 0 {
+                failures.push(format!("{ctrl}: {name}: sent {sent}, recorded {rec}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn vcan_leak_injected_mid_run_is_detected_and_sized() {
+    if skip_without_vcan("vcan_leak_injected_mid_run_is_detected_and_sized") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-leak");
+    let sc = write_scenario(
+        &tmp,
+        "leak.toml",
+        &scenario_text(
+            "vcan-leak",
+            "pi",
+            400,
+            "\n[[fault]]\nkind = \"leak\"\nat_s = 200\narea_cm2 = 0.01\n",
+        ),
+    );
+    let out = tmp.join("out");
+    let o = run_on_vcan(&sc, &out, 400.0);
+    println!("{} ({:.1} s wall)", o.stdout.trim(), o.wall.as_secs_f64());
+    let s = read_summary(&out);
+    let det = s["detections"].as_array().expect("detections");
+    assert!(
+        det.iter().any(|d| d["stage"] == "leak_detected"),
+        "no leak_detected: {det:?}"
+    );
+    let area = s["estimate"]["leak_area_cm2"].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        (area - 0.01).abs() <= 0.25 * 0.01,
+        "estimated leak area {area} cm2, true 0.01 (25 % allowed); estimate {}",
+        s["estimate"]
+    );
+}
+
+/// Parses `candump -L` lines into (id, data).
+fn parse_candump(text: &str) -> Vec<(u32, Vec<u8>)> {
+    text.lines()
+        .filter_map(|l| {
+            let frame = l.split_whitespace().nth(2)?;
+            let (id, data) = frame.split_once('#')?;
+            let id = u32::from_str_radix(id, 16).ok()?;
+            let bytes = (0..data.len() / 2)
+                .map(|i| u8::from_str_radix(&data[2 * i..2 * i + 2], 16))
+                .collect::<Result<Vec<_>, _>>()
+                .ok()?;
+            Some((id, bytes))
+        })
+        .collect()
+}
+
+fn raw_id_data(frames: &[(u64, CanFrame)]) -> Vec<(u32, Vec<u8>)> {
+    frames
+        .iter()
+        .map(|(_, f)| (f.id, f.payload().to_vec()))
+        .collect()
+}
+
+#[test]
+fn vcan_candump_sees_the_same_frames_as_the_recording() {
+    if skip_without_vcan("vcan_candump_sees_the_same_frames_as_the_recording") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-candump");
+    let dump_path = tmp.join("candump.log");
+    let dump_file = std::fs::File::create(&dump_path).expect("candump.log");
+    let before = receivers(IFACE);
+    let mut dump = Command::new("candump")
+        .args(["-L", IFACE])
+        .stdin(Stdio::null())
+        .stdout(dump_file)
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("candump (apt-get install can-utils)");
+    wait_for_receiver(IFACE, before, "candump");
+    let sc = write_scenario(&tmp, "pi.toml", &scenario_text("candump", "pi", 60, ""));
+    let out = tmp.join("out");
+    let run = std::panic::catch_unwind(|| run_on_vcan(&sc, &out, 60.0));
+    let _ = Command::new("kill")
+        .arg("-INT")
+        .arg(dump.id().to_string())
+        .status();
+    let _ = dump.wait();
+    run.unwrap_or_else(|e| std::panic::resume_unwind(e));
+
+    let dumped = parse_candump(&std::fs::read_to_string(&dump_path).expect("candump.log"));
+    let mcap = read_mcap(&out.join("session.mcap")).expect("session.mcap");
+    let recorded = raw_id_data(&raw_frames(&mcap.messages));
+    assert!(
+        recorded.len() > 200,
+        "only {} frames recorded",
+        recorded.len()
+    );
+    // Align on the first common frame (either may have started first), then require equality
+    // over the overlap.
+    let mut best = None;
+    'outer: for (i, d) in dumped.iter().enumerate().take(200) {
+        for (j, r) in recorded.iter().enumerate().take(200) {
+            if d == r {
+                best = Some((i, j));
+                break 'outer;
+            }
+        }
+    }
+    let (i, j) = best.expect("candump and the recording share no frame among their first 200");
+    let n = (dumped.len() - i).min(recorded.len() - j);
+    for k in 0..n {
+        assert_eq!(
+            dumped[i + k],
+            recorded[j + k],
+            "frame {k} of the overlap (candump line {}, recording frame {}) differs",
+            i + k + 1,
+            j + k
+        );
+    }
+    assert!(
+        n as f64 >= 0.98 * recorded.len() as f64,
+        "overlap {n} frames of {} recorded / {} dumped",
+        recorded.len(),
+        dumped.len()
+    );
+    println!(
+        "candump {} frames, recording {}, overlap {n} (offsets {i}, {j})",
+        dumped.len(),
+        recorded.len()
+    );
+}
+
+#[test]
+fn vcan_garbage_frames_are_counted_and_the_loop_holds() {
+    if skip_without_vcan("vcan_garbage_frames_are_counted_and_the_loop_holds") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-garbage");
+    let sc = write_scenario(&tmp, "pi.toml", &scenario_text("garbage", "pi", 150, ""));
+    let out = tmp.join("out");
+    let speed_s = speed().to_string();
+    let mut c = command("bench");
+    c.arg("run")
+        .arg(&sc)
+        .arg("--out")
+        .arg(&out)
+        .args(["--iface", IFACE, "--speed", &speed_s]);
+    let before = receivers(IFACE);
+    let run = spawn_captured(&mut c).expect("bench run");
+    wait_for_receiver(IFACE, before, "bench run");
+    std::thread::sleep(wall(20.0));
+    let garbage = [
+        "7FF#00",
+        "100#01",
+        "101#DEADBEEF00",
+        "123#DEADBEEF",
+        "200#",
+        "7FF#0102030405060708",
+    ];
+    for _ in 0..3 {
+        for g in garbage {
+            let st = Command::new("cansend")
+                .args([IFACE, g])
+                .status()
+                .expect("cansend");
+            assert!(st.success(), "cansend {IFACE} {g}: {st}");
+        }
+        std::thread::sleep(wall(5.0));
+    }
+    let o = run
+        .wait(wall(150.0) * 3 + Duration::from_secs(60))
+        .expect("bench run ends");
+    o.assert_success("bench run with garbage");
+    let s = read_summary(&out);
+    println!("{}", s["frames"]);
+    println!("diag_counters {}", s["diag_counters"]);
+    let unknown = s["frames"]["unknown_0x7FF"]["recorded"].as_u64();
+    assert_eq!(unknown, Some(6), "frames.unknown_0x7FF: {}", s["frames"]);
+    assert!(
+        s["diag_counters"]["unknown_id_frames"]
+            .as_u64()
+            .is_some_and(|n| n > 0),
+        "diag_counters {}",
+        s["diag_counters"]
+    );
+    assert!(
+        s["diag_counters"]["bad_dlc_frames"]
+            .as_u64()
+            .is_some_and(|n| n > 0),
+        "diag_counters {}",
+        s["diag_counters"]
+    );
+    assert!(
+        s["control"]["settled_at_s"].as_f64().is_some(),
+        "control {}",
+        s["control"]
+    );
+    let e = s["control"]["max_abs_error_cm"]
+        .as_f64()
+        .unwrap_or(f64::NAN);
+    assert!(
+        e < 1.0,
+        "max |e| after settling {e} cm with garbage on the bus"
+    );
+    assert!(
+        s["undecodable_frames"].as_u64().is_some_and(|n| n > 0),
+        "undecodable_frames {}",
+        s["undecodable_frames"]
+    );
+}
+
+#[test]
+fn vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench() {
+    if skip_without_vcan("vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench") {
+        return;
+    }
+    if let Err(e) = tankbench_tests::python_has(&["can", "cantools"]) {
+        panic!("{e}");
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-python");
+    let rec_path = tmp.join("rec.mcap");
+    let rec = start_record(&rec_path);
+    // python-can first (its import is slow under TCG), then the emulator, alone.
+    let ready = tmp.join("ready");
+    let log = tmp.join("python-log.json");
+    let py_speed = 2.0;
+    let mut py = Command::new("python3");
+    py.arg(ws_path("tests/py/vcan_plant.py"))
+        .arg(IFACE)
+        .arg(py_speed.to_string())
+        .arg(ws_path("dbc/tank.dbc"))
+        .arg(&ready)
+        .arg(&log)
+        .stdin(Stdio::null());
+    let py = spawn_captured(&mut py).expect("python3 tests/py/vcan_plant.py");
+    let t0 = Instant::now();
+    while !ready.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "vcan_plant.py not ready after 120 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = receivers(IFACE);
+    let mut c = command("plant-emulator");
+    c.args([
+        "--iface",
+        IFACE,
+        "--speed",
+        &py_speed.to_string(),
+        "--forever",
+    ]);
+    let plant = spawn_captured(&mut c).expect("plant-emulator");
+    wait_for_receiver(IFACE, before, "plant-emulator");
+    let py_out = py.wait(Duration::from_secs(180));
+    stop(plant);
+    stop_record(rec);
+    let py_out = py_out.expect("vcan_plant.py finishes");
+    println!("{}", py_out.stdout.trim());
+    py_out.assert_success("tests/py/vcan_plant.py (PumpCmd obeyed, leak injected)");
+
+    // Every frame python-can received is in the recording, in the same order, and cantools
+    // decodes it to the values tankbench_dbc decodes.
+    let entries: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&log).expect("python log")).expect("json");
+    assert!(
+        entries.len() > 100,
+        "python-can received {} frames",
+        entries.len()
+    );
+    let mcap = read_mcap(&rec_path).expect("rec.mcap");
+    let recorded = raw_frames(&mcap.messages);
+    let mut j = 0;
+    let mut compared = 0;
+    for (k, e) in entries.iter().enumerate() {
+        let id = e["id"].as_u64().expect("id") as u32;
+        let hex = e["data"].as_str().expect("data");
+        let data: Vec<u8> = (0..hex.len() / 2)
+            .map(|i| u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).expect("hex"))
+            .collect();
+        while j < recorded.len()
+            && !(recorded[j].1.id == id && recorded[j].1.payload() == data.as_slice())
+        {
+            j += 1;
+        }
+        assert!(
+            j < recorded.len(),
+            "python frame {k} ({id:03X}#{hex}) is not in the recording (in order)"
+        );
+        if let Some(values) = e["values"].as_object() {
+            let ours = decode_signals(&recorded[j].1).expect("tankbench_dbc decodes it");
+            assert_eq!(values.len(), ours.len(), "{id:03X}: signals");
+            for (sig, v) in values {
+                let v = v.as_f64().expect("number");
+                let o = ours[sig.as_str()];
+                assert!(
+                    (v - o).abs() <= 1e-9 * (1.0 + o.abs()),
+                    "{id:03X}.{sig}: cantools {v}, tankbench_dbc {o}"
+                );
+            }
+            compared += 1;
+        }
+        j += 1;
+    }
+    println!(
+        "{compared} frames decoded alike by cantools and tankbench_dbc; {} recorded",
+        recorded.len()
+    );
+}
+
+/// Frames of a recording with their times, ns.
+fn recording_frames(path: &Path) -> Vec<(u64, CanFrame)> {
+    let s = read_session(path).expect("read the recording");
+    assert!(
+        s.has_summary(),
+        "{} has no summary: bench record did not finalize",
+        path.display()
+    );
+    s.frames()
+        .collect::<Result<Vec<_>, _>>()
+        .expect("frames")
+        .into_iter()
+        .map(|tf| (tf.t_ns, tf.frame))
+        .collect()
+}
+
+#[test]
+fn vcan_killed_emulator_makes_the_diag_node_report_silence_and_stop_the_pump() {
+    if skip_without_vcan("vcan_killed_emulator_makes_the_diag_node_report_silence") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-kill-plant");
+    let rec_path = tmp.join("rec.mcap");
+    let rec = start_record(&rec_path);
+    let diag = start_diag(&["--sensor-timeout-ms", "500"]);
+    let mut plant = start_plant(&["--forever"]);
+    std::thread::sleep(wall(40.0));
+    plant.child.kill().expect("SIGKILL plant-emulator");
+    let _ = plant.child.wait();
+    std::thread::sleep(wall(20.0).max(Duration::from_secs(2)));
+    stop_record(rec);
+    stop(diag);
+    let _ = plant.wait(Duration::from_secs(5));
+
+    let frames = recording_frames(&rec_path);
+    let plant_ids = [0x100, 0x101, 0x601, 0x780, 0x781];
+    let t_last = frames
+        .iter()
+        .filter(|(_, f)| plant_ids.contains(&f.id))
+        .map(|(t, _)| *t)
+        .max()
+        .expect("plant frames recorded");
+    let first_timeout = frames
+        .iter()
+        .filter(|(t, f)| *t > t_last && f.id == DiagStatus::ID)
+        .find(|(_, f)| DiagStatus::decode(f).is_ok_and(|d| d.sensor_timeout == 1))
+        .map(|(t, _)| *t)
+        .expect("no DiagStatus with SensorTimeout = 1 after the emulator died");
+    let delay = Duration::from_nanos(first_timeout - t_last);
+    let limit = wall(0.5 + 0.2) + Duration::from_millis(500);
+    println!("sensor timeout reported {delay:?} after the last plant frame (limit {limit:?})");
+    assert!(
+        delay <= limit,
+        "SensorTimeout after {delay:?}, limit {limit:?}"
+    );
+    let cmds: Vec<PumpCmd> = frames
+        .iter()
+        .filter(|(t, f)| *t > first_timeout && f.id == PumpCmd::ID)
+        .filter_map(|(_, f)| PumpCmd::decode(f).ok())
+        .collect();
+    assert!(
+        !cmds.is_empty(),
+        "no PumpCmd after the sensor timeout was reported"
+    );
+    assert!(
+        cmds.iter()
+            .all(|c| c.pump_cmd_pct == 0.0 && c.sensor_timeout == 1),
+        "PumpCmd after the timeout: {:?}",
+        &cmds[..cmds.len().min(5)]
+    );
+}
+
+#[test]
+fn vcan_killed_diag_node_trips_the_emulator_watchdog_into_safe_state() {
+    if skip_without_vcan("vcan_killed_diag_node_trips_the_emulator_watchdog") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-kill-diag");
+    let rec_path = tmp.join("rec.mcap");
+    let rec = start_record(&rec_path);
+    let mut diag = start_diag(&[]);
+    let plant = start_plant(&["--forever", "--watchdog-ms", "500"]);
+    std::thread::sleep(wall(40.0));
+    diag.child.kill().expect("SIGKILL diag-node");
+    let _ = diag.child.wait();
+    std::thread::sleep(wall(20.0).max(Duration::from_secs(2)));
+    stop_record(rec);
+    stop(plant);
+    let _ = diag.wait(Duration::from_secs(5));
+
+    let frames = recording_frames(&rec_path);
+    let t_kill = frames
+        .iter()
+        .filter(|(_, f)| f.id == PumpCmd::ID)
+        .map(|(t, _)| *t)
+        .max()
+        .expect("PumpCmd frames recorded");
+    // Before the kill the pump ran; after watchdog + one slow period it is off, in safe state.
+    let before: Vec<f64> = frames
+        .iter()
+        .filter(|(t, f)| *t < t_kill && f.id == TruthState::ID)
+        .filter_map(|(_, f)| TruthState::decode(f).ok())
+        .map(|s| s.true_pump_cmd_pct)
+        .collect();
+    assert!(
+        before.iter().any(|p| *p > 0.0),
+        "the pump never ran before the kill: {before:?}"
+    );
+    let limit_ns = (wall(0.5 + 1.0) + Duration::from_millis(500)).as_nanos() as u64;
+    let safe_hb = frames
+        .iter()
+        .filter(|(t, f)| *t > t_kill && f.id == PlantHeartbeat::ID)
+        .find(|(_, f)| PlantHeartbeat::decode(f).is_ok_and(|h| h.plant_state == 2))
+        .map(|(t, _)| *t)
+        .expect("no PlantHeartbeat with PlantState = safe_state (2) after the diag node died");
+    println!(
+        "safe_state heartbeat {:?} after the last PumpCmd",
+        Duration::from_nanos(safe_hb - t_kill)
+    );
+    assert!(
+        safe_hb - t_kill <= limit_ns,
+        "safe_state after {} ns, limit {limit_ns} ns",
+        safe_hb - t_kill
+    );
+    let after: Vec<(u64, f64)> = frames
+        .iter()
+        .filter(|(t, f)| *t > t_kill + limit_ns && f.id == TruthState::ID)
+        .filter_map(|(t, f)| {
+            TruthState::decode(f)
+                .ok()
+                .map(|s| (*t, s.true_pump_cmd_pct))
+        })
+        .collect();
+    assert!(!after.is_empty(), "no TruthState after the watchdog time");
+    assert!(
+        after.iter().all(|(_, p)| *p == 0.0),
+        "TruePumpCmd_pct after the watchdog: {:?}",
+        &after[..after.len().min(5)]
+    );
+}
+
+#[test]
+fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
+    if skip_without_vcan("vcan_sigint_bench_record_leaves_a_complete_mcap") {
+        return;
+    }
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-record");
+    let rec_path = tmp.join("rec.mcap");
+    let rec = start_record(&rec_path);
+    for g in ["123#DEADBEEF", "100#0102030405060708", "7FF#00"] {
+        let st = Command::new("cansend")
+            .args([IFACE, g])
+            .status()
+            .expect("cansend");
+        assert!(st.success());
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    stop_record(rec);
+    let s = read_session(&rec_path).expect("read rec.mcap");
+    assert!(s.has_summary(), "no summary section after SIGINT");
+    let frames: Vec<_> = s.frames().collect::<Result<Vec<_>, _>>().expect("frames");
+    assert_eq!(frames.len(), 3, "frames {frames:?}");
+    assert_eq!(frames[1].frame.id, 0x100);
+    let m = read_mcap(&rec_path).expect("mcap crate reads it");
+    assert_eq!(
+        m.stats_per_topic.get("/can/PlantLevels").copied(),
+        Some(1),
+        "{:?}",
+        m.stats_per_topic
+    );
+    let meta = s.metadata_record("tankbench").expect("tankbench metadata");
+    assert_eq!(meta.get("interface").map(String::as_str), Some(IFACE));
+}
