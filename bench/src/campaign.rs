@@ -1285,6 +1285,65 @@ fn markdown(
     }
     md.push('\n');
 
+    md.push_str("Final degree said, by leak size (count of runs):\n\n");
+    header(&mut md, "leak (% of Q0) → true degree", names);
+    for &pct in &plan.leak_pcts {
+        let cells = (0..n_ctrl).map(|i| {
+            let mut said: BTreeMap<&str, usize> = BTreeMap::new();
+            for r in cols.leak[i].iter().filter(|r| r.spec.leak_pct == Some(pct)) {
+                let d = r.summary.estimate.degree.as_str();
+                *said
+                    .entry(if d.is_empty() { "(no status)" } else { d })
+                    .or_default() += 1;
+            }
+            said.iter()
+                .map(|(d, n)| format!("{d} {n}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        });
+        row(
+            &mut md,
+            &format!("{pct} → {}", degree_for_pct(pct, &b)),
+            cells.collect::<Vec<_>>(),
+        );
+    }
+    md.push('\n');
+
+    md.push_str(
+        "## Other faults: detected (any stage or state) and isolated (other_fault state): runs, median delay (s)\n\n",
+    );
+    header(&mut md, "fault", names);
+    for &kind in kinds
+        .iter()
+        .filter(|k| **k != RunKind::Fault(FaultKind::Leak))
+    {
+        let cells = (0..n_ctrl).map(|i| {
+            let rs = cols.by_kind[i]
+                .get(kind.name())
+                .map(Vec::as_slice)
+                .unwrap_or(&[]);
+            let any: Vec<f64> = rs
+                .iter()
+                .filter_map(|r| min_delay(&r.summary, STAGE_ROWS))
+                .collect();
+            let iso: Vec<f64> = rs
+                .iter()
+                .filter_map(|r| delay(&r.summary, "other_fault"))
+                .collect();
+            format!(
+                "any {}/{} {}; other_fault {}/{} {}",
+                any.len(),
+                rs.len(),
+                fmt_opt(median(&any), 1, " s"),
+                iso.len(),
+                rs.len(),
+                fmt_opt(median(&iso), 1, " s")
+            )
+        });
+        row(&mut md, kind.name(), cells.collect::<Vec<_>>());
+    }
+    md.push('\n');
+
     // Isolation.
     md.push_str("## Isolation accuracy (final isolated_fault)\n\n");
     header(&mut md, "fault → expected", names);
