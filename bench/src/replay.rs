@@ -459,10 +459,9 @@ fn resolve_scenario(
 
 /// Run the diagnosis over the recording and compare; see the module docs.
 pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
-    std::fs::metadata(&opts.input).map_err(|source| InputError::Read {
-        path: opts.input.clone(),
-        source,
-    })?;
+    // (InputError::Other: the chain printer would repeat an io::Error source.)
+    std::fs::metadata(&opts.input)
+        .map_err(|e| InputError::Other(format!("{}: cannot read: {e}", opts.input.display())))?;
     let (source, scenario_meta, mut frames) = if opts.candump {
         (
             ReplaySource::Candump,
