@@ -1851,7 +1851,17 @@ mod tests {
         );
         // The detection table has its ekf row first (0 %), then the false-alarm table's.
         assert!(md.lines().any(|l| l == "| ekf | 0.50 (1) |"), "{md}");
-        assert_eq!(line("| pump |"), "| pump | 0 | 0 | **0** | 1 | 0 | 0 |");
+        // Confusion rows (the other-faults table also has a "pump" row).
+        assert!(
+            md.lines()
+                .any(|l| l == "| pump | 0 | 0 | **0** | 1 | 0 | 0 |"),
+            "{md}"
+        );
+        assert!(
+            md.lines()
+                .any(|l| l == "| pump | any 0/1 –; other_fault 0/1 – |"),
+            "{md}"
+        );
         assert_eq!(
             line("| leak_free |"),
             "| leak_free | **0** | 0 | 1 | 0 | 0 | 0 |"
