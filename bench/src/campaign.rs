@@ -941,11 +941,12 @@ fn markdown(
     let _ = writeln!(
         md,
         "- {} runs ({} leak, {} leak-free, {} other faults), {simulated_h:.1} simulated hours in {wall_s:.1} s wall on {threads} \
-         threads.\n",
+         {}.\n",
         runs.len(),
         count(RunKind::Fault(FaultKind::Leak)),
         count(RunKind::LeakFree),
-        runs.len() - count(RunKind::Fault(FaultKind::Leak)) - count(RunKind::LeakFree)
+        runs.len() - count(RunKind::Fault(FaultKind::Leak)) - count(RunKind::LeakFree),
+        if threads == 1 { "thread" } else { "threads" }
     );
     md.push_str(
         "Definitions: a detection is the first rising edge of a stage flag or state at or after the onset; \
