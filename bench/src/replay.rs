@@ -671,15 +671,24 @@ fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
 /// Run the replay; prints a report and returns the process exit code: 1 when a lockstep
 /// session does not replay exactly (a bug), else 0.
 pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode> {
+    use std::io::Write;
     let report = replay(opts)?;
-    for l in report_lines(&report, &opts.input) {
-        println!("{l}");
-    }
+    let mut lines = report_lines(&report, &opts.input);
     if let Some(out) = &opts.out {
         let path = summary_path(out)?;
         session::write_summary(&path, &report.summary)?;
-        println!("summary: {}", path.display());
+        lines.push(format!("summary: {}", path.display()));
     }
+    let mut stdout = std::io::stdout().lock();
+    for l in &lines {
+        match writeln!(stdout, "{l}") {
+            Ok(()) => {}
+            // `bench replay ... | head`: the reader went away; the exit code still tells.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => break,
+            Err(e) => return Err(anyhow::Error::new(e).context("writing the report to stdout")),
+        }
+    }
+    drop(stdout);
     if report.source == ReplaySource::Lockstep && !report.is_exact() {
         eprintln!(
             "error: {}: the lockstep session did not replay exactly (a determinism bug, or a different calibration: pass the run's --calibration)",
