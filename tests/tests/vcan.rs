@@ -183,8 +183,9 @@ fn vcan_each_controller_holds_the_setpoint() {
             if sent != rec {
                 println!("{ctrl}: {name}: sent {sent}, recorded {rec}");
             }
-            // The nodes may send a frame or two after the bench stopped recording.
-            if sent.abs_diff(rec) > 2 || rec == 0 {
+            // The bench stops recording 200 ms (wall) before it stops the nodes: they may send
+            // up to half a bench second more (measured in the guest: at most 4 DiagStatus).
+            if sent.abs_diff(rec) > 5 || rec == 0 {
                 failures.push(format!("{ctrl}: {name}: sent {sent}, recorded {rec}"));
             }
         }
@@ -298,14 +299,23 @@ fn vcan_candump_sees_the_same_frames_as_the_recording() {
     }
     let (i, j) = best.expect("candump and the recording share no frame among their first 200");
     let n = (dumped.len() - i).min(recorded.len() - j);
+    // Back-to-back identical frames in the recording (PlantLevels carries a sequence number).
+    let repeats = recorded
+        .windows(2)
+        .filter(|w| w[0] == w[1] && w[0].0 == 0x100)
+        .count();
     for k in 0..n {
-        assert_eq!(
-            dumped[i + k],
-            recorded[j + k],
-            "frame {k} of the overlap (candump line {}, recording frame {}) differs",
-            i + k + 1,
-            j + k
-        );
+        if dumped[i + k] != recorded[j + k] {
+            let lo = k.saturating_sub(3);
+            let hi = (k + 4).min(n);
+            panic!(
+                "frame {k} of the overlap (candump line {}, recording frame {}) differs; {repeats} repeated PlantLevels in the recording\ncandump:   {:?}\nrecording: {:?}",
+                i + k + 1,
+                j + k,
+                &dumped[i + lo..i + hi],
+                &recorded[j + lo..j + hi]
+            );
+        }
     }
     assert!(
         n as f64 >= 0.98 * recorded.len() as f64,
