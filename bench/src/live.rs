@@ -158,7 +158,8 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
     let _ = std::fs::remove_file(&diag_stats);
     let mcap_path = out_dir.join("session.mcap");
     let mut opts = RecorderOptions::new(RecordingMode::SocketCan, iface);
-    opts.metadata = crate::session::session_metadata(ls);
+    let cal = crate::session::load_calibration(calibration, Some(ls))?;
+    opts.metadata = crate::session::session_metadata(ls, &cal, Some(speed));
     let mut scorer = crate::session::scorer_for(s, "socketcan");
 
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;

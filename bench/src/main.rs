@@ -289,14 +289,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     if json {
                         println!("{}", serde_json::to_string_pretty(&v)?);
                     } else {
-                        println!("| case | simulated | wall (best of {repeat}) | x real time | frames | peak RSS | MCAP size |");
-                        println!("|---|---|---|---|---|---|---|");
+                        println!("| case | simulated | wall (best of {repeat}) | CPU | x real time | frames | peak RSS | MCAP size |");
+                        println!("|---|---|---|---|---|---|---|---|");
                         for r in &v {
                             println!(
-                                "| {} | {} s | {:.4} s | {:.0} | {} | {:.1} MB | {:.1} MB |",
+                                "| {} | {} s | {:.4} s | {:.4} s | {:.0} | {} | {:.1} MB | {:.1} MB |",
                                 r["case"].as_str().unwrap_or(""),
                                 r["simulated_s"],
                                 r["best_wall_s"].as_f64().unwrap_or(f64::NAN),
+                                r["cpu_s"].as_f64().unwrap_or(f64::NAN),
                                 r["realtime_factor"].as_f64().unwrap_or(f64::NAN),
                                 r["frames"],
                                 r["peak_rss_mb"].as_f64().unwrap_or(f64::NAN),

@@ -1,8 +1,9 @@
 //! `bench perf`: the lockstep loop's speed on one simulated hour at a 100 ms sample period.
 //!
 //! Cases (each best of `repeat` runs, single thread):
-//! - `record`: the whole bench: plant, diag node with all five diagnosis stages, scoring, and
-//!   full MCAP recording (raw + decoded channels, zstd chunks) to a file;
+//! - `record`: the whole bench on one thread: plant, diag node with all five diagnosis stages,
+//!   scoring, and full MCAP recording (raw + decoded channels, zstd chunks) to a file;
+//! - `record-bg`: the same with the zstd chunk compression on a second thread (same bytes);
 //! - `no-record`: the same without the recorder;
 //! - `plant-controller`: the plant model and a PI controller alone, no CAN, no diagnosis.
 //!
@@ -25,7 +26,7 @@ use crate::scenario::Scenario;
 use crate::session::RecordAndScore;
 
 /// The perf cases.
-pub const CASES: [&str; 3] = ["record", "no-record", "plant-controller"];
+pub const CASES: [&str; 4] = ["record", "record-bg", "no-record", "plant-controller"];
 
 /// One measured case.
 #[derive(Clone, Debug, Serialize)]
@@ -33,6 +34,8 @@ pub struct PerfResult {
     pub case: String,
     pub simulated_s: f64,
     pub best_wall_s: f64,
+    /// CPU time of the process (all threads) of the run with the best wall time.
+    pub cpu_s: f64,
     pub realtime_factor: f64,
     pub frames: u64,
     pub peak_rss_mb: f64,
@@ -68,20 +71,34 @@ pub fn peak_rss_mb() -> f64 {
     if rc == 0 { ru.ru_maxrss as f64 / 1024.0 } else { f64::NAN }
 }
 
+/// CPU time of this process (all threads), s.
+pub fn process_cpu_s() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime only writes into the struct we pass.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc == 0 { ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9 } else { f64::NAN }
+}
+
 /// Run one case `repeat` times in this process; `tmp` holds the recording.
 pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Result<PerfResult> {
     let s = perf_scenario(hours);
     let cal = Calibration::bundled();
     let mut best = f64::INFINITY;
+    let mut best_cpu = f64::NAN;
     let mut frames = 0;
     let mut mcap_bytes = 0;
     for _ in 0..repeat.max(1) {
         let t0 = Instant::now();
+        let c0 = process_cpu_s();
         match case {
-            "record" => {
+            "record" | "record-bg" => {
                 let mut ls = Lockstep::new(&s, cal.clone())?;
                 let path = tmp.join("perf.mcap");
-                let mut rec = SessionRecorder::create(&path, RecorderOptions::new(RecordingMode::Lockstep, "lockstep"))?;
+                let mut opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
+                // "record": everything on one thread (the one-core figure); "record-bg": the
+                // chunk compression on a second thread (same bytes).
+                opts.background_compression = case == "record-bg";
+                let mut rec = SessionRecorder::create(&path, opts)?;
                 let mut scorer = crate::session::scorer_for(&s, "lockstep");
                 ls.run(&mut RecordAndScore { recorder: Some(&mut rec), scorer: &mut scorer })?;
                 let stats = rec.finish()?;
@@ -114,12 +131,17 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
             }
             other => anyhow::bail!("unknown perf case {other:?}: expected one of {CASES:?}"),
         }
-        best = best.min(t0.elapsed().as_secs_f64());
+        let wall = t0.elapsed().as_secs_f64();
+        if wall < best {
+            best = wall;
+            best_cpu = process_cpu_s() - c0;
+        }
     }
     Ok(PerfResult {
         case: case.into(),
         simulated_s: s.duration_s,
         best_wall_s: best,
+        cpu_s: best_cpu,
         realtime_factor: s.duration_s / best,
         frames,
         peak_rss_mb: peak_rss_mb(),

@@ -64,8 +64,9 @@ pub fn scorer_for(s: &Scenario, mode: &str) -> Scorer {
     Scorer::new(&s.name, mode, truth_faults(s), s.controller.setpoint_cm, s.controller.kind == ControllerKind::Onoff)
 }
 
-/// The metadata records of a session.
-pub fn session_metadata(ls: &LoadedScenario) -> Vec<(String, BTreeMap<String, String>)> {
+/// The metadata records of a session: the scenario (its file verbatim), the calibration the
+/// diag node used (so `bench replay` reproduces the run without being told), and the pace.
+pub fn session_metadata(ls: &LoadedScenario, cal: &Calibration, speed: Option<f64>) -> Vec<(String, BTreeMap<String, String>)> {
     let mut m = BTreeMap::new();
     m.insert("name".to_string(), ls.scenario.name.clone());
     m.insert("path".to_string(), ls.path.display().to_string());
@@ -73,6 +74,10 @@ pub fn session_metadata(ls: &LoadedScenario) -> Vec<(String, BTreeMap<String, St
     m.insert("seed".to_string(), ls.scenario.seed.to_string());
     m.insert("duration_s".to_string(), ls.scenario.duration_s.to_string());
     m.insert("controller".to_string(), ls.scenario.controller.kind.as_str().to_string());
+    m.insert("calibration_toml".to_string(), cal.to_toml());
+    if let Some(speed) = speed {
+        m.insert("speed".to_string(), speed.to_string());
+    }
     vec![("scenario".to_string(), m)]
 }
 
@@ -105,11 +110,12 @@ pub struct LockstepOptions<'a> {
 pub fn run_lockstep_session(ls: &LoadedScenario, opts: LockstepOptions<'_>) -> anyhow::Result<Summary> {
     use anyhow::Context;
     let s = &ls.scenario;
+    let metadata = session_metadata(ls, &opts.calibration, None);
     let mut lockstep = Lockstep::new(s, opts.calibration).context("building the lockstep run")?;
     std::fs::create_dir_all(opts.out_dir).with_context(|| format!("creating {}", opts.out_dir.display()))?;
     let mcap_path = opts.out_dir.join("session.mcap");
     let mut rec_opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
-    rec_opts.metadata = session_metadata(ls);
+    rec_opts.metadata = metadata;
     let mut recorder = SessionRecorder::create(&mcap_path, rec_opts)?;
     let mut scorer = scorer_for(s, "lockstep");
     let end_ns = (s.duration_s * 1e9).round() as u64;

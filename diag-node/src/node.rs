@@ -72,6 +72,7 @@ pub struct DiagNode {
     last_u_pct: f64,
     counters: NodeCounters,
     pump_template: CanFrame,
+    pump_flags: Option<(bool, bool)>,
 }
 
 impl DiagNode {
@@ -99,6 +100,9 @@ impl DiagNode {
         let pump_id = b.pump_cmd_pct.binding.id();
         let mut pump_template = CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
         pump_template.extended = b.pump_cmd_pct.binding.extended();
+        if let Some(m) = &b.ctrl_mode {
+            m.write(params.kind.dbc_code() as f64, &mut pump_template.data);
+        }
         Ok(DiagNode {
             period_ns: cfg.period_ms as u64 * 1_000_000,
             timeout_ns: cfg.sensor_timeout_ms as u64 * 1_000_000,
@@ -125,6 +129,7 @@ impl DiagNode {
             last_u_pct: 0.0,
             counters: NodeCounters::default(),
             pump_template,
+            pump_flags: None,
         })
     }
 
@@ -159,18 +164,21 @@ impl DiagNode {
     }
 
     fn pump_frame(&mut self, u_pct: f64) -> CanFrame {
+        // The mode never changes and the two status bits rarely do: they live in the
+        // template, rewritten only on a change (this runs every sample).
+        let flags = (self.interlock.active(), self.timed_out);
+        if Some(flags) != self.pump_flags {
+            if let Some(i) = &self.b.interlock {
+                i.write(flags.0 as u8 as f64, &mut self.pump_template.data);
+            }
+            if let Some(s) = &self.b.sensor_timeout {
+                s.write(flags.1 as u8 as f64, &mut self.pump_template.data);
+            }
+            self.pump_flags = Some(flags);
+        }
         let mut f = self.pump_template;
         let b = &self.b;
         b.pump_cmd_pct.write(u_pct, &mut f.data);
-        if let Some(m) = &b.ctrl_mode {
-            m.write(self.ctrl.params().kind.dbc_code() as f64, &mut f.data);
-        }
-        if let Some(i) = &b.interlock {
-            i.write(self.interlock.active() as u8 as f64, &mut f.data);
-        }
-        if let Some(s) = &b.sensor_timeout {
-            s.write(self.timed_out as u8 as f64, &mut f.data);
-        }
         if let Some(s) = &b.cmd_seq {
             s.write(self.cmd_seq as f64, &mut f.data);
         }

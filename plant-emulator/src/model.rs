@@ -92,7 +92,7 @@ pub struct PlantParams {
     pub h1_init_cm: f64,
     /// Initial H2 (cm). Default 0.
     pub h2_init_cm: f64,
-    /// Fixed RK4 sub-step (s). Default 0.01.
+    /// Fixed RK4 sub-step (s). Default 0.02 (5 sub-steps per 100 ms sample).
     pub rk4_step_s: f64,
 }
 
@@ -113,7 +113,7 @@ impl Default for PlantParams {
             pump_delay_s: 1.0,
             h1_init_cm: 0.0,
             h2_init_cm: 0.0,
-            rk4_step_s: 0.01,
+            rk4_step_s: 0.02,
         }
     }
 }

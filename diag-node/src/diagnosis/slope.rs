@@ -21,8 +21,9 @@
 //! equals the leak flow too. A level-sensor fault on H1 moves `eps1` but not `eps12`; a
 //! flow-sensor bias moves both (the Kalman flow channel then tells it from a leak).
 //!
-//! The slope is taken from the means of the first and last quarter of the window (less
-//! noise than two samples, exact for the mass balance). The standard deviation of `eps1`
+//! The level change is taken from the means of the first and last quarter of the window (less
+//! noise than two samples), with the flows integrated over exactly the same intervals, so the
+//! balance is exact for any trajectory. It is evaluated once per second. The standard deviation of `eps1`
 //! follows from the calibrated noise levels, so the threshold is in sigma.
 
 use super::{Calibration, Sample};
@@ -56,15 +57,20 @@ pub struct SlopeCheck {
     // Ring buffers of per-sample values.
     h1: Vec<f64>,
     h2: Vec<f64>,
-    qi: Vec<f64>,
-    qlink: Vec<f64>,
-    qout2: Vec<f64>,
+    /// Qi - Q_link (tank 1's net inflow without storage) per sample.
+    f1: Vec<f64>,
+    /// Qi - Q_out (both tanks' net inflow without storage) per sample.
+    f12: Vec<f64>,
     k: usize,
     filled: usize,
     // Running sums over the window.
     sigma: f64,
     threshold: f64,
     period_s: f64,
+    lin_h1: Vec<f64>,
+    lin_h2: Vec<f64>,
+    lin_f1: Vec<f64>,
+    lin_f12: Vec<f64>,
     eval_every: usize,
     since_eval: usize,
     persist: u32,
@@ -102,15 +108,18 @@ impl SlopeCheck {
             quarter,
             h1: vec![0.0; n],
             h2: vec![0.0; n],
-            qi: vec![0.0; n],
-            qlink: vec![0.0; n],
-            qout2: vec![0.0; n],
+            f1: vec![0.0; n],
+            f12: vec![0.0; n],
             k: 0,
             filled: 0,
             sigma,
             threshold: cal.thresholds.slope_sigma * sigma,
             period_s,
-            eval_every: 5,
+            lin_h1: vec![0.0; n],
+            lin_h2: vec![0.0; n],
+            lin_f1: vec![0.0; n],
+            lin_f12: vec![0.0; n],
+            eval_every: ((1.0 / period_s).round() as usize).max(1),
             since_eval: 0,
             persist: (quarter as u32).max(1),
             run: 0,
@@ -138,13 +147,22 @@ impl SlopeCheck {
     /// mean over the q pairs (i, i + s) of H(i + s) - H(i) (first and last quarter, s = n - q),
     /// and the flows are integrated over exactly the same intervals (trapezoid rule per sample
     /// interval, weighted by how many pairs span it). Returns (eps1, eps12) in cm^3/s.
-    fn evaluate(&self) -> (f64, f64) {
+    fn evaluate(&mut self) -> (f64, f64) {
         let n = self.n;
         let q = self.quarter;
         let s = n - q;
-        let start = self.k % n; // oldest sample
-        let at = |v: &Vec<f64>, i: usize| v[(start + i) % n];
-        // Interval weights: w(j) = #{i in [0, q): i <= j < i + s} / q, for interval j..j+1.
+        // Unroll the ring (oldest first) into scratch buffers: contiguous loops below.
+        let start = self.k % n;
+        for (dst, src) in [(&mut self.lin_h1, &self.h1), (&mut self.lin_h2, &self.h2)] {
+            dst[..n - start].copy_from_slice(&src[start..]);
+            dst[n - start..].copy_from_slice(&src[..start]);
+        }
+        for (dst, src) in [(&mut self.lin_f1, &self.f1), (&mut self.lin_f12, &self.f12)] {
+            dst[..n - start].copy_from_slice(&src[start..]);
+            dst[n - start..].copy_from_slice(&src[..start]);
+        }
+        // Interval weights: w(j) = #{i in [0, q): i <= j < i + s}, for interval j..j+1, with
+        // the trapezoid rule on each interval.
         let (mut in1, mut in12) = (0.0, 0.0);
         for j in 0..n - 1 {
             let lo = (j + 1).saturating_sub(s);
@@ -153,24 +171,16 @@ impl SlopeCheck {
                 continue;
             }
             let w = (hi - lo + 1) as f64;
-            let qi = 0.5 * (at(&self.qi, j) + at(&self.qi, j + 1));
-            let ql = 0.5 * (at(&self.qlink, j) + at(&self.qlink, j + 1));
-            let qo = 0.5 * (at(&self.qout2, j) + at(&self.qout2, j + 1));
-            in1 += w * (qi - ql);
-            in12 += w * (qi - qo);
+            in1 += w * (self.lin_f1[j] + self.lin_f1[j + 1]);
+            in12 += w * (self.lin_f12[j] + self.lin_f12[j + 1]);
         }
         let dt = self.period_s;
         let span_s = s as f64 * dt;
         let inv_q = 1.0 / q as f64;
-        in1 *= dt * inv_q;
-        in12 *= dt * inv_q;
-        let (mut dh1, mut dh2) = (0.0, 0.0);
-        for i in 0..q {
-            dh1 += at(&self.h1, i + s) - at(&self.h1, i);
-            dh2 += at(&self.h2, i + s) - at(&self.h2, i);
-        }
-        dh1 *= inv_q;
-        dh2 *= inv_q;
+        in1 *= 0.5 * dt * inv_q;
+        in12 *= 0.5 * dt * inv_q;
+        let dh1: f64 = (self.lin_h1[s..].iter().sum::<f64>() - self.lin_h1[..q].iter().sum::<f64>()) * inv_q;
+        let dh2: f64 = (self.lin_h2[s..].iter().sum::<f64>() - self.lin_h2[..q].iter().sum::<f64>()) * inv_q;
         let eps1 = (in1 - self.area1 * dh1) / span_s;
         let eps12 = if self.single_tank { f64::NAN } else { (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s };
         (eps1, eps12)
@@ -196,9 +206,8 @@ impl SlopeCheck {
         }
         self.h1[slot] = s.h1_cm;
         self.h2[slot] = h2;
-        self.qi[slot] = qi;
-        self.qlink[slot] = qlink;
-        self.qout2[slot] = qout2;
+        self.f1[slot] = qi - qlink;
+        self.f12[slot] = qi - qout2;
         self.k += 1;
         if self.filled < self.n {
             return self.out;
