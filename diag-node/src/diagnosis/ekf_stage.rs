@@ -2,7 +2,8 @@
 //! on the nonlinear model (eqs. 2-4) with the leak orifice area C_dl as an augmented
 //! random-walk state (see [`crate::estimation::ekf`]). It sizes the leak: area in cm^2 and flow
 //! in cm^3/s with 95 % confidence half-widths. Its flag rises when the lower 95 % bound of the
-//! area has stayed above `ekf_area_min_cm2` for 5 s.
+//! area has stayed above `ekf_area_min_cm2` for 5 s, after a 60 s warm-up from its start (its
+//! initial covariance is wide on purpose).
 
 use super::{Calibration, DiagnosisError, Sample};
 use crate::estimation::ekf::{EkfParams, LeakEkf};
@@ -25,6 +26,8 @@ pub struct EkfStage {
     area_min_cm2: f64,
     persist: u32,
     run: u32,
+    warmup: u32,
+    samples: u32,
     out: EkfOutput,
 }
 
@@ -52,6 +55,8 @@ impl EkfStage {
             area_min_cm2: cal.thresholds.ekf_area_min_cm2,
             persist: (5.0 / period_s) as u32,
             run: 0,
+            warmup: (60.0 / period_s) as u32,
+            samples: 0,
             out: EkfOutput::default(),
         })
     }
@@ -72,8 +77,10 @@ impl EkfStage {
             },
         };
         let est = ekf.step(qi, s.h1_cm, h2);
+        self.samples = self.samples.saturating_add(1);
         let lower = est.area_cm2 - est.area_ci95_cm2;
-        if lower > self.area_min_cm2 {
+        // The interval means something once the filter has forgotten its initial covariance.
+        if lower > self.area_min_cm2 && self.samples > self.warmup {
             self.run += 1;
         } else {
             self.run = 0;

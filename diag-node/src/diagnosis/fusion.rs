@@ -4,7 +4,9 @@
 //! ## States and transitions
 //! - `Normal` -> `PossibleLeak`: stage 1 (limits) or stage 2 (slope check) raises its flag.
 //! - `Normal`/`PossibleLeak` -> `LeakDetected`: stage 3 (Kalman LRT or CUSUM) raises its flag
-//!   in the leak direction (level below what the inflow explains).
+//!   in the leak direction (level below what the inflow explains), or stages 2 and 5 agree
+//!   (the slope check's mass balance is short of water while the EKF's 95 % interval of the
+//!   leak area excludes zero): the small leaks the linear filter is too slow for.
 //! - -> `LeakIsolatedSized`: the isolation below says "tank leak" and stage 5 (EKF) holds a
 //!   leak area whose lower 95 % bound is above zero; the degree comes from the EKF leak flow.
 //! - -> `OtherFault`: the isolation says pump, level sensor or flow sensor.
@@ -186,7 +188,8 @@ impl Fusion {
         let tank2_agrees = (slope.eps12_cm3s - slope.eps1_cm3s).abs() < tol;
         if slope.eps1_cm3s > 0.0 && tank2_agrees {
             IsolatedFault::TankLeak
-        } else if slope.eps12_cm3s.abs() < tol {
+        } else if slope.eps12_cm3s.abs() < tol || (!tank2_agrees && slope.eps12_cm3s.abs() < 0.5 * slope.eps1_cm3s.abs()) {
+            // Tank 2 sees (nearly) no missing water while tank 1's balance is off: H1's sensor.
             IsolatedFault::LevelSensor
         } else {
             IsolatedFault::Unknown
@@ -205,7 +208,13 @@ impl Fusion {
         rls: &RlsOutput,
         ekf: &EkfOutput,
     ) -> FusionOutput {
-        let evidence = flags.limit || flags.slope || flags.kalman_lrt || flags.cusum;
+        // Evidence keeps a possible leak open: a stage flag, or a mass balance of tank 1 that is
+        // significantly off in either direction (a level-sensor fault shows as water gained).
+        let evidence = flags.limit
+            || flags.slope
+            || flags.kalman_lrt
+            || flags.cusum
+            || (slope.valid && slope.eps1_cm3s.abs() > 4.0 * slope.sigma_cm3s);
         if limit.violations & super::limits::V_H1_STEP != 0 {
             self.last_level_step_s = t_s;
         }
@@ -216,8 +225,10 @@ impl Fusion {
         if self.state == DiagState::Normal && (flags.limit || flags.slope) {
             self.state = DiagState::PossibleLeak;
         }
-        // Stage 3: leak detected.
-        if self.state < DiagState::LeakDetected && (flags.kalman_lrt || flags.cusum) {
+        // Stage 3: leak detected; or stages 2 and 5 together: the mass balance says water is
+        // missing and the EKF's 95 % interval excludes a leak-free tank (the paper's
+        // "very small leakages" that the linear filter misses, Section IX).
+        if self.state < DiagState::LeakDetected && (flags.kalman_lrt || flags.cusum || (flags.slope && flags.ekf)) {
             self.state = DiagState::LeakDetected;
         }
         // Isolation runs once any stage has raised evidence.
@@ -225,7 +236,7 @@ impl Fusion {
             let mut c = self.classify(slope, kf, rls);
             // Water cannot leave a tank in a jump: a level step inside the stage-2 window is
             // the sensor's, and the window's excess is not a leak.
-            if c == IsolatedFault::TankLeak && t_s - self.last_level_step_s < self.step_blanking_s {
+            if matches!(c, IsolatedFault::TankLeak | IsolatedFault::Unknown) && t_s - self.last_level_step_s < self.step_blanking_s {
                 c = IsolatedFault::LevelSensor;
             }
             if c != self.candidate {
