@@ -45,12 +45,36 @@ pub enum RecordStop {
     Done,
 }
 
+/// Maps kernel receive timestamps (ns since the epoch) into bench time: ns since the session
+/// started, times the speed factor, the time base the nodes and the scenario use. The MCAP
+/// keeps the kernel timestamps; the scorer works in bench time.
+#[derive(Clone, Copy, Debug)]
+pub struct BenchClock {
+    pub t0_epoch_ns: u64,
+    pub speed: f64,
+}
+
+impl BenchClock {
+    /// A clock starting now.
+    pub fn start(speed: f64) -> Self {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        BenchClock { t0_epoch_ns: now, speed }
+    }
+
+    /// Bench time of a kernel timestamp.
+    pub fn bench_ns(&self, epoch_ns: u64) -> u64 {
+        (epoch_ns.saturating_sub(self.t0_epoch_ns) as f64 * self.speed) as u64
+    }
+}
+
 /// Record `bus` until `done` resolves or a signal arrives. Every frame goes to the recorder
-/// and the scorer. A bus error stops the recording with that error (the caller finalizes).
+/// (kernel timestamp) and the scorer (bench time). A bus error stops the recording with that
+/// error (the caller finalizes).
 pub async fn record_bus(
     bus: &CanBus,
     recorder: &mut SessionRecorder,
     scorer: &mut Scorer,
+    clock: BenchClock,
     done: impl std::future::Future<Output = ()>,
 ) -> Result<RecordStop, LiveError> {
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
@@ -65,7 +89,7 @@ pub async fn record_bus(
             r = bus.recv() => {
                 let tf = r?;
                 recorder.record(tf.t_ns, &tf.frame)?;
-                scorer.observe(tf.t_ns, &tf.frame);
+                scorer.observe(clock.bench_ns(tf.t_ns), &tf.frame);
             }
         }
     }
@@ -100,7 +124,7 @@ pub fn record(iface: &str, out: &Path, dbc: Option<&Path>, duration_s: Option<f6
                 None => std::future::pending::<()>().await,
             }
         };
-        let r = record_bus(&bus, &mut recorder, &mut scorer, done).await;
+        let r = record_bus(&bus, &mut recorder, &mut scorer, BenchClock::start(1.0), done).await;
         let stats = recorder.finish().with_context(|| format!("finalizing {}", out.display()))?;
         r.with_context(|| format!("recording {iface} to {} (the file was finalized)", out.display()))?;
         Ok(stats)
@@ -167,6 +191,7 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
         let bus = CanBus::open(iface, &[])?;
         let mut recorder = SessionRecorder::create(&mcap_path, opts)?;
         let speed_s = format!("{speed}");
+        let clock = BenchClock::start(speed);
         let mut plant = tokio::process::Command::new(&plant_bin)
             .args(["--iface", iface, "--speed", &speed_s, "--stats-out"])
             .arg(&plant_stats)
@@ -185,21 +210,27 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
             .kill_on_drop(true)
             .spawn()
             .with_context(|| format!("starting {}", diag_bin.display()))?;
+        // Record until the plant has run the scenario's duration.
         let plant_done = async {
             let _ = plant.wait().await;
         };
-        let r = record_bus(&bus, &mut recorder, &mut scorer, plant_done).await;
-        // Let the last frames in flight arrive, then stop the diag node cleanly.
-        if matches!(r, Ok(RecordStop::Done)) {
-            let drain = tokio::time::sleep(Duration::from_millis(200));
-            let _ = record_bus(&bus, &mut recorder, &mut scorer, drain).await;
-        }
+        let r = record_bus(&bus, &mut recorder, &mut scorer, clock, plant_done).await;
+        // Stop the diag node and keep recording until it has exited (its last frames are on
+        // the bus by then), plus a short drain for frames still in the socket.
         if let Some(pid) = diag.id() {
             // SAFETY: sending SIGTERM to our own child.
             unsafe { libc::kill(pid as i32, libc::SIGTERM) };
         }
         if let Some(pid) = plant.id() {
+            // SAFETY: as above (on a signal stop the plant is still running).
             unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+        }
+        if matches!(r, Ok(RecordStop::Done)) {
+            let diag_done = async {
+                let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            };
+            let _ = record_bus(&bus, &mut recorder, &mut scorer, clock, diag_done).await;
         }
         let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
         let _ = tokio::time::timeout(Duration::from_secs(5), plant.wait()).await;
