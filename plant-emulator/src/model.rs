@@ -1075,9 +1075,12 @@ mod tests {
 
     #[test]
     fn pump_flow_stays_zero_until_the_delay_then_follows_the_second_order_lag() {
+        // 10 ms sub-steps: this checks the delay and lag semantics to 1e-6 (the default
+        // 20 ms step is within 1e-5 of the analytic response).
         let p = PlantParams {
             h1_init_cm: 10.0,
             h2_init_cm: 5.0,
+            rk4_step_s: 0.01,
             ..PlantParams::default()
         };
         let (k, a, b, td) = (
