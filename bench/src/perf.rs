@@ -87,13 +87,15 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
     let mut best_cpu = f64::NAN;
     let mut frames = 0;
     let mut mcap_bytes = 0;
-    for _ in 0..repeat.max(1) {
+    for rep in 0..repeat.max(1) {
+        // A fresh file per repetition, removed after the timing (truncating the previous
+        // run's file inside the timed region would measure the file system, not the bench).
+        let path = tmp.join(format!("perf-{rep}.mcap"));
         let t0 = Instant::now();
         let c0 = process_cpu_s();
         match case {
             "record" | "record-bg" => {
                 let mut ls = Lockstep::new(&s, cal.clone())?;
-                let path = tmp.join("perf.mcap");
                 let mut opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
                 // "record": everything on one thread (the one-core figure); "record-bg": the
                 // chunk compression on a second thread (same bytes).
@@ -132,6 +134,7 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
             other => anyhow::bail!("unknown perf case {other:?}: expected one of {CASES:?}"),
         }
         let wall = t0.elapsed().as_secs_f64();
+        let _ = std::fs::remove_file(&path);
         if wall < best {
             best = wall;
             best_cpu = process_cpu_s() - c0;

@@ -50,7 +50,7 @@ pub const DEFAULT_CHUNK_SIZE: usize = 1024 * 1024;
 /// lockstep loop took 0.091 s at -7, 0.119 s at -3 and 0.170 s at level 1; the file is 87
 /// B/frame at -7 against 63 at -3 and 57 at 1 (32 B of which are the uncompressed message
 /// indexes). Per-frame costs: `bench/examples/mcap_recording_cost.rs`.
-pub const DEFAULT_ZSTD_LEVEL: i32 = -7;
+pub const DEFAULT_ZSTD_LEVEL: i32 = -10;
 
 /// Why recording or reading a session failed. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
