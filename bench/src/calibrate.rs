@@ -42,7 +42,10 @@ impl CalData {
     /// samples are dropped (never patched with stale values); a gap restarts nothing here,
     /// since the fits below use only complete consecutive samples.
     pub fn from_frames(frames: impl IntoIterator<Item = TimedFrame>, period_s: f64) -> CalData {
-        let mut d = CalData { period_s, ..Default::default() };
+        let mut d = CalData {
+            period_s,
+            ..Default::default()
+        };
         let mut open: Option<(f64, PlantLevels, Option<f64>)> = None;
         for tf in frames {
             let f = &tf.frame;
@@ -89,7 +92,11 @@ impl CalData {
 
     /// Keep the samples from `t0_s` on.
     pub fn from_time(&self, t0_s: f64) -> CalData {
-        let k0 = self.t_s.iter().position(|&t| t >= t0_s).unwrap_or(self.len());
+        let k0 = self
+            .t_s
+            .iter()
+            .position(|&t| t >= t0_s)
+            .unwrap_or(self.len());
         CalData {
             period_s: self.period_s,
             t_s: self.t_s[k0..].to_vec(),
@@ -122,14 +129,24 @@ fn median(v: &mut [f64]) -> f64 {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 /// Least-squares discharge coefficients from the mass balances over windows of 10 s:
 /// tank 1: mean(Qi) - A1 dH1/dt = C_db mean(sqrt(2g(H1-H2))) (eq. 3);
 /// tank 2: A2 dH2/dt + C_db mean(sqrt(2g(H1-H2))) = C_do mean(sqrt(2g H2)) (eq. 4).
 /// The slopes come from the means of the first and last quarter of each window.
-pub fn discharge_coefficients(d: &CalData, area1: f64, area2: f64, g: f64, single_tank: bool) -> (f64, f64) {
+pub fn discharge_coefficients(
+    d: &CalData,
+    area1: f64,
+    area2: f64,
+    g: f64,
+    single_tank: bool,
+) -> (f64, f64) {
     let w = ((10.0 / d.period_s) as usize).max(8);
     let q = w / 4;
     let span = (w - q) as f64 * d.period_s;
@@ -147,17 +164,25 @@ pub fn discharge_coefficients(d: &CalData, area1: f64, area2: f64, g: f64, singl
                 })
                 .collect::<Vec<_>>(),
         );
-        let x2 = mean(&r.clone().map(|i| (2.0 * g * d.h2_cm[i].max(0.0)).sqrt()).collect::<Vec<_>>());
+        let x2 = mean(
+            &r.clone()
+                .map(|i| (2.0 * g * d.h2_cm[i].max(0.0)).sqrt())
+                .collect::<Vec<_>>(),
+        );
         let y1 = mean(&d.qi_cm3s[r]) - area1 * slope(&d.h1_cm);
         win.push((x1, y1, x2, area2 * slope(&d.h2_cm)));
     }
     let c_db = if single_tank {
         0.0
     } else {
-        let (xy, xx) = win.iter().fold((0.0, 0.0), |(a, b), w| (a + w.0 * w.1, b + w.0 * w.0));
+        let (xy, xx) = win
+            .iter()
+            .fold((0.0, 0.0), |(a, b), w| (a + w.0 * w.1, b + w.0 * w.0));
         xy / xx.max(1e-12)
     };
-    let (xy, xx) = win.iter().fold((0.0, 0.0), |(a, b), w| (a + w.2 * (w.3 + c_db * w.0), b + w.2 * w.2));
+    let (xy, xx) = win.iter().fold((0.0, 0.0), |(a, b), w| {
+        (a + w.2 * (w.3 + c_db * w.0), b + w.2 * w.2)
+    });
     (c_db, xy / xx.max(1e-12))
 }
 
@@ -175,7 +200,10 @@ pub fn identify(
     rig: &plant_emulator::model::PlantParams,
 ) -> anyhow::Result<CalibrationResult> {
     if data.len() < 3000 {
-        bail!("{source}: {} complete samples; calibration needs at least 3000 (5 minutes at 100 ms)", data.len());
+        bail!(
+            "{source}: {} complete samples; calibration needs at least 3000 (5 minutes at 100 ms)",
+            data.len()
+        );
     }
     // Skip the filling transient: from the first time H1 reached the setpoint, plus 60 s.
     let t_reach = data
@@ -187,7 +215,10 @@ pub fn identify(
         .with_context(|| format!("{source}: H1 never reached the setpoint {setpoint_cm} cm"))?;
     let d = data.from_time(t_reach + 60.0);
     if d.len() < 2000 {
-        bail!("{source}: only {} samples after the level settled; run longer", d.len());
+        bail!(
+            "{source}: only {} samples after the level settled; run longer",
+            d.len()
+        );
     }
     let single = matches!(rig.config, plant_emulator::model::TankConfig::SingleTank);
     let mut cal = Calibration::nominal();
@@ -204,7 +235,8 @@ pub fn identify(
     cal.noise.level_sigma_cm = noise_sigma(&d.h1_cm);
     cal.noise.flow_sigma_cm3s = noise_sigma(&d.qi_cm3s);
     // Discharge coefficients (eqs. 3-4).
-    let (c_db, c_do) = discharge_coefficients(&d, rig.area1_cm2, rig.area2_cm2, rig.g_cm_s2, single);
+    let (c_db, c_do) =
+        discharge_coefficients(&d, rig.area1_cm2, rig.area2_cm2, rig.g_cm_s2, single);
     cal.rig.c_db_cm2 = c_db;
     // Single tank: tank 2 receives nothing, so C_do cannot be identified (and is not used).
     cal.rig.c_do_cm2 = if single { rig.c_do_cm2 } else { c_do };
@@ -215,7 +247,11 @@ pub fn identify(
         &d.u_pct,
         "flow",
         "qi_cm3s",
-        arx::ArxGrid { na: vec![1, 2, 3], nb: vec![1, 2, 3], d: (1..=20).collect() },
+        arx::ArxGrid {
+            na: vec![1, 2, 3],
+            nb: vec![1, 2, 3],
+            d: (1..=20).collect(),
+        },
         &mut table,
     )?;
     let height = select(
@@ -223,14 +259,22 @@ pub fn identify(
         &d.u_pct,
         "height",
         "h1_cm",
-        arx::ArxGrid { na: vec![1, 2], nb: vec![1, 2, 3], d: (1..=40).collect() },
+        arx::ArxGrid {
+            na: vec![1, 2],
+            nb: vec![1, 2, 3],
+            d: (1..=40).collect(),
+        },
         &mut table,
     )?;
     cal.aic_table = table;
     let fpoles = fm.poles.clone();
     // Pump: DC gain and lags from the flow model's poles, delay from d.
     cal.rig.pump_gain_cm3s_per_pct = fm.dc_gain();
-    let rates: Vec<f64> = fpoles.iter().filter(|p| p[1].abs() < 1e-9 && p[0] > 0.0 && p[0] < 1.0).map(|p| -p[0].ln() / d.period_s).collect();
+    let rates: Vec<f64> = fpoles
+        .iter()
+        .filter(|p| p[1].abs() < 1e-9 && p[0] > 0.0 && p[0] < 1.0)
+        .map(|p| -p[0].ln() / d.period_s)
+        .collect();
     if let Some(&a) = rates.iter().min_by(|x, y| x.total_cmp(y)) {
         cal.rig.pump_a_per_s = a;
     }
@@ -255,11 +299,19 @@ pub fn identify(
         height_delay: h1.d,
     };
     let (_, q0) = cal.operating_point(setpoint_cm);
-    cal.degrees.nominal_inflow_cm3s = if q0 > 0.0 { q0 } else { rig.pump_gain_cm3s_per_pct * 50.0 };
+    cal.degrees.nominal_inflow_cm3s = if q0 > 0.0 {
+        q0
+    } else {
+        rig.pump_gain_cm3s_per_pct * 50.0
+    };
     // Q (eq. 10) by maximum likelihood of the stage-3 innovations.
     cal.thresholds.kalman_q_scale = kalman_q_by_likelihood(&cal, &d)?;
-    cal.validate().map_err(|e| anyhow::anyhow!("{source}: identified calibration is unusable: {e}"))?;
-    Ok(CalibrationResult { calibration: cal, samples: d.len() })
+    cal.validate()
+        .map_err(|e| anyhow::anyhow!("{source}: identified calibration is unusable: {e}"))?;
+    Ok(CalibrationResult {
+        calibration: cal,
+        samples: d.len(),
+    })
 }
 
 fn model_from_row(row: &arx::AicRow, output: &str) -> ArxModel {
@@ -272,7 +324,11 @@ fn model_from_row(row: &arx::AicRow, output: &str) -> ArxModel {
         d: row.d,
         a: row.params[..na].to_vec(),
         b: row.params[na..na + nb].to_vec(),
-        c: if row.constant { row.params[na + nb] } else { 0.0 },
+        c: if row.constant {
+            row.params[na + nb]
+        } else {
+            0.0
+        },
         sigma2: row.sigma2,
         poles: row.poles.iter().map(|&(re, im)| [re, im]).collect(),
     }
@@ -295,7 +351,12 @@ fn select(
     // system has poles e^{sT}): it models the noise, not the rig. Reject such candidates
     // and re-select by AIC among the rest.
     for row in t.rows.iter_mut() {
-        if row.accepted && row.poles.iter().any(|&(re, im)| im.abs() < 1e-9 && re < -0.05) {
+        if row.accepted
+            && row
+                .poles
+                .iter()
+                .any(|&(re, im)| im.abs() < 1e-9 && re < -0.05)
+        {
             row.accepted = false;
             row.note = "negative real pole: no continuous-time counterpart (noise artifact)".into();
         }
@@ -321,16 +382,33 @@ fn select(
             note: row.note.clone(),
         });
     }
-    let best = t.best_row().with_context(|| format!("{name} model: no candidate order passed the pole check"))?;
+    let best = t
+        .best_row()
+        .with_context(|| format!("{name} model: no candidate order passed the pole check"))?;
     Ok(model_from_row(best, output))
 }
 
 /// The first-order model with offset (eqs. 20-21 as in the paper) with the delay of lowest AIC.
-fn best_first_order(y: &[f64], u: &[f64], d: std::ops::RangeInclusive<usize>, output: &str) -> anyhow::Result<ArxModel> {
-    let grid = arx::ArxGrid { na: vec![1], nb: vec![1], d: d.collect() };
-    let check = arx::PoleCheck { process_stable: false, ..arx::PoleCheck::default() };
-    let t = arx::select_order(y, u, &grid, true, &check).map_err(|e| anyhow::anyhow!("first-order {output} model: {e}"))?;
-    let best = t.best_row().with_context(|| format!("first-order {output} model: no candidate"))?;
+fn best_first_order(
+    y: &[f64],
+    u: &[f64],
+    d: std::ops::RangeInclusive<usize>,
+    output: &str,
+) -> anyhow::Result<ArxModel> {
+    let grid = arx::ArxGrid {
+        na: vec![1],
+        nb: vec![1],
+        d: d.collect(),
+    };
+    let check = arx::PoleCheck {
+        process_stable: false,
+        ..arx::PoleCheck::default()
+    };
+    let t = arx::select_order(y, u, &grid, true, &check)
+        .map_err(|e| anyhow::anyhow!("first-order {output} model: {e}"))?;
+    let best = t
+        .best_row()
+        .with_context(|| format!("first-order {output} model: no candidate"))?;
     Ok(model_from_row(best, output))
 }
 
@@ -368,7 +446,9 @@ fn kalman_q_by_likelihood(cal: &Calibration, d: &CalData) -> anyhow::Result<f64>
     for q in diag_node::estimation::kalman::log_grid(1e-2, 1e3, 21) {
         let mut c = cal.clone();
         c.thresholds.kalman_q_scale = q;
-        let Ok(mut st) = KalmanStage::new(&c, &ctrl, d.period_s) else { continue };
+        let Ok(mut st) = KalmanStage::new(&c, &ctrl, d.period_s) else {
+            continue;
+        };
         let ln_det = st.filter().innovation_covariance().determinant().ln();
         let mut nll = 0.0;
         let mut n = 0usize;
@@ -396,14 +476,22 @@ fn kalman_q_by_likelihood(cal: &Calibration, d: &CalData) -> anyhow::Result<f64>
 }
 
 /// Calibrate from a scenario file (run lockstep, leak-free) or a recording.
-pub fn calibrate_from_path(input: &Path, scenario_for_recording: Option<&Path>) -> anyhow::Result<CalibrationResult> {
+pub fn calibrate_from_path(
+    input: &Path,
+    scenario_for_recording: Option<&Path>,
+) -> anyhow::Result<CalibrationResult> {
     let is_mcap = input.extension().is_some_and(|e| e == "mcap");
     if is_mcap {
-        let reader = crate::recording::read_session(input).with_context(|| format!("reading {}", input.display()))?;
+        let reader = crate::recording::read_session(input)
+            .with_context(|| format!("reading {}", input.display()))?;
         // The scenario recorded in the file (or given) says what the rig is.
         let scenario_text = match scenario_for_recording {
-            Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
-            None => reader.metadata_record("scenario").and_then(|m| m.get("toml").cloned()),
+            Some(p) => Some(
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            ),
+            None => reader
+                .metadata_record("scenario")
+                .and_then(|m| m.get("toml").cloned()),
         };
         let scenario = scenario_text
             .as_deref()
@@ -412,10 +500,17 @@ pub fn calibrate_from_path(input: &Path, scenario_for_recording: Option<&Path>) 
         if let Some(s) = &scenario
             && !s.faults.is_empty()
         {
-            bail!("{}: the recorded scenario has [[fault]] entries; calibration needs a leak-free run", input.display());
+            bail!(
+                "{}: the recorded scenario has [[fault]] entries; calibration needs a leak-free run",
+                input.display()
+            );
         }
         let (period_s, setpoint, rig) = match &scenario {
-            Some(s) => (s.sensors.period_ms as f64 / 1000.0, s.controller.setpoint_cm, s.plant.clone()),
+            Some(s) => (
+                s.sensors.period_ms as f64 / 1000.0,
+                s.controller.setpoint_cm,
+                s.plant.clone(),
+            ),
             None => bail!(
                 "{}: the recording carries no scenario; pass --scenario with the rig's [plant] and [controller] tables",
                 input.display()
@@ -428,7 +523,8 @@ pub fn calibrate_from_path(input: &Path, scenario_for_recording: Option<&Path>) 
         let data = CalData::from_frames(frames, period_s);
         identify(&data, &input.display().to_string(), setpoint, &rig)
     } else {
-        let ls = crate::scenario::Scenario::load(input).map_err(crate::session::InputError::from)?;
+        let ls =
+            crate::scenario::Scenario::load(input).map_err(crate::session::InputError::from)?;
         let s = &ls.scenario;
         if !s.faults.is_empty() {
             return Err(crate::session::InputError::Other(format!(
@@ -439,9 +535,16 @@ pub fn calibrate_from_path(input: &Path, scenario_for_recording: Option<&Path>) 
         }
         let mut lockstep = crate::lockstep::Lockstep::new(s, Calibration::bundled())?;
         let mut sink = Collect(Vec::new());
-        lockstep.run(&mut sink).map_err(|e: std::convert::Infallible| anyhow::anyhow!("{e}"))?;
+        lockstep
+            .run(&mut sink)
+            .map_err(|e: std::convert::Infallible| anyhow::anyhow!("{e}"))?;
         let data = CalData::from_frames(sink.0, s.sensors.period_ms as f64 / 1000.0);
-        identify(&data, &input.display().to_string(), s.controller.setpoint_cm, &s.plant)
+        identify(
+            &data,
+            &input.display().to_string(),
+            s.controller.setpoint_cm,
+            &s.plant,
+        )
     }
 }
 
@@ -449,8 +552,16 @@ struct Collect(Vec<TimedFrame>);
 
 impl crate::lockstep::FrameSink for Collect {
     type Error = std::convert::Infallible;
-    fn on_frame(&mut self, t_ns: u64, frame: &tankbench_dbc::CanFrame, _: crate::lockstep::Sender) -> Result<(), Self::Error> {
-        self.0.push(TimedFrame { t_ns, frame: *frame });
+    fn on_frame(
+        &mut self,
+        t_ns: u64,
+        frame: &tankbench_dbc::CanFrame,
+        _: crate::lockstep::Sender,
+    ) -> Result<(), Self::Error> {
+        self.0.push(TimedFrame {
+            t_ns,
+            frame: *frame,
+        });
         Ok(())
     }
 }

@@ -57,8 +57,14 @@ pub struct BenchClock {
 impl BenchClock {
     /// A clock starting now.
     pub fn start(speed: f64) -> Self {
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
-        BenchClock { t0_epoch_ns: now, speed }
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
+        BenchClock {
+            t0_epoch_ns: now,
+            speed,
+        }
     }
 
     /// Bench time of a kernel timestamp.
@@ -107,13 +113,24 @@ pub enum LiveError {
 }
 
 /// `bench record`: record a live bus until Ctrl-C/SIGTERM (or `duration_s`), then finalize.
-pub fn record(iface: &str, out: &Path, dbc: Option<&Path>, duration_s: Option<f64>) -> anyhow::Result<crate::recording::RecordStats> {
+pub fn record(
+    iface: &str,
+    out: &Path,
+    dbc: Option<&Path>,
+    duration_s: Option<f64>,
+) -> anyhow::Result<crate::recording::RecordStats> {
     let mut opts = RecorderOptions::new(RecordingMode::SocketCan, iface);
     if let Some(p) = dbc {
-        opts.dbc_text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        opts.dbc_name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "rig.dbc".into());
+        opts.dbc_text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        opts.dbc_name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "rig.dbc".into());
     }
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async {
         let bus = CanBus::open(iface, &[])?;
         let mut recorder = SessionRecorder::create(out, opts)?;
@@ -124,9 +141,23 @@ pub fn record(iface: &str, out: &Path, dbc: Option<&Path>, duration_s: Option<f6
                 None => std::future::pending::<()>().await,
             }
         };
-        let r = record_bus(&bus, &mut recorder, &mut scorer, BenchClock::start(1.0), done).await;
-        let stats = recorder.finish().with_context(|| format!("finalizing {}", out.display()))?;
-        r.with_context(|| format!("recording {iface} to {} (the file was finalized)", out.display()))?;
+        let r = record_bus(
+            &bus,
+            &mut recorder,
+            &mut scorer,
+            BenchClock::start(1.0),
+            done,
+        )
+        .await;
+        let stats = recorder
+            .finish()
+            .with_context(|| format!("finalizing {}", out.display()))?;
+        r.with_context(|| {
+            format!(
+                "recording {iface} to {} (the file was finalized)",
+                out.display()
+            )
+        })?;
         Ok(stats)
     })
 }
@@ -156,7 +187,13 @@ fn add_counts(scorer: &mut Scorer, stats: &serde_json::Value, key: &str, sent: b
 
 /// `bench run --iface`: the plant emulator and the diag node as separate processes on
 /// `iface`, the bench recording the bus.
-pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Path, calibration: Option<&Path>) -> anyhow::Result<Summary> {
+pub fn run_socketcan(
+    ls: &LoadedScenario,
+    iface: &str,
+    speed: f64,
+    out_dir: &Path,
+    calibration: Option<&Path>,
+) -> anyhow::Result<Summary> {
     let s = &ls.scenario;
     if !(speed.is_finite() && speed > 0.0) {
         bail!("--speed must be > 0, got {speed}");
@@ -174,8 +211,11 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
         node_cfg.calibration = Some(ls.path.parent().unwrap_or(Path::new(".")).join(c));
     }
     let cfg_path = out_dir.join("diag-node.toml");
-    std::fs::write(&cfg_path, toml::to_string_pretty(&node_cfg).context("serialising the diag node config")?)
-        .with_context(|| format!("writing {}", cfg_path.display()))?;
+    std::fs::write(
+        &cfg_path,
+        toml::to_string_pretty(&node_cfg).context("serialising the diag node config")?,
+    )
+    .with_context(|| format!("writing {}", cfg_path.display()))?;
     let plant_stats = out_dir.join("plant-stats.json");
     let diag_stats = out_dir.join("diag-stats.json");
     let _ = std::fs::remove_file(&plant_stats);
@@ -186,7 +226,9 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
     opts.metadata = crate::session::session_metadata(ls, &cal, Some(speed));
     let mut scorer = crate::session::scorer_for(s, "socketcan");
 
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let summary = rt.block_on(async {
         let bus = CanBus::open(iface, &[])?;
         let mut recorder = SessionRecorder::create(&mcap_path, opts)?;
@@ -234,8 +276,15 @@ pub fn run_socketcan(ls: &LoadedScenario, iface: &str, speed: f64, out_dir: &Pat
         }
         let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
         let _ = tokio::time::timeout(Duration::from_secs(5), plant.wait()).await;
-        let stats = recorder.finish().with_context(|| format!("finalizing {}", mcap_path.display()))?;
-        r.with_context(|| format!("recording {iface} (the file {} was finalized)", mcap_path.display()))?;
+        let stats = recorder
+            .finish()
+            .with_context(|| format!("finalizing {}", mcap_path.display()))?;
+        r.with_context(|| {
+            format!(
+                "recording {iface} (the file {} was finalized)",
+                mcap_path.display()
+            )
+        })?;
         for (path, _node) in [(&plant_stats, "plant-emulator"), (&diag_stats, "diag-node")] {
             if let Some(v) = read_node_stats(path) {
                 add_counts(&mut scorer, &v, "tx_by_id", true);

@@ -101,10 +101,17 @@ impl Lockstep {
 
     /// Run until `until_ns` (capped at the scenario's end). Returns false once the end is
     /// reached.
-    pub fn run_until<S: FrameSink>(&mut self, until_ns: u64, sink: &mut S) -> Result<bool, S::Error> {
+    pub fn run_until<S: FrameSink>(
+        &mut self,
+        until_ns: u64,
+        sink: &mut S,
+    ) -> Result<bool, S::Error> {
         let until = until_ns.min(self.end_ns);
         loop {
-            let t = self.emulator.next_wakeup_ns().min(self.diag.next_wakeup_ns());
+            let t = self
+                .emulator
+                .next_wakeup_ns()
+                .min(self.diag.next_wakeup_ns());
             if t > until {
                 self.now_ns = until;
                 return Ok(until < self.end_ns);

@@ -152,7 +152,9 @@ enum Cmd {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
@@ -189,13 +191,26 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
-        Cmd::Run { scenario, out, calibration, iface, speed } => {
+        Cmd::Run {
+            scenario,
+            out,
+            calibration,
+            iface,
+            speed,
+        } => {
             let ls = Scenario::load(&scenario).map_err(InputError::from)?;
             let summary = match iface {
                 None => {
                     let cal = session::load_calibration(calibration.as_deref(), Some(&ls))?;
-                    session::run_lockstep_session(&ls, LockstepOptions { out_dir: &out, calibration: cal, progress: true })
-                        .with_context(|| format!("running {}", scenario.display()))?
+                    session::run_lockstep_session(
+                        &ls,
+                        LockstepOptions {
+                            out_dir: &out,
+                            calibration: cal,
+                            progress: true,
+                        },
+                    )
+                    .with_context(|| format!("running {}", scenario.display()))?
                 }
                 Some(iface) => {
                     // Check the calibration here so a bad file is a clear input error.
@@ -207,12 +222,26 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             print_summary(&summary, &out);
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Record { iface, out, dbc, duration_s } => {
+        Cmd::Record {
+            iface,
+            out,
+            dbc,
+            duration_s,
+        } => {
             let stats = tankbench::live::record(&iface, &out, dbc.as_deref(), duration_s)?;
-            println!("{}: {} frames recorded ({} undecodable)", out.display(), stats.raw_frames, stats.undecodable());
+            println!(
+                "{}: {} frames recorded ({} undecodable)",
+                out.display(),
+                stats.raw_frames,
+                stats.undecodable()
+            );
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Calibrate { input, out, scenario } => {
+        Cmd::Calibrate {
+            input,
+            out,
+            scenario,
+        } => {
             let r = tankbench::calibrate::calibrate_from_path(&input, scenario.as_deref())?;
             let text = format!(
                 "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples after settling.\n{}",
@@ -242,12 +271,29 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Replay { input, candump, calibration, scenario, out } => {
-            tankbench::replay::run_replay(&tankbench::replay::ReplayOptions { input, candump, calibration, scenario, out })
-        }
-        Cmd::Export { input, candump, out, iface } => {
+        Cmd::Replay {
+            input,
+            candump,
+            calibration,
+            scenario,
+            out,
+        } => tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
+            input,
+            candump,
+            calibration,
+            scenario,
+            out,
+        }),
+        Cmd::Export {
+            input,
+            candump,
+            out,
+            iface,
+        } => {
             if !candump {
-                return Err(InputError::Other("bench export: choose a format (--candump)".into()).into());
+                return Err(
+                    InputError::Other("bench export: choose a format (--candump)".into()).into(),
+                );
             }
             let n = tankbench::candump::export_candump(&input, out.as_deref(), iface.as_deref())?;
             if out.is_some() {
@@ -255,7 +301,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Campaign { out, seeds, leak_free_hours, threads, calibration } => {
+        Cmd::Campaign {
+            out,
+            seeds,
+            leak_free_hours,
+            threads,
+            calibration,
+        } => {
             let table = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
                 out_dir: out,
                 seeds,
@@ -266,7 +318,12 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{table}");
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Perf { hours, repeat, case, json } => {
+        Cmd::Perf {
+            hours,
+            repeat,
+            case,
+            json,
+        } => {
             let tmp = std::env::temp_dir().join(format!("tankbench-perf-{}", std::process::id()));
             std::fs::create_dir_all(&tmp)?;
             let results = match case {
@@ -276,11 +333,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     let mut v = Vec::new();
                     for c in tankbench::perf::CASES {
                         let o = std::process::Command::new(&exe)
-                            .args(["perf", "--json", "--case", c, "--hours", &hours.to_string(), "--repeat", &repeat.to_string()])
+                            .args([
+                                "perf",
+                                "--json",
+                                "--case",
+                                c,
+                                "--hours",
+                                &hours.to_string(),
+                                "--repeat",
+                                &repeat.to_string(),
+                            ])
                             .output()
                             .with_context(|| format!("running perf case {c}"))?;
                         if !o.status.success() {
-                            anyhow::bail!("perf case {c} failed: {}", String::from_utf8_lossy(&o.stderr));
+                            anyhow::bail!(
+                                "perf case {c} failed: {}",
+                                String::from_utf8_lossy(&o.stderr)
+                            );
                         }
                         let r: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout)?;
                         v.extend(r);
@@ -289,7 +358,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     if json {
                         println!("{}", serde_json::to_string_pretty(&v)?);
                     } else {
-                        println!("| case | simulated | wall (best of {repeat}) | CPU | x real time | frames | peak RSS | MCAP size |");
+                        println!(
+                            "| case | simulated | wall (best of {repeat}) | CPU | x real time | frames | peak RSS | MCAP size |"
+                        );
                         println!("|---|---|---|---|---|---|---|---|");
                         for r in &v {
                             println!(

@@ -68,15 +68,26 @@ pub fn peak_rss_mb() -> f64 {
     // SAFETY: getrusage only writes into the struct we pass.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
     let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
-    if rc == 0 { ru.ru_maxrss as f64 / 1024.0 } else { f64::NAN }
+    if rc == 0 {
+        ru.ru_maxrss as f64 / 1024.0
+    } else {
+        f64::NAN
+    }
 }
 
 /// CPU time of this process (all threads), s.
 pub fn process_cpu_s() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime only writes into the struct we pass.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
-    if rc == 0 { ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9 } else { f64::NAN }
+    if rc == 0 {
+        ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+    } else {
+        f64::NAN
+    }
 }
 
 /// Run one case `repeat` times in this process; `tmp` holds the recording.
@@ -102,7 +113,10 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
                 opts.background_compression = case == "record-bg";
                 let mut rec = SessionRecorder::create(&path, opts)?;
                 let mut scorer = crate::session::scorer_for(&s, "lockstep");
-                ls.run(&mut RecordAndScore { recorder: Some(&mut rec), scorer: &mut scorer })?;
+                ls.run(&mut RecordAndScore {
+                    recorder: Some(&mut rec),
+                    scorer: &mut scorer,
+                })?;
                 let stats = rec.finish()?;
                 frames = stats.raw_frames;
                 mcap_bytes = stats.file_bytes;
@@ -110,13 +124,22 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
             "no-record" => {
                 let mut ls = Lockstep::new(&s, cal.clone())?;
                 let mut scorer = crate::session::scorer_for(&s, "lockstep");
-                ls.run(&mut RecordAndScore { recorder: None, scorer: &mut scorer })?;
-                frames = scorer.finish(s.duration_s).frames.values().map(|c| c.recorded).sum();
+                ls.run(&mut RecordAndScore {
+                    recorder: None,
+                    scorer: &mut scorer,
+                })?;
+                frames = scorer
+                    .finish(s.duration_s)
+                    .frames
+                    .values()
+                    .map(|c| c.recorded)
+                    .sum();
             }
             "plant-controller" => {
                 let mut plant = Plant::new(PlantParams::default())?;
                 let mut sensors = Sensors::new(SensorParams::default(), 1);
-                let p = ControllerConfig::new(ControllerKind::Pi, 30.0).resolve(cal.nominal_u_pct(30.0))?;
+                let p = ControllerConfig::new(ControllerKind::Pi, 30.0)
+                    .resolve(cal.nominal_u_pct(30.0))?;
                 let mut ctrl = Controller::new(p);
                 let n = (hours * 36_000.0) as usize;
                 let mut acc = 0.0;

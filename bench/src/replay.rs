@@ -490,10 +490,15 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let ls = resolve_scenario(opts, scenario_meta.as_ref())?;
     // The calibration: --calibration, else the one recorded with the session, else the
     // scenario's (or the bundled one).
-    let recorded_cal = scenario_meta.as_ref().and_then(|m| m.get("calibration_toml"));
+    let recorded_cal = scenario_meta
+        .as_ref()
+        .and_then(|m| m.get("calibration_toml"));
     let cal = match (&opts.calibration, recorded_cal) {
-        (None, Some(text)) => diag_node::diagnosis::Calibration::from_toml(text, &format!("{} (recorded calibration)", opts.input.display()))
-            .map_err(|e| InputError::Other(e.to_string()))?,
+        (None, Some(text)) => diag_node::diagnosis::Calibration::from_toml(
+            text,
+            &format!("{} (recorded calibration)", opts.input.display()),
+        )
+        .map_err(|e| InputError::Other(e.to_string()))?,
         _ => session::load_calibration(opts.calibration.as_deref(), Some(&ls))?,
     };
     let mut truncated = None;

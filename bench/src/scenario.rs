@@ -104,9 +104,18 @@ pub enum ScenarioError {
         source: std::io::Error,
     },
     #[error("{path}: line {line}, column {column}: {message}")]
-    Parse { path: PathBuf, line: usize, column: usize, message: String },
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     #[error("{path}: {field}: {reason}")]
-    Invalid { path: PathBuf, field: String, reason: String },
+    Invalid {
+        path: PathBuf,
+        field: String,
+        reason: String,
+    },
 }
 
 /// A scenario with where it came from.
@@ -121,51 +130,92 @@ pub struct LoadedScenario {
 impl Scenario {
     /// Read, parse and validate a scenario file.
     pub fn load(path: &Path) -> Result<LoadedScenario, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.into(),
+            source,
+        })?;
         let scenario = Scenario::parse(&text, path)?;
-        Ok(LoadedScenario { scenario, text, path: path.into() })
+        Ok(LoadedScenario {
+            scenario,
+            text,
+            path: path.into(),
+        })
     }
 
     /// Parse and validate scenario text; `path` is only used in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Scenario, ScenarioError> {
         let s: Scenario = toml::from_str(text).map_err(|e| {
-            let (line, column) = e.span().map(|sp| line_col(text, sp.start)).unwrap_or((0, 0));
-            ScenarioError::Parse { path: path.into(), line, column, message: e.message().trim().to_string() }
+            let (line, column) = e
+                .span()
+                .map(|sp| line_col(text, sp.start))
+                .unwrap_or((0, 0));
+            ScenarioError::Parse {
+                path: path.into(),
+                line,
+                column,
+                message: e.message().trim().to_string(),
+            }
         })?;
         s.validate(path)?;
         Ok(s)
     }
 
     fn validate(&self, path: &Path) -> Result<(), ScenarioError> {
-        let invalid = |field: &str, reason: String| ScenarioError::Invalid { path: path.into(), field: field.into(), reason };
+        let invalid = |field: &str, reason: String| ScenarioError::Invalid {
+            path: path.into(),
+            field: field.into(),
+            reason,
+        };
         if self.name.trim().is_empty() {
             return Err(invalid("name", "must not be empty".into()));
         }
-        if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 30.0 * 86400.0) {
-            return Err(invalid("duration_s", format!("must be in (0, 30 days], got {}", self.duration_s)));
+        if !(self.duration_s.is_finite()
+            && self.duration_s > 0.0
+            && self.duration_s <= 30.0 * 86400.0)
+        {
+            return Err(invalid(
+                "duration_s",
+                format!("must be in (0, 30 days], got {}", self.duration_s),
+            ));
         }
-        self.plant.validate().map_err(|e| invalid("plant", e.to_string()))?;
-        self.sensors.validate().map_err(|e| invalid("sensors", e.to_string()))?;
-        self.controller.resolve(0.0).map_err(|e| invalid("controller", e.to_string()))?;
+        self.plant
+            .validate()
+            .map_err(|e| invalid("plant", e.to_string()))?;
+        self.sensors
+            .validate()
+            .map_err(|e| invalid("sensors", e.to_string()))?;
+        self.controller
+            .resolve(0.0)
+            .map_err(|e| invalid("controller", e.to_string()))?;
         for (i, f) in self.faults.iter().enumerate() {
-            f.validate_at(&format!("fault[{i}]")).map_err(|e| invalid(&format!("fault[{i}]"), e.to_string()))?;
+            f.validate_at(&format!("fault[{i}]"))
+                .map_err(|e| invalid(&format!("fault[{i}]"), e.to_string()))?;
             if f.at_s > self.duration_s {
                 return Err(invalid(
                     &format!("fault[{i}].at_s"),
-                    format!("{} is after the end of the run ({} s)", f.at_s, self.duration_s),
+                    format!(
+                        "{} is after the end of the run ({} s)",
+                        f.at_s, self.duration_s
+                    ),
                 ));
             }
         }
         if self.node.sensor_timeout_ms < self.sensors.period_ms {
             return Err(invalid(
                 "node.sensor_timeout_ms",
-                format!("must be at least sensors.period_ms ({})", self.sensors.period_ms),
+                format!(
+                    "must be at least sensors.period_ms ({})",
+                    self.sensors.period_ms
+                ),
             ));
         }
         if self.emulator.watchdog_ms < self.sensors.period_ms {
             return Err(invalid(
                 "emulator.watchdog_ms",
-                format!("must be at least sensors.period_ms ({})", self.sensors.period_ms),
+                format!(
+                    "must be at least sensors.period_ms ({})",
+                    self.sensors.period_ms
+                ),
             ));
         }
         Ok(())
@@ -173,7 +223,8 @@ impl Scenario {
 
     /// The fault schedule for the emulator.
     pub fn fault_schedule(&self) -> FaultSchedule {
-        FaultSchedule::new(self.faults.clone()).expect("faults were validated when the scenario was loaded")
+        FaultSchedule::new(self.faults.clone())
+            .expect("faults were validated when the scenario was loaded")
     }
 
     /// The diag node's configuration for this scenario (bundled DBC bindings).
@@ -217,7 +268,9 @@ area_cm2 = 0.02
     #[test]
     fn unknown_key_is_an_error_naming_file_line_and_key() {
         let text = GOOD.replace("seed = 3", "seed = 3\nsede = 4");
-        let e = Scenario::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("x.toml: line 5"), "{e}");
         assert!(e.contains("sede"), "{e}");
     }
@@ -225,20 +278,26 @@ area_cm2 = 0.02
     #[test]
     fn unknown_key_in_a_nested_table_names_its_line() {
         let text = GOOD.replace("setpoint_cm = 30", "setpoint_cm = 30\nkpp = 3");
-        let e = Scenario::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("line 8") && e.contains("kpp"), "{e}");
     }
 
     #[test]
     fn fault_after_the_end_is_refused() {
         let text = GOOD.replace("at_s = 30", "at_s = 300");
-        let e = Scenario::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("fault[0].at_s"), "{e}");
     }
 
     #[test]
     fn malformed_toml_names_the_line() {
-        let e = Scenario::parse("name = \"x\"\nduration_s = = 3\n", Path::new("m.toml")).unwrap_err().to_string();
+        let e = Scenario::parse("name = \"x\"\nduration_s = = 3\n", Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("m.toml: line 2"), "{e}");
     }
 }

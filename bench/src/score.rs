@@ -108,7 +108,13 @@ pub struct Summary {
 }
 
 const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
-const STATES: [&str; 5] = ["normal", "possible_leak", "leak_detected", "leak_isolated_sized", "other_fault"];
+const STATES: [&str; 5] = [
+    "normal",
+    "possible_leak",
+    "leak_detected",
+    "leak_isolated_sized",
+    "other_fault",
+];
 
 /// Builds a [`Summary`] from the frames.
 pub struct Scorer {
@@ -148,7 +154,13 @@ pub struct Scorer {
 impl Scorer {
     /// A scorer for a run with known ground truth (`faults`) and setpoint. With
     /// `truth_from_frames`, the faults are taken from the TruthLeak frames instead.
-    pub fn new(scenario: &str, mode: &str, faults: Vec<TruthFault>, setpoint_cm: f64, onoff: bool) -> Self {
+    pub fn new(
+        scenario: &str,
+        mode: &str,
+        faults: Vec<TruthFault>,
+        setpoint_cm: f64,
+        onoff: bool,
+    ) -> Self {
         let onset_ns = faults.iter().map(|f| (f.onset_s * 1e9) as u64).min();
         Scorer {
             truth_from_frames: false,
@@ -204,10 +216,17 @@ impl Scorer {
             Some(on) if t_ns >= on => {
                 if !self.detected[idx] {
                     self.detected[idx] = true;
-                    self.detections.push(Detection { stage: name.into(), t_s, delay_s: (t_ns - on) as f64 * 1e-9 });
+                    self.detections.push(Detection {
+                        stage: name.into(),
+                        t_s,
+                        delay_s: (t_ns - on) as f64 * 1e-9,
+                    });
                 }
             }
-            _ => self.false_alarms.push(FalseAlarm { stage: name.into(), t_s }),
+            _ => self.false_alarms.push(FalseAlarm {
+                stage: name.into(),
+                t_s,
+            }),
         }
     }
 
@@ -229,7 +248,10 @@ impl Scorer {
                 };
                 self.last_sensor_ns = Some(t_ns);
                 let e = (self.setpoint_cm - m.h1_cm).abs();
-                let dt = self.last_level_ns.map(|p| (t_ns - p) as f64 * 1e-9).unwrap_or(0.0);
+                let dt = self
+                    .last_level_ns
+                    .map(|p| (t_ns - p) as f64 * 1e-9)
+                    .unwrap_or(0.0);
                 self.last_level_ns = Some(t_ns);
                 if let Some(_s) = self.settled_ns {
                     self.iae += e * dt;
@@ -258,7 +280,14 @@ impl Scorer {
                     self.undecodable += 1;
                     return;
                 };
-                let flags = [s.limit_flag, s.slope_flag, s.kalman_lrt_flag, s.cusum_flag, s.rls_flag, s.ekf_flag];
+                let flags = [
+                    s.limit_flag,
+                    s.slope_flag,
+                    s.kalman_lrt_flag,
+                    s.cusum_flag,
+                    s.rls_flag,
+                    s.ekf_flag,
+                ];
                 for (i, &fl) in flags.iter().enumerate() {
                     let on = fl != 0;
                     if on && !self.prev_flags[i] {
@@ -266,7 +295,10 @@ impl Scorer {
                     }
                     self.prev_flags[i] = on;
                 }
-                if s.diag_state != self.prev_state && s.diag_state > 0 && (s.diag_state as usize) < STATES.len() {
+                if s.diag_state != self.prev_state
+                    && s.diag_state > 0
+                    && (s.diag_state as usize) < STATES.len()
+                {
                     let st = s.diag_state as usize;
                     self.edge(6 + st - 1, STATES[st], t_ns);
                 }
@@ -283,7 +315,8 @@ impl Scorer {
             },
             TruthLeak::ID => match TruthLeak::decode(f) {
                 Ok(t) => {
-                    if self.truth_from_frames && t.true_fault_active != 0 && self.onset_ns.is_none() {
+                    if self.truth_from_frames && t.true_fault_active != 0 && self.onset_ns.is_none()
+                    {
                         self.onset_ns = Some(t_ns);
                         self.faults.push(TruthFault {
                             kind: fault_label(t.true_fault_kind),
@@ -297,9 +330,8 @@ impl Scorer {
                 Err(_) => self.undecodable += 1,
             },
             _ => {
-                if msg::meta_by_id(f.id, f.extended).is_none() {
-                    self.undecodable += 1;
-                } else if msg::Message::decode(f).is_err() {
+                // Unknown ID, or a known one with a wrong DLC.
+                if msg::Message::decode(f).is_err() {
                     self.undecodable += 1;
                 }
             }
@@ -347,16 +379,24 @@ impl Scorer {
             detections: self.detections.clone(),
             false_alarms: self.false_alarms.clone(),
             estimate: EstimateReport {
-                state: s.map(|s| value_label("DiagStatus", "DiagState", s.diag_state)).unwrap_or_default(),
-                isolated_fault: s.map(|s| value_label("DiagStatus", "IsolatedFault", s.isolated_fault)).unwrap_or_default(),
-                degree: s.map(|s| value_label("DiagStatus", "LeakDegree", s.leak_degree)).unwrap_or_default(),
+                state: s
+                    .map(|s| value_label("DiagStatus", "DiagState", s.diag_state))
+                    .unwrap_or_default(),
+                isolated_fault: s
+                    .map(|s| value_label("DiagStatus", "IsolatedFault", s.isolated_fault))
+                    .unwrap_or_default(),
+                degree: s
+                    .map(|s| value_label("DiagStatus", "LeakDegree", s.leak_degree))
+                    .unwrap_or_default(),
                 leak_area_cm2: e.map(|e| e.leak_area_cm2).unwrap_or(0.0),
                 leak_flow_cm3s: e.map(|e| e.leak_flow_cm3s).unwrap_or(0.0),
                 leak_flow_ci95_cm3s: e.map(|e| e.leak_flow_ci95_cm3s).unwrap_or(0.0),
                 a_hat: e.map(|e| e.a_hat).unwrap_or(0.0),
                 true_leak_area_cm2: t.map(|t| t.true_leak_area_cm2).unwrap_or(0.0),
                 true_leak_flow_cm3s: t.map(|t| t.true_leak_flow_cm3s).unwrap_or(0.0),
-                true_fault_kind: t.map(|t| fault_label(t.true_fault_kind)).unwrap_or_default(),
+                true_fault_kind: t
+                    .map(|t| fault_label(t.true_fault_kind))
+                    .unwrap_or_default(),
             },
             control: ControlReport {
                 setpoint_cm: self.setpoint_cm,
@@ -364,9 +404,18 @@ impl Scorer {
                 settle_band_cm: self.band_cm,
                 iae_cm_s: self.iae,
                 max_abs_error_cm: self.max_e,
-                mean_abs_error_cm: if self.n_e > 0 { self.sum_e / self.n_e as f64 } else { 0.0 },
+                mean_abs_error_cm: if self.n_e > 0 {
+                    self.sum_e / self.n_e as f64
+                } else {
+                    0.0
+                },
             },
-            latency: LatencyReport { samples: lat.len() as u64, p50_ms: pct(0.5), p99_ms: pct(0.99), max_ms: pct(1.0) },
+            latency: LatencyReport {
+                samples: lat.len() as u64,
+                p50_ms: pct(0.5),
+                p99_ms: pct(0.99),
+                max_ms: pct(1.0),
+            },
             diag_counters,
         }
     }
@@ -391,7 +440,12 @@ fn fault_label(code: u8) -> String {
 impl FrameSink for Scorer {
     type Error = std::convert::Infallible;
     #[inline]
-    fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, _sender: Sender) -> Result<(), Self::Error> {
+    fn on_frame(
+        &mut self,
+        t_ns: u64,
+        frame: &CanFrame,
+        _sender: Sender,
+    ) -> Result<(), Self::Error> {
         let c = self.counts.entry((frame.id, frame.extended)).or_default();
         c.0 += 1;
         c.1 += 1;

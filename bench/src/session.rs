@@ -36,17 +36,28 @@ pub enum InputError {
 
 /// Load the calibration a scenario asks for: an explicit path wins, then the scenario's
 /// `[diagnosis] calibration` (relative to the scenario file), then the bundled default.
-pub fn load_calibration(explicit: Option<&Path>, scenario: Option<&LoadedScenario>) -> Result<Calibration, InputError> {
+pub fn load_calibration(
+    explicit: Option<&Path>,
+    scenario: Option<&LoadedScenario>,
+) -> Result<Calibration, InputError> {
     let path = explicit.map(Path::to_path_buf).or_else(|| {
         let ls = scenario?;
         let p = ls.scenario.diagnosis.calibration.as_ref()?;
-        Some(if p.is_absolute() { p.clone() } else { ls.path.parent().unwrap_or(Path::new(".")).join(p) })
+        Some(if p.is_absolute() {
+            p.clone()
+        } else {
+            ls.path.parent().unwrap_or(Path::new(".")).join(p)
+        })
     });
     match path {
         None => Ok(Calibration::bundled()),
         Some(path) => {
-            let text = std::fs::read_to_string(&path).map_err(|source| InputError::Read { path: path.clone(), source })?;
-            Calibration::from_toml(&text, &path.display().to_string()).map_err(|source| InputError::Calibration { path, source })
+            let text = std::fs::read_to_string(&path).map_err(|source| InputError::Read {
+                path: path.clone(),
+                source,
+            })?;
+            Calibration::from_toml(&text, &path.display().to_string())
+                .map_err(|source| InputError::Calibration { path, source })
         }
     }
 }
@@ -55,25 +66,43 @@ pub fn load_calibration(explicit: Option<&Path>, scenario: Option<&LoadedScenari
 pub fn truth_faults(s: &Scenario) -> Vec<TruthFault> {
     s.faults
         .iter()
-        .map(|f| TruthFault { kind: f.kind.name().to_string(), onset_s: f.at_s, magnitude: f.magnitude(), ramp_s: f.ramp_s })
+        .map(|f| TruthFault {
+            kind: f.kind.name().to_string(),
+            onset_s: f.at_s,
+            magnitude: f.magnitude(),
+            ramp_s: f.ramp_s,
+        })
         .collect()
 }
 
 /// A scorer for a scenario.
 pub fn scorer_for(s: &Scenario, mode: &str) -> Scorer {
-    Scorer::new(&s.name, mode, truth_faults(s), s.controller.setpoint_cm, s.controller.kind == ControllerKind::Onoff)
+    Scorer::new(
+        &s.name,
+        mode,
+        truth_faults(s),
+        s.controller.setpoint_cm,
+        s.controller.kind == ControllerKind::Onoff,
+    )
 }
 
 /// The metadata records of a session: the scenario (its file verbatim), the calibration the
 /// diag node used (so `bench replay` reproduces the run without being told), and the pace.
-pub fn session_metadata(ls: &LoadedScenario, cal: &Calibration, speed: Option<f64>) -> Vec<(String, BTreeMap<String, String>)> {
+pub fn session_metadata(
+    ls: &LoadedScenario,
+    cal: &Calibration,
+    speed: Option<f64>,
+) -> Vec<(String, BTreeMap<String, String>)> {
     let mut m = BTreeMap::new();
     m.insert("name".to_string(), ls.scenario.name.clone());
     m.insert("path".to_string(), ls.path.display().to_string());
     m.insert("toml".to_string(), ls.text.clone());
     m.insert("seed".to_string(), ls.scenario.seed.to_string());
     m.insert("duration_s".to_string(), ls.scenario.duration_s.to_string());
-    m.insert("controller".to_string(), ls.scenario.controller.kind.as_str().to_string());
+    m.insert(
+        "controller".to_string(),
+        ls.scenario.controller.kind.as_str().to_string(),
+    );
     m.insert("calibration_toml".to_string(), cal.to_toml());
     if let Some(speed) = speed {
         m.insert("speed".to_string(), speed.to_string());
@@ -107,12 +136,16 @@ pub struct LockstepOptions<'a> {
 }
 
 /// Run a scenario lockstep, write `session.mcap` and `summary.json` into `out_dir`.
-pub fn run_lockstep_session(ls: &LoadedScenario, opts: LockstepOptions<'_>) -> anyhow::Result<Summary> {
+pub fn run_lockstep_session(
+    ls: &LoadedScenario,
+    opts: LockstepOptions<'_>,
+) -> anyhow::Result<Summary> {
     use anyhow::Context;
     let s = &ls.scenario;
     let metadata = session_metadata(ls, &opts.calibration, None);
     let mut lockstep = Lockstep::new(s, opts.calibration).context("building the lockstep run")?;
-    std::fs::create_dir_all(opts.out_dir).with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    std::fs::create_dir_all(opts.out_dir)
+        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
     let mcap_path = opts.out_dir.join("session.mcap");
     let mut rec_opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
     rec_opts.metadata = metadata;
@@ -122,8 +155,10 @@ pub fn run_lockstep_session(ls: &LoadedScenario, opts: LockstepOptions<'_>) -> a
     let bar = if opts.progress && s.duration_s >= 3600.0 {
         let b = indicatif::ProgressBar::new(end_ns / 1_000_000_000);
         b.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {msg} [{bar:40}] {pos}/{len} simulated s ({eta})")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "{spinner} {msg} [{bar:40}] {pos}/{len} simulated s ({eta})",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         b.set_message(s.name.clone());
         Some(b)
@@ -134,7 +169,10 @@ pub fn run_lockstep_session(ls: &LoadedScenario, opts: LockstepOptions<'_>) -> a
     let mut t = 0u64;
     let result = loop {
         t = (t + step_ns).min(end_ns);
-        let mut sink = RecordAndScore { recorder: Some(&mut recorder), scorer: &mut scorer };
+        let mut sink = RecordAndScore {
+            recorder: Some(&mut recorder),
+            scorer: &mut scorer,
+        };
         match lockstep.run_until(t, &mut sink) {
             Ok(more) => {
                 if let Some(b) = &bar {
@@ -166,6 +204,7 @@ pub fn write_summary(path: &Path, summary: &Summary) -> anyhow::Result<()> {
     let json = serde_json::to_string_pretty(summary).context("serialising the summary")?;
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, json + "\n").with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }

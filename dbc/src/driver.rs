@@ -40,8 +40,27 @@ pub struct DriveStats {
     pub rx_by_id: std::collections::BTreeMap<(u32, bool), u64>,
 }
 
+impl DriveStats {
+    /// Per-ID counts as a JSON object keyed by the decimal ID (`x` prefix for extended IDs),
+    /// the `--stats-out` format `bench run --iface` reads back.
+    pub fn counts_json(map: &std::collections::BTreeMap<(u32, bool), u64>) -> serde_json::Value {
+        map.iter()
+            .map(|((id, ext), n)| {
+                (
+                    format!("{}{id}", if *ext { "x" } else { "" }),
+                    serde_json::Value::from(*n),
+                )
+            })
+            .collect::<serde_json::Map<_, _>>()
+            .into()
+    }
+}
+
 fn epoch_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
 }
 
 /// Run `node` on `bus` until a signal, the duration, or a bus error.
@@ -51,14 +70,22 @@ pub async fn drive<N: Node>(
     opts: DriveOptions,
     stats: &mut DriveStats,
 ) -> Result<StopReason, TransportError> {
-    let speed = if opts.speed.is_finite() && opts.speed > 0.0 { opts.speed } else { 1.0 };
+    let speed = if opts.speed.is_finite() && opts.speed > 0.0 {
+        opts.speed
+    } else {
+        1.0
+    };
     let t0_epoch = epoch_ns();
     let t0 = tokio::time::Instant::now();
     let to_bench = |epoch: u64| (epoch.saturating_sub(t0_epoch) as f64 * speed) as u64;
     let now_bench = move || (t0.elapsed().as_nanos() as f64 * speed) as u64;
     let mut tx: Vec<CanFrame> = Vec::with_capacity(16);
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .map_err(|source| TransportError::Io { iface: bus.iface().to_string(), op: "signal handler", source })?;
+        .map_err(|source| TransportError::Io {
+            iface: bus.iface().to_string(),
+            op: "signal handler",
+            source,
+        })?;
     // Time handed to the node never goes backwards (a kernel timestamp may be a little older
     // than the last timer tick).
     let mut last = 0u64;
@@ -105,6 +132,9 @@ pub async fn drive<N: Node>(
 /// Write a JSON document atomically (temp file + rename), for the nodes' `--stats-out`.
 pub fn write_json_atomic(path: &std::path::Path, value: &serde_json::Value) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(value).unwrap_or_default() + "\n")?;
+    std::fs::write(
+        &tmp,
+        serde_json::to_string_pretty(value).unwrap_or_default() + "\n",
+    )?;
     std::fs::rename(&tmp, path)
 }

@@ -27,13 +27,23 @@ impl CanFrame {
         let n = data.len().min(8);
         let mut buf = [0u8; 8];
         buf[..n].copy_from_slice(&data[..n]);
-        CanFrame { id, extended: id > 0x7FF, rtr: false, error: false, dlc: n as u8, data: buf }
+        CanFrame {
+            id,
+            extended: id > 0x7FF,
+            rtr: false,
+            error: false,
+            dlc: n as u8,
+            data: buf,
+        }
     }
 
     /// A data frame from untrusted input: refuses more than 8 bytes and out-of-range IDs.
     pub fn try_new(id: u32, extended: bool, data: &[u8]) -> Result<Self, FrameError> {
         if data.len() > 8 {
-            return Err(FrameError::TooLong { id, len: data.len() });
+            return Err(FrameError::TooLong {
+                id,
+                len: data.len(),
+            });
         }
         let max = if extended { 0x1FFF_FFFF } else { 0x7FF };
         if id > max {
@@ -61,7 +71,9 @@ pub struct TimedFrame {
 /// Why a frame could not be built from untrusted input.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum FrameError {
-    #[error("frame 0x{id:X}: {len} data bytes, classic CAN carries at most 8 (CAN FD is not supported)")]
+    #[error(
+        "frame 0x{id:X}: {len} data bytes, classic CAN carries at most 8 (CAN FD is not supported)"
+    )]
     TooLong { id: u32, len: usize },
     #[error("frame id 0x{id:X} does not fit a {} identifier", if *extended { "29-bit" } else { "11-bit" })]
     BadId { id: u32, extended: bool },

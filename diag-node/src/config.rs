@@ -49,7 +49,12 @@ fn one() -> f64 {
 impl SignalRef {
     /// A binding without conversion.
     pub fn new(message: &str, signal: &str) -> Self {
-        SignalRef { message: message.into(), signal: signal.into(), scale: 1.0, offset: 0.0 }
+        SignalRef {
+            message: message.into(),
+            signal: signal.into(),
+            scale: 1.0,
+            offset: 0.0,
+        }
     }
 }
 
@@ -180,14 +185,20 @@ impl DiagNodeConfig {
         if self.sensor_timeout_ms < self.period_ms {
             return bad(
                 "sensor_timeout_ms",
-                format!("must be at least period_ms ({}), got {}", self.period_ms, self.sensor_timeout_ms),
+                format!(
+                    "must be at least period_ms ({}), got {}",
+                    self.period_ms, self.sensor_timeout_ms
+                ),
             );
         }
         if self.status_period_ms == 0 || self.slow_period_ms == 0 {
             return bad("status_period_ms", "status periods must be > 0".into());
         }
-        if !(self.interlock_cm > 0.0) {
-            return bad("interlock_cm", format!("must be > 0, got {}", self.interlock_cm));
+        if self.interlock_cm.is_nan() || self.interlock_cm <= 0.0 {
+            return bad(
+                "interlock_cm",
+                format!("must be > 0, got {}", self.interlock_cm),
+            );
         }
         Ok(())
     }
@@ -197,7 +208,12 @@ impl DiagNodeConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: line {line}, column {column}: {message}")]
-    Parse { path: PathBuf, line: usize, column: usize, message: String },
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     #[error("config field {field}: {reason}")]
     Invalid { field: &'static str, reason: String },
     #[error("binding {role}: {source}")]
@@ -220,7 +236,12 @@ impl ConfigError {
     /// Turn a toml error into one that names the file, line and column.
     pub fn parse(path: &Path, text: &str, e: &toml::de::Error) -> Self {
         let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((0, 0));
-        ConfigError::Parse { path: path.to_path_buf(), line, column, message: e.message().to_string() }
+        ConfigError::Parse {
+            path: path.to_path_buf(),
+            line,
+            column,
+            message: e.message().to_string(),
+        }
     }
 }
 
@@ -246,26 +267,43 @@ impl Bound {
         if !(r.scale.is_finite() && r.scale != 0.0 && r.offset.is_finite()) {
             return Err(ConfigError::BindingShape {
                 role,
-                reason: format!("scale must be finite and non-zero, offset finite (got {}, {})", r.scale, r.offset),
+                reason: format!(
+                    "scale must be finite and non-zero, offset finite (got {}, {})",
+                    r.scale, r.offset
+                ),
             });
         }
-        let binding = db.signal(&r.message, &r.signal).map_err(|source| ConfigError::Binding { role, source })?;
-        Ok(Bound { binding, scale: r.scale, offset: r.offset })
+        let binding = db
+            .signal(&r.message, &r.signal)
+            .map_err(|source| ConfigError::Binding { role, source })?;
+        Ok(Bound {
+            binding,
+            scale: r.scale,
+            offset: r.offset,
+        })
     }
 
     /// Physical value in the bench's unit, if the frame carries this signal.
     #[inline]
-    pub fn read(&self, frame: &tankbench_dbc::CanFrame) -> Option<Result<f64, tankbench_dbc::generic::DecodeError>> {
+    pub fn read(
+        &self,
+        frame: &tankbench_dbc::CanFrame,
+    ) -> Option<Result<f64, tankbench_dbc::generic::DecodeError>> {
         if !self.binding.matches(frame) {
             return None;
         }
-        Some(self.binding.decode(frame).map(|v| self.scale * v + self.offset))
+        Some(
+            self.binding
+                .decode(frame)
+                .map(|v| self.scale * v + self.offset),
+        )
     }
 
     /// Write a value given in the bench's unit.
     #[inline]
     pub fn write(&self, value: f64, data: &mut [u8; 8]) {
-        self.binding.encode_into((value - self.offset) / self.scale, data);
+        self.binding
+            .encode_into((value - self.offset) / self.scale, data);
     }
 }
 
@@ -286,21 +324,27 @@ impl ResolvedBindings {
     /// Resolve every binding; the pump command's extra signals must live in the pump
     /// command's message.
     pub fn resolve(db: &Database, b: &Bindings) -> Result<Self, ConfigError> {
-        let opt = |role: &'static str, r: &Option<SignalRef>| -> Result<Option<Bound>, ConfigError> {
-            r.as_ref().map(|r| Bound::resolve(db, role, r)).transpose()
-        };
+        let opt =
+            |role: &'static str, r: &Option<SignalRef>| -> Result<Option<Bound>, ConfigError> {
+                r.as_ref().map(|r| Bound::resolve(db, role, r)).transpose()
+            };
         let pump = Bound::resolve(db, "pump_cmd_pct", &b.pump_cmd_pct)?;
-        let same_msg = |role: &'static str, x: Option<Bound>| -> Result<Option<Bound>, ConfigError> {
-            if let Some(x) = &x
-                && (x.binding.id() != pump.binding.id() || x.binding.extended() != pump.binding.extended())
-            {
-                return Err(ConfigError::BindingShape {
-                    role,
-                    reason: format!("must be a signal of the pump command's message {}", b.pump_cmd_pct.message),
-                });
-            }
-            Ok(x)
-        };
+        let same_msg =
+            |role: &'static str, x: Option<Bound>| -> Result<Option<Bound>, ConfigError> {
+                if let Some(x) = &x
+                    && (x.binding.id() != pump.binding.id()
+                        || x.binding.extended() != pump.binding.extended())
+                {
+                    return Err(ConfigError::BindingShape {
+                        role,
+                        reason: format!(
+                            "must be a signal of the pump command's message {}",
+                            b.pump_cmd_pct.message
+                        ),
+                    });
+                }
+                Ok(x)
+            };
         Ok(ResolvedBindings {
             h1_cm: Bound::resolve(db, "h1_cm", &b.h1_cm)?,
             h2_cm: opt("h2_cm", &b.h2_cm)?,

@@ -41,8 +41,12 @@ impl ControllerKind {
     }
 
     /// All four kinds, in the order of the paper (Figs. 6-9).
-    pub const ALL: [ControllerKind; 4] =
-        [ControllerKind::Onoff, ControllerKind::P, ControllerKind::Pi, ControllerKind::Pid];
+    pub const ALL: [ControllerKind; 4] = [
+        ControllerKind::Onoff,
+        ControllerKind::P,
+        ControllerKind::Pi,
+        ControllerKind::Pid,
+    ];
 
     /// Lower-case name as used in scenario files and on the command line.
     pub fn as_str(self) -> &'static str {
@@ -63,7 +67,9 @@ impl std::str::FromStr for ControllerKind {
             "p" => Ok(ControllerKind::P),
             "pi" => Ok(ControllerKind::Pi),
             "pid" => Ok(ControllerKind::Pid),
-            other => Err(format!("unknown controller kind {other:?}: expected onoff, p, pi or pid")),
+            other => Err(format!(
+                "unknown controller kind {other:?}: expected onoff, p, pi or pid"
+            )),
         }
     }
 }
@@ -199,26 +205,55 @@ impl ControllerConfig {
             if ok && value.is_finite() {
                 Ok(())
             } else {
-                Err(ControllerConfigError { field, reason, value })
+                Err(ControllerConfigError {
+                    field,
+                    reason,
+                    value,
+                })
             }
         };
-        check("setpoint_cm", p.setpoint_cm, p.setpoint_cm > 0.0, "must be > 0")?;
+        check(
+            "setpoint_cm",
+            p.setpoint_cm,
+            p.setpoint_cm > 0.0,
+            "must be > 0",
+        )?;
         check("kp", p.kp, p.kp >= 0.0, "must be >= 0")?;
         check("ki", p.ki, p.ki >= 0.0, "must be >= 0")?;
         check("kd", p.kd, p.kd >= 0.0, "must be >= 0")?;
         check("tf_s", p.tf_s, p.tf_s > 0.0, "must be > 0")?;
         check("tt_s", p.tt_s, p.tt_s > 0.0, "must be > 0")?;
         check("bias_pct", p.bias_pct, true, "must be finite")?;
-        check("hysteresis_cm", p.hysteresis_cm, p.hysteresis_cm >= 0.0, "must be >= 0")?;
-        check("out_min_pct", p.out_min_pct, (0.0..=100.0).contains(&p.out_min_pct), "must be in 0..=100")?;
+        check(
+            "hysteresis_cm",
+            p.hysteresis_cm,
+            p.hysteresis_cm >= 0.0,
+            "must be >= 0",
+        )?;
+        check(
+            "out_min_pct",
+            p.out_min_pct,
+            (0.0..=100.0).contains(&p.out_min_pct),
+            "must be in 0..=100",
+        )?;
         check(
             "out_max_pct",
             p.out_max_pct,
             p.out_max_pct > p.out_min_pct && p.out_max_pct <= 100.0,
             "must be in (out_min_pct, 100]",
         )?;
-        check("on_pct", p.on_pct, (p.out_min_pct..=p.out_max_pct).contains(&p.on_pct), "must be within the output clamp")?;
-        check("off_pct", p.off_pct, (p.out_min_pct..=p.out_max_pct).contains(&p.off_pct), "must be within the output clamp")?;
+        check(
+            "on_pct",
+            p.on_pct,
+            (p.out_min_pct..=p.out_max_pct).contains(&p.on_pct),
+            "must be within the output clamp",
+        )?;
+        check(
+            "off_pct",
+            p.off_pct,
+            (p.out_min_pct..=p.out_max_pct).contains(&p.off_pct),
+            "must be within the output clamp",
+        )?;
         Ok(p)
     }
 }
@@ -236,7 +271,13 @@ pub struct Controller {
 impl Controller {
     /// A controller at rest (integrator empty, derivative filter unprimed, relay off).
     pub fn new(p: ControllerParams) -> Self {
-        Controller { p, integral_pct: 0.0, y_filt_cm: None, relay_on: false, last_u_pct: p.out_min_pct }
+        Controller {
+            p,
+            integral_pct: 0.0,
+            y_filt_cm: None,
+            relay_on: false,
+            last_u_pct: p.out_min_pct,
+        }
     }
 
     /// The resolved parameters.
@@ -275,7 +316,11 @@ impl Controller {
                     let alpha = dt_s / (p.tf_s + dt_s);
                     let yf = yf_prev + alpha * (h1_cm - yf_prev);
                     self.y_filt_cm = Some(yf);
-                    if dt_s > 0.0 { -p.kd * (yf - yf_prev) / dt_s } else { 0.0 }
+                    if dt_s > 0.0 {
+                        -p.kd * (yf - yf_prev) / dt_s
+                    } else {
+                        0.0
+                    }
                 } else {
                     0.0
                 };
@@ -313,7 +358,11 @@ pub struct Interlock {
 impl Interlock {
     /// A released interlock.
     pub fn new(trip_cm: f64, hysteresis_cm: f64) -> Self {
-        Interlock { trip_cm, hysteresis_cm, active: false }
+        Interlock {
+            trip_cm,
+            hysteresis_cm,
+            active: false,
+        }
     }
 
     /// Update with the measured level; true while the pump must be off.
@@ -345,7 +394,10 @@ mod tests {
 
     impl TestTank {
         fn new(h_cm: f64, delay_steps: usize) -> Self {
-            TestTank { h_cm, delay: std::iter::repeat_n(0.0, delay_steps).collect() }
+            TestTank {
+                h_cm,
+                delay: std::iter::repeat_n(0.0, delay_steps).collect(),
+            }
         }
         fn step(&mut self, u_pct: f64, dt_s: f64) -> f64 {
             self.delay.push_back(u_pct);
@@ -378,7 +430,10 @@ mod tests {
             let (hs, _) = run(kind, 1200.0);
             let tail = &hs[hs.len() - 1000..];
             let max_err = tail.iter().map(|h| (h - 30.0).abs()).fold(0.0, f64::max);
-            assert!(max_err < 0.05, "{kind:?}: max |e| in the last 100 s = {max_err}");
+            assert!(
+                max_err < 0.05,
+                "{kind:?}: max |e| in the last 100 s = {max_err}"
+            );
         }
     }
 
@@ -393,11 +448,13 @@ mod tests {
     fn onoff_limit_cycles_around_the_setpoint_within_hysteresis_plus_delay_overshoot() {
         let (hs, us) = run(ControllerKind::Onoff, 900.0);
         let tail = &hs[hs.len() - 3000..];
-        let (lo, hi) = tail.iter().fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+        let (lo, hi) = tail
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
         assert!(lo > 28.0 && hi < 32.0, "limit cycle {lo}..{hi}");
         assert!(us.iter().all(|&u| u == 0.0 || u == 100.0));
-        assert!(us[us.len() - 3000..].iter().any(|&u| u == 0.0));
-        assert!(us[us.len() - 3000..].iter().any(|&u| u == 100.0));
+        assert!(us[us.len() - 3000..].contains(&0.0));
+        assert!(us[us.len() - 3000..].contains(&100.0));
     }
 
     #[test]
@@ -411,7 +468,10 @@ mod tests {
         // Back-calculation keeps the integrator near u_max - kp e: once the level crosses the
         // setpoint, the output leaves saturation at once.
         let u = c.step(30.5, 0.1);
-        assert!(u < 100.0, "windup: u = {u} right after crossing the setpoint");
+        assert!(
+            u < 100.0,
+            "windup: u = {u} right after crossing the setpoint"
+        );
     }
 
     #[test]

@@ -59,7 +59,9 @@ struct InputError(String);
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
@@ -67,7 +69,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("diag-node: error: {e:#}");
-            ExitCode::from(if e.chain().any(|c| c.is::<InputError>()) { 2 } else { 1 })
+            ExitCode::from(if e.chain().any(|c| c.is::<InputError>()) {
+                2
+            } else {
+                1
+            })
         }
     }
 }
@@ -75,13 +81,17 @@ fn main() -> ExitCode {
 fn run(args: Args) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             DiagNodeConfig::from_toml(&text, p).map_err(|e| InputError(e.to_string()))?
         }
         None => DiagNodeConfig::new(ControllerConfig::new(ControllerKind::Pi, 30.0)),
     };
     if let Some(k) = args.controller {
-        cfg.controller = ControllerConfig { kind: k, ..ControllerConfig::new(k, cfg.controller.setpoint_cm) };
+        cfg.controller = ControllerConfig {
+            kind: k,
+            ..ControllerConfig::new(k, cfg.controller.setpoint_cm)
+        };
     }
     if let Some(sp) = args.setpoint_cm {
         cfg.controller.setpoint_cm = sp;
@@ -98,8 +108,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     };
     let cal = match &cfg.calibration {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            Calibration::from_toml(&text, &p.display().to_string()).map_err(|e| InputError(e.to_string()))?
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            Calibration::from_toml(&text, &p.display().to_string())
+                .map_err(|e| InputError(e.to_string()))?
         }
         None => Calibration::bundled(),
     };
@@ -107,24 +119,36 @@ fn run(args: Args) -> anyhow::Result<()> {
         return Err(InputError(format!("--speed must be > 0, got {}", args.speed)).into());
     }
     let mut node = DiagNode::new(cfg, db, cal, 0).map_err(|e| InputError(e.to_string()))?;
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let mut stats = DriveStats::default();
     let result = rt.block_on(async {
         let bus = CanBus::open(&args.iface, &[])?;
         tracing::info!(iface = %args.iface, speed = args.speed, "diag node running");
-        drive(&mut node, &bus, DriveOptions { speed: args.speed, stop_after_ns: args.duration_s.map(|d| (d * 1e9) as u64) }, &mut stats).await
+        drive(
+            &mut node,
+            &bus,
+            DriveOptions {
+                speed: args.speed,
+                stop_after_ns: args.duration_s.map(|d| (d * 1e9) as u64),
+            },
+            &mut stats,
+        )
+        .await
     });
     if let Some(path) = &args.stats_out {
         let r = node.report();
         let json = serde_json::json!({
             "node": "diag-node",
-            "tx_by_id": stats.tx_by_id.iter().map(|((id, ext), n)| (format!("{}{id}", if *ext { "x" } else { "" }), *n)).collect::<std::collections::BTreeMap<_, _>>(),
-            "rx_by_id": stats.rx_by_id.iter().map(|((id, ext), n)| (format!("{}{id}", if *ext { "x" } else { "" }), *n)).collect::<std::collections::BTreeMap<_, _>>(),
+            "tx_by_id": DriveStats::counts_json(&stats.tx_by_id),
+            "rx_by_id": DriveStats::counts_json(&stats.rx_by_id),
             "counters": node.counters(),
             "sensor_timeout": node.sensor_timeout(),
             "report": r,
         });
-        tankbench_dbc::driver::write_json_atomic(path, &json).with_context(|| format!("writing {}", path.display()))?;
+        tankbench_dbc::driver::write_json_atomic(path, &json)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     match result {
         Ok(StopReason::Signal) => tracing::info!("stopped by signal"),

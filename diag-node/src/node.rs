@@ -78,10 +78,19 @@ pub struct DiagNode {
 impl DiagNode {
     /// Build a node from its config, the DBC its bindings refer to, and a calibration.
     /// `start_ns` is the time the node starts (its timers count from there).
-    pub fn new(cfg: DiagNodeConfig, db: Database, cal: Calibration, start_ns: u64) -> Result<Self, ConfigError> {
+    pub fn new(
+        cfg: DiagNodeConfig,
+        db: Database,
+        cal: Calibration,
+        start_ns: u64,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let b = ResolvedBindings::resolve(&db, &cfg.bindings)?;
-        for (role, bound) in [("h1_cm", Some(&b.h1_cm)), ("h2_cm", b.h2_cm.as_ref()), ("qi_cm3s", b.qi_cm3s.as_ref())] {
+        for (role, bound) in [
+            ("h1_cm", Some(&b.h1_cm)),
+            ("h2_cm", b.h2_cm.as_ref()),
+            ("qi_cm3s", b.qi_cm3s.as_ref()),
+        ] {
             if let Some(bound) = bound
                 && !bound.binding.extended()
                 && TRUTH_ID_RANGE.contains(&bound.binding.id())
@@ -96,9 +105,11 @@ impl DiagNode {
         let nominal_u = cal.nominal_u_pct(cfg.controller.setpoint_cm);
         let params: ControllerParams = cfg.controller.resolve(nominal_u)?;
         let period_s = cfg.period_ms as f64 / 1000.0;
-        let diag = Diagnosis::new(&cal, &params, period_s).map_err(|e| ConfigError::Calibration(e.to_string()))?;
+        let diag = Diagnosis::new(&cal, &params, period_s)
+            .map_err(|e| ConfigError::Calibration(e.to_string()))?;
         let pump_id = b.pump_cmd_pct.binding.id();
-        let mut pump_template = CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
+        let mut pump_template =
+            CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
         pump_template.extended = b.pump_cmd_pct.binding.extended();
         if let Some(m) = &b.ctrl_mode {
             m.write(params.kind.dbc_code() as f64, &mut pump_template.data);
@@ -212,7 +223,10 @@ impl DiagNode {
         self.send(f, tx);
 
         let half = self.period_ns / 2;
-        let fresh = |v: Option<(u64, f64)>| v.filter(|(t, _)| now_ns.abs_diff(*t) <= half).map(|(_, x)| x);
+        let fresh = |v: Option<(u64, f64)>| {
+            v.filter(|(t, _)| now_ns.abs_diff(*t) <= half)
+                .map(|(_, x)| x)
+        };
         let sample = Sample {
             t_s: (now_ns - self.start_ns.min(now_ns)) as f64 / 1e9,
             h1_cm,
@@ -279,7 +293,8 @@ impl DiagNode {
             residual_norm: r.residual_norm,
             cusum_stat: r.cusum_stat,
             status_seq: self.status_seq,
-            bad_frame_count: ((self.counters.unknown_id_frames + self.counters.bad_dlc_frames) & 0xFF) as u8,
+            bad_frame_count: ((self.counters.unknown_id_frames + self.counters.bad_dlc_frames)
+                & 0xFF) as u8,
         };
         self.status_seq = self.status_seq.wrapping_add(1);
         s.encode()
@@ -304,7 +319,11 @@ impl DiagNode {
         }
         .encode();
         let state = if self.timed_out { 2 } else { 1 };
-        let hb = DiagHeartbeat { diag_alive: self.alive, diag_node_state: state }.encode();
+        let hb = DiagHeartbeat {
+            diag_alive: self.alive,
+            diag_node_state: state,
+        }
+        .encode();
         self.alive = (self.alive + 1) & 0x0F;
         for f in [est, counters, hb] {
             self.send(f, tx);

@@ -8,5 +8,5 @@
 
 pub mod faults;
 pub mod model;
-pub mod sensors;
 pub mod node;
+pub mod sensors;

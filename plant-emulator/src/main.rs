@@ -67,7 +67,9 @@ struct PlantScenario {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
@@ -75,7 +77,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("plant-emulator: error: {e:#}");
-            ExitCode::from(if e.chain().any(|c| c.is::<InputError>()) { 2 } else { 1 })
+            ExitCode::from(if e.chain().any(|c| c.is::<InputError>()) {
+                2
+            } else {
+                1
+            })
         }
     }
 }
@@ -87,10 +93,18 @@ struct InputError(String);
 fn run(args: Args) -> anyhow::Result<()> {
     let sc: PlantScenario = match &args.scenario {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             toml::from_str(&text).map_err(|e| {
-                let line = e.span().map(|s| text[..s.start].matches('\n').count() + 1).unwrap_or(0);
-                InputError(format!("{}: line {line}: {}", p.display(), e.message().trim()))
+                let line = e
+                    .span()
+                    .map(|s| text[..s.start].matches('\n').count() + 1)
+                    .unwrap_or(0);
+                InputError(format!(
+                    "{}: line {line}: {}",
+                    p.display(),
+                    e.message().trim()
+                ))
             })?
         }
         None => PlantScenario::default(),
@@ -100,28 +114,51 @@ fn run(args: Args) -> anyhow::Result<()> {
         emu_cfg.watchdog_ms = w;
     }
     let faults = FaultSchedule::new(sc.faults.clone()).map_err(|e| InputError(e.to_string()))?;
-    let mut node = EmulatorNode::new(sc.plant.clone(), sc.sensors.clone(), faults, emu_cfg, sc.seed, 0)
-        .map_err(|e| InputError(e.to_string()))?;
+    let mut node = EmulatorNode::new(
+        sc.plant.clone(),
+        sc.sensors.clone(),
+        faults,
+        emu_cfg,
+        sc.seed,
+        0,
+    )
+    .map_err(|e| InputError(e.to_string()))?;
     if !(args.speed.is_finite() && args.speed > 0.0) {
         return Err(InputError(format!("--speed must be > 0, got {}", args.speed)).into());
     }
-    let duration = if args.forever { None } else { args.duration_s.or(sc.duration_s) };
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let duration = if args.forever {
+        None
+    } else {
+        args.duration_s.or(sc.duration_s)
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let mut stats = DriveStats::default();
     let result = rt.block_on(async {
         let bus = CanBus::open(&args.iface, &[])?;
         tracing::info!(iface = %args.iface, speed = args.speed, "plant emulator running");
-        drive(&mut node, &bus, DriveOptions { speed: args.speed, stop_after_ns: duration.map(|d| (d * 1e9) as u64) }, &mut stats).await
+        drive(
+            &mut node,
+            &bus,
+            DriveOptions {
+                speed: args.speed,
+                stop_after_ns: duration.map(|d| (d * 1e9) as u64),
+            },
+            &mut stats,
+        )
+        .await
     });
     if let Some(path) = &args.stats_out {
         let json = serde_json::json!({
             "node": "plant-emulator",
-            "tx_by_id": stats.tx_by_id.iter().map(|((id, ext), n)| (format!("{}{id}", if *ext { "x" } else { "" }), *n)).collect::<std::collections::BTreeMap<_, _>>(),
-            "rx_by_id": stats.rx_by_id.iter().map(|((id, ext), n)| (format!("{}{id}", if *ext { "x" } else { "" }), *n)).collect::<std::collections::BTreeMap<_, _>>(),
+            "tx_by_id": DriveStats::counts_json(&stats.tx_by_id),
+            "rx_by_id": DriveStats::counts_json(&stats.rx_by_id),
             "counters": node.counters(),
             "watchdog_tripped": node.watchdog_tripped(),
         });
-        tankbench_dbc::driver::write_json_atomic(path, &json).with_context(|| format!("writing {}", path.display()))?;
+        tankbench_dbc::driver::write_json_atomic(path, &json)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     match result {
         Ok(StopReason::Signal) => tracing::info!("stopped by signal"),

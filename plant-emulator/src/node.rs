@@ -8,7 +8,9 @@
 //! change) and `TruthState` (every second), in the ID range 0x780-0x7FF.
 
 use serde::{Deserialize, Serialize};
-use tankbench_dbc::msg::{BenchFaultCmd, PlantHeartbeat, PlantInflow, PlantLevels, PumpCmd, TruthLeak, TruthState};
+use tankbench_dbc::msg::{
+    BenchFaultCmd, PlantHeartbeat, PlantInflow, PlantLevels, PumpCmd, TruthLeak, TruthState,
+};
 use tankbench_dbc::{CanFrame, Node};
 
 use crate::faults::{Fault, FaultKind, FaultSchedule};
@@ -27,7 +29,10 @@ pub struct EmulatorConfig {
 
 impl Default for EmulatorConfig {
     fn default() -> Self {
-        EmulatorConfig { watchdog_ms: 500, slow_period_ms: 1000 }
+        EmulatorConfig {
+            watchdog_ms: 500,
+            slow_period_ms: 1000,
+        }
     }
 }
 
@@ -187,16 +192,18 @@ impl Node for EmulatorNode {
                         }
                         self.counters.fault_cmds += 1;
                     }
-                    (1, Some(kind)) => match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
-                        Ok(f) => {
-                            self.plant.inject(f, t);
-                            self.counters.fault_cmds += 1;
+                    (1, Some(kind)) => {
+                        match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
+                            Ok(f) => {
+                                self.plant.inject(f, t);
+                                self.counters.fault_cmds += 1;
+                            }
+                            Err(e) => {
+                                tracing::warn!("BenchFaultCmd refused: {e}");
+                                self.counters.rejected_fault_cmds += 1;
+                            }
                         }
-                        Err(e) => {
-                            tracing::warn!("BenchFaultCmd refused: {e}");
-                            self.counters.rejected_fault_cmds += 1;
-                        }
-                    },
+                    }
                     _ => self.counters.rejected_fault_cmds += 1,
                 }
                 // Ground truth changes are published at once.
@@ -216,7 +223,10 @@ impl Node for EmulatorNode {
             self.tripped = true;
             if self.counters.pump_cmds > 0 {
                 self.counters.watchdog_trips += 1;
-                tracing::warn!(t_s = t, "pump commands stopped: watchdog stops the pump (safe state)");
+                tracing::warn!(
+                    t_s = t,
+                    "pump commands stopped: watchdog stops the pump (safe state)"
+                );
             }
         }
         if now_ns >= self.next_sample_ns {
@@ -225,8 +235,23 @@ impl Node for EmulatorNode {
             let t = self.t_s(now_ns);
             let r = self.sensors.sample(&st, self.plant.faults(), t);
             let status = if st.overflow { 1 } else { 0 };
-            tx.push(PlantLevels { h1_cm: r.h1_cm, h2_cm: r.h2_cm, level_seq: self.seq, level_status: status }.encode());
-            tx.push(PlantInflow { qi_cm3s: r.qi_cm3s, flow_seq: self.seq, flow_status: 0 }.encode());
+            tx.push(
+                PlantLevels {
+                    h1_cm: r.h1_cm,
+                    h2_cm: r.h2_cm,
+                    level_seq: self.seq,
+                    level_status: status,
+                }
+                .encode(),
+            );
+            tx.push(
+                PlantInflow {
+                    qi_cm3s: r.qi_cm3s,
+                    flow_seq: self.seq,
+                    flow_status: 0,
+                }
+                .encode(),
+            );
             self.seq = self.seq.wrapping_add(1);
             self.counters.samples += 1;
             self.next_sample_ns += self.period_ns;
@@ -237,8 +262,18 @@ impl Node for EmulatorNode {
         }
         if now_ns >= self.next_slow_ns {
             self.advance(now_ns);
-            let state = if self.tripped && self.counters.pump_cmds > 0 { 2 } else { 1 };
-            tx.push(PlantHeartbeat { plant_alive: self.alive, plant_state: state }.encode());
+            let state = if self.tripped && self.counters.pump_cmds > 0 {
+                2
+            } else {
+                1
+            };
+            tx.push(
+                PlantHeartbeat {
+                    plant_alive: self.alive,
+                    plant_state: state,
+                }
+                .encode(),
+            );
             self.alive = (self.alive + 1) & 0x0F;
             self.truth_frames(now_ns, tx);
             self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;

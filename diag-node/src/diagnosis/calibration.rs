@@ -17,7 +17,12 @@ pub const DEFAULT_CALIBRATION_TOML: &str = include_str!("../../calibration/defau
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
     #[error("{origin}: line {line}, column {column}: {message}")]
-    Parse { origin: String, line: usize, column: usize, message: String },
+    Parse {
+        origin: String,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     #[error("calibration field {field}: {reason}")]
     Invalid { field: String, reason: String },
 }
@@ -178,15 +183,26 @@ pub struct Calibration {
 impl Calibration {
     /// The bundled default calibration (identified on the default rig).
     pub fn bundled() -> Calibration {
-        Calibration::from_toml(DEFAULT_CALIBRATION_TOML, "diag-node/calibration/default.toml")
-            .expect("the bundled calibration parses (checked by a unit test)")
+        Calibration::from_toml(
+            DEFAULT_CALIBRATION_TOML,
+            "diag-node/calibration/default.toml",
+        )
+        .expect("the bundled calibration parses (checked by a unit test)")
     }
 
     /// Parse a calibration file.
     pub fn from_toml(text: &str, origin: &str) -> Result<Calibration, CalibrationError> {
         let cal: Calibration = toml::from_str(text).map_err(|e| {
-            let (line, column) = e.span().map(|s| crate::config::line_col(text, s.start)).unwrap_or((0, 0));
-            CalibrationError::Parse { origin: origin.to_string(), line, column, message: e.message().to_string() }
+            let (line, column) = e
+                .span()
+                .map(|s| crate::config::line_col(text, s.start))
+                .unwrap_or((0, 0));
+            CalibrationError::Parse {
+                origin: origin.to_string(),
+                line,
+                column,
+                message: e.message().to_string(),
+            }
         })?;
         cal.validate()?;
         Ok(cal)
@@ -218,7 +234,10 @@ impl Calibration {
                 pump_b_per_s: 5.0,
                 pump_delay_s: 1.0,
             },
-            noise: NoiseLevels { level_sigma_cm: 0.05, flow_sigma_cm3s: 0.3 },
+            noise: NoiseLevels {
+                level_sigma_cm: 0.05,
+                flow_sigma_cm3s: 0.3,
+            },
             flow_model: ArxModel {
                 output: "qi_cm3s".into(),
                 input: "u_pct".into(),
@@ -265,16 +284,28 @@ impl Calibration {
                 ekf_leak_walk_cm2: 2e-5,
                 ekf_area_min_cm2: 0.0015,
             },
-            degrees: DegreeBounds { lower_pct: [1.0, 5.0, 15.0, 30.0], nominal_inflow_cm3s: 42.87 },
+            degrees: DegreeBounds {
+                lower_pct: [1.0, 5.0, 15.0, 30.0],
+                nominal_inflow_cm3s: 42.87,
+            },
             aic_table: vec![],
         }
     }
 
     /// Check every field that the stages rely on.
     pub fn validate(&self) -> Result<(), CalibrationError> {
-        let bad = |field: &str, reason: String| Err(CalibrationError::Invalid { field: field.into(), reason });
+        let bad = |field: &str, reason: String| {
+            Err(CalibrationError::Invalid {
+                field: field.into(),
+                reason,
+            })
+        };
         let pos = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 { Ok(()) } else { bad(field, format!("must be > 0, got {v}")) }
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bad(field, format!("must be > 0, got {v}"))
+            }
         };
         pos("period_s", self.period_s)?;
         pos("setpoint_cm", self.setpoint_cm)?;
@@ -287,14 +318,29 @@ impl Calibration {
         if !self.rig.single_tank {
             pos("rig.c_db_cm2", self.rig.c_db_cm2)?;
         }
-        pos("rig.pump_gain_cm3s_per_pct", self.rig.pump_gain_cm3s_per_pct)?;
+        pos(
+            "rig.pump_gain_cm3s_per_pct",
+            self.rig.pump_gain_cm3s_per_pct,
+        )?;
         pos("rig.pump_a_per_s", self.rig.pump_a_per_s)?;
         pos("rig.pump_b_per_s", self.rig.pump_b_per_s)?;
         pos("noise.level_sigma_cm", self.noise.level_sigma_cm)?;
         pos("noise.flow_sigma_cm3s", self.noise.flow_sigma_cm3s)?;
-        for (name, m) in [("flow_model", &self.flow_model), ("height_model", &self.height_model)] {
+        for (name, m) in [
+            ("flow_model", &self.flow_model),
+            ("height_model", &self.height_model),
+        ] {
             if m.a.len() != m.na || m.b.len() != m.nb || m.nb == 0 {
-                return bad(name, format!("na = {}, nb = {} but {} a and {} b coefficients", m.na, m.nb, m.a.len(), m.b.len()));
+                return bad(
+                    name,
+                    format!(
+                        "na = {}, nb = {} but {} a and {} b coefficients",
+                        m.na,
+                        m.nb,
+                        m.a.len(),
+                        m.b.len()
+                    ),
+                );
             }
             if m.a.iter().chain(&m.b).any(|x| !x.is_finite()) {
                 return bad(name, "coefficients must be finite".into());
@@ -302,18 +348,27 @@ impl Calibration {
         }
         let t = &self.thresholds;
         if !(t.rls_lambda > 0.9 && t.rls_lambda <= 1.0) {
-            return bad("thresholds.rls_lambda", format!("must be in (0.9, 1], got {}", t.rls_lambda));
+            return bad(
+                "thresholds.rls_lambda",
+                format!("must be in (0.9, 1], got {}", t.rls_lambda),
+            );
         }
         if t.lrt_window == 0 {
             return bad("thresholds.lrt_window", "must be > 0".into());
         }
         if !(t.lrt_pfa > 0.0 && t.lrt_pfa < 0.5) {
-            return bad("thresholds.lrt_pfa", format!("must be in (0, 0.5), got {}", t.lrt_pfa));
+            return bad(
+                "thresholds.lrt_pfa",
+                format!("must be in (0, 0.5), got {}", t.lrt_pfa),
+            );
         }
         pos("thresholds.cusum_h", t.cusum_h)?;
         pos("thresholds.slope_window_s", t.slope_window_s)?;
         pos("thresholds.kalman_q_scale", t.kalman_q_scale)?;
-        pos("degrees.nominal_inflow_cm3s", self.degrees.nominal_inflow_cm3s)?;
+        pos(
+            "degrees.nominal_inflow_cm3s",
+            self.degrees.nominal_inflow_cm3s,
+        )?;
         if !self.degrees.lower_pct.windows(2).all(|w| w[0] < w[1]) {
             return bad("degrees.lower_pct", "bounds must increase".into());
         }
@@ -366,8 +421,12 @@ mod tests {
 
     #[test]
     fn unknown_key_in_calibration_is_an_error_naming_line_and_key() {
-        let text = Calibration::nominal().to_toml().replacen("period_s", "perid_s", 1);
-        let e = Calibration::from_toml(&text, "cal.toml").unwrap_err().to_string();
+        let text = Calibration::nominal()
+            .to_toml()
+            .replacen("period_s", "perid_s", 1);
+        let e = Calibration::from_toml(&text, "cal.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("cal.toml") && e.contains("perid_s"), "{e}");
     }
 }

@@ -167,7 +167,12 @@ impl Fusion {
     }
 
     /// The fingerprint classification of the current evidence (see the module docs).
-    pub fn classify(&self, slope: &SlopeOutput, kf: &KalmanOutput, rls: &RlsOutput) -> IsolatedFault {
+    pub fn classify(
+        &self,
+        slope: &SlopeOutput,
+        kf: &KalmanOutput,
+        rls: &RlsOutput,
+    ) -> IsolatedFault {
         if !slope.valid {
             return IsolatedFault::None;
         }
@@ -176,19 +181,33 @@ impl Fusion {
         let eps1_sig = slope.eps1_cm3s.abs() > 4.0 * sigma;
         let single = self.cal.rig.single_tank;
         if flow_off {
-            return if eps1_sig { IsolatedFault::FlowSensor } else { IsolatedFault::Pump };
+            return if eps1_sig {
+                IsolatedFault::FlowSensor
+            } else {
+                IsolatedFault::Pump
+            };
         }
         if !eps1_sig {
-            return if kf.lrt_alarm || kf.cusum_alarm { IsolatedFault::Unknown } else { IsolatedFault::None };
+            return if kf.lrt_alarm || kf.cusum_alarm {
+                IsolatedFault::Unknown
+            } else {
+                IsolatedFault::None
+            };
         }
         if single {
-            return if slope.eps1_cm3s > 0.0 { IsolatedFault::TankLeak } else { IsolatedFault::LevelSensor };
+            return if slope.eps1_cm3s > 0.0 {
+                IsolatedFault::TankLeak
+            } else {
+                IsolatedFault::LevelSensor
+            };
         }
         let tol = (4.0 * sigma).max(0.25 * slope.eps1_cm3s.abs());
         let tank2_agrees = (slope.eps12_cm3s - slope.eps1_cm3s).abs() < tol;
         if slope.eps1_cm3s > 0.0 && tank2_agrees {
             IsolatedFault::TankLeak
-        } else if slope.eps12_cm3s.abs() < tol || (!tank2_agrees && slope.eps12_cm3s.abs() < 0.5 * slope.eps1_cm3s.abs()) {
+        } else if slope.eps12_cm3s.abs() < tol
+            || (!tank2_agrees && slope.eps12_cm3s.abs() < 0.5 * slope.eps1_cm3s.abs())
+        {
             // Tank 2 sees (nearly) no missing water while tank 1's balance is off: H1's sensor.
             IsolatedFault::LevelSensor
         } else {
@@ -228,7 +247,9 @@ impl Fusion {
         // Stage 3: leak detected; or stages 2 and 5 together: the mass balance says water is
         // missing and the EKF's 95 % interval excludes a leak-free tank (the paper's
         // "very small leakages" that the linear filter misses, Section IX).
-        if self.state < DiagState::LeakDetected && (flags.kalman_lrt || flags.cusum || (flags.slope && flags.ekf)) {
+        if self.state < DiagState::LeakDetected
+            && (flags.kalman_lrt || flags.cusum || (flags.slope && flags.ekf))
+        {
             self.state = DiagState::LeakDetected;
         }
         // Isolation runs once any stage has raised evidence.
@@ -236,7 +257,9 @@ impl Fusion {
             let mut c = self.classify(slope, kf, rls);
             // Water cannot leave a tank in a jump: a level step inside the stage-2 window is
             // the sensor's, and the window's excess is not a leak.
-            if matches!(c, IsolatedFault::TankLeak | IsolatedFault::Unknown) && t_s - self.last_level_step_s < self.step_blanking_s {
+            if matches!(c, IsolatedFault::TankLeak | IsolatedFault::Unknown)
+                && t_s - self.last_level_step_s < self.step_blanking_s
+            {
                 c = IsolatedFault::LevelSensor;
             }
             if c != self.candidate {
@@ -246,11 +269,15 @@ impl Fusion {
             let held = t_s - self.candidate_since_s >= self.iso_persist_s;
             if held {
                 match c {
-                    IsolatedFault::TankLeak if self.state >= DiagState::LeakDetected && ekf.alarm => {
+                    IsolatedFault::TankLeak
+                        if self.state >= DiagState::LeakDetected && ekf.alarm =>
+                    {
                         self.isolated = c;
                         self.state = DiagState::LeakIsolatedSized;
                     }
-                    IsolatedFault::Pump | IsolatedFault::LevelSensor | IsolatedFault::FlowSensor => {
+                    IsolatedFault::Pump
+                    | IsolatedFault::LevelSensor
+                    | IsolatedFault::FlowSensor => {
                         self.isolated = c;
                         self.state = DiagState::OtherFault;
                     }
@@ -261,11 +288,17 @@ impl Fusion {
         if self.state == DiagState::LeakIsolatedSized {
             self.degree = LeakDegree::from_flow(ekf.flow_cm3s, &self.cal);
         }
-        if self.state == DiagState::PossibleLeak && t_s - self.last_evidence_s > self.possible_clear_s {
+        if self.state == DiagState::PossibleLeak
+            && t_s - self.last_evidence_s > self.possible_clear_s
+        {
             self.state = DiagState::Normal;
             self.candidate = IsolatedFault::None;
         }
-        FusionOutput { state: self.state, isolated: self.isolated, degree: self.degree }
+        FusionOutput {
+            state: self.state,
+            isolated: self.isolated,
+            degree: self.degree,
+        }
     }
 }
 
@@ -273,11 +306,30 @@ impl Fusion {
 mod tests {
     use super::*;
 
-    fn outputs(eps1: f64, eps12: f64, flow_alarm: bool) -> (SlopeOutput, KalmanOutput, RlsOutput, EkfOutput) {
-        let slope = SlopeOutput { alarm: eps1 > 0.5, valid: true, eps1_cm3s: eps1, eps12_cm3s: eps12, sigma_cm3s: 0.1 };
-        let kf = KalmanOutput { lrt_alarm: eps1 > 0.5, cusum_alarm: eps1 > 0.5, flow_alarm, ..Default::default() };
+    fn outputs(
+        eps1: f64,
+        eps12: f64,
+        flow_alarm: bool,
+    ) -> (SlopeOutput, KalmanOutput, RlsOutput, EkfOutput) {
+        let slope = SlopeOutput {
+            alarm: eps1 > 0.5,
+            valid: true,
+            eps1_cm3s: eps1,
+            eps12_cm3s: eps12,
+            sigma_cm3s: 0.1,
+        };
+        let kf = KalmanOutput {
+            lrt_alarm: eps1 > 0.5,
+            cusum_alarm: eps1 > 0.5,
+            flow_alarm,
+            ..Default::default()
+        };
         let rls = RlsOutput::default();
-        let ekf = EkfOutput { alarm: eps1 > 0.5, flow_cm3s: eps1, ..Default::default() };
+        let ekf = EkfOutput {
+            alarm: eps1 > 0.5,
+            flow_cm3s: eps1,
+            ..Default::default()
+        };
         (slope, kf, rls, ekf)
     }
 
@@ -285,10 +337,24 @@ mod tests {
         let cal = Calibration::nominal();
         let mut f = Fusion::new(&cal);
         let (s, k, r, e) = outputs(eps1, eps12, flow_alarm);
-        let flags = StageFlags { slope: s.alarm, kalman_lrt: k.lrt_alarm, cusum: k.cusum_alarm, ekf: e.alarm, ..Default::default() };
+        let flags = StageFlags {
+            slope: s.alarm,
+            kalman_lrt: k.lrt_alarm,
+            cusum: k.cusum_alarm,
+            ekf: e.alarm,
+            ..Default::default()
+        };
         let mut out = f.update(0.0, &flags, &LimitOutput::default(), &s, &k, &r, &e);
         for i in 1..=400 {
-            out = f.update(i as f64 * 0.1, &flags, &LimitOutput::default(), &s, &k, &r, &e);
+            out = f.update(
+                i as f64 * 0.1,
+                &flags,
+                &LimitOutput::default(),
+                &s,
+                &k,
+                &r,
+                &e,
+            );
         }
         out
     }
@@ -323,13 +389,31 @@ mod tests {
         let cal = Calibration::nominal();
         let mut f = Fusion::new(&cal);
         let (s, k, r, e) = outputs(0.0, 0.0, false);
-        let flags = StageFlags { slope: true, ..Default::default() };
-        assert_eq!(f.update(0.0, &flags, &LimitOutput::default(), &s, &k, &r, &e).state, DiagState::PossibleLeak);
+        let flags = StageFlags {
+            slope: true,
+            ..Default::default()
+        };
+        assert_eq!(
+            f.update(0.0, &flags, &LimitOutput::default(), &s, &k, &r, &e)
+                .state,
+            DiagState::PossibleLeak
+        );
         let quiet = StageFlags::default();
-        assert_eq!(f.update(61.0, &quiet, &LimitOutput::default(), &s, &k, &r, &e).state, DiagState::Normal);
-        let detected = StageFlags { cusum: true, ..Default::default() };
+        assert_eq!(
+            f.update(61.0, &quiet, &LimitOutput::default(), &s, &k, &r, &e)
+                .state,
+            DiagState::Normal
+        );
+        let detected = StageFlags {
+            cusum: true,
+            ..Default::default()
+        };
         f.update(70.0, &detected, &LimitOutput::default(), &s, &k, &r, &e);
-        assert_eq!(f.update(500.0, &quiet, &LimitOutput::default(), &s, &k, &r, &e).state, DiagState::LeakDetected);
+        assert_eq!(
+            f.update(500.0, &quiet, &LimitOutput::default(), &s, &k, &r, &e)
+                .state,
+            DiagState::LeakDetected
+        );
     }
 
     #[test]

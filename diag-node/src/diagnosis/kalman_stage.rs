@@ -80,13 +80,24 @@ pub struct KalmanStage {
 
 impl KalmanStage {
     /// Build the filter for the controller's setpoint.
-    pub fn new(cal: &Calibration, ctrl: &ControllerParams, period_s: f64) -> Result<Self, DiagnosisError> {
-        let design_err = |reason: String| DiagnosisError::Design { stage: "3 (Kalman)", reason };
+    pub fn new(
+        cal: &Calibration,
+        ctrl: &ControllerParams,
+        period_s: f64,
+    ) -> Result<Self, DiagnosisError> {
+        let design_err = |reason: String| DiagnosisError::Design {
+            stage: "3 (Kalman)",
+            reason,
+        };
         let fm = &cal.flow_model;
         if fm.na > NQ || fm.nb > NQ {
-            return Err(design_err(format!("flow model order na={} nb={} exceeds {NQ}", fm.na, fm.nb)));
+            return Err(design_err(format!(
+                "flow model order na={} nb={} exceeds {NQ}",
+                fm.na, fm.nb
+            )));
         }
-        let flow: StateSpace<NQ, 1> = ss_from_arx(&fm.a, &fm.b, fm.d.max(1), 0.0).map_err(|e| design_err(e.to_string()))?;
+        let flow: StateSpace<NQ, 1> =
+            ss_from_arx(&fm.a, &fm.b, fm.d.max(1), 0.0).map_err(|e| design_err(e.to_string()))?;
         let r = &cal.rig;
         let h1_0 = ctrl.setpoint_cm;
         let (h2_0, q0) = cal.operating_point(h1_0);
@@ -94,7 +105,10 @@ impl KalmanStage {
         let (k_l, k_o) = if r.single_tank {
             (0.0, 0.01 * r.area2_cm2)
         } else {
-            (r.c_db_cm2 * g / (2.0 * g * (h1_0 - h2_0)).sqrt(), r.c_do_cm2 * g / (2.0 * g * h2_0).sqrt())
+            (
+                r.c_db_cm2 * g / (2.0 * g * (h1_0 - h2_0)).sqrt(),
+                r.c_do_cm2 * g / (2.0 * g * h2_0).sqrt(),
+            )
         };
         // Continuous tank matrices (eqs. 5-6 with alpha = 0), discretised by 16 Euler
         // sub-steps composed (error O(T^2/16) against time constants of ~100 s).
@@ -144,13 +158,16 @@ impl KalmanStage {
         q[(NQ + 1, NQ + 1)] = qs * 0.002f64.powi(2);
         let (sq, sh) = (cal.noise.flow_sigma_cm3s, cal.noise.level_sigma_cm);
         let h2_var = if r.single_tank { 1e6 } else { sh * sh };
-        let rr = SMatrix::<f64, M, M>::from_diagonal(&SVector::<f64, M>::new(sq * sq, sh * sh, h2_var));
+        let rr =
+            SMatrix::<f64, M, M>::from_diagonal(&SVector::<f64, M>::new(sq * sq, sh * sh, h2_var));
         let filter = KalmanDesign::from_state_space(ss, q, rr)
             .and_then(|d| d.design())
             .map_err(|e| design_err(e.to_string()))?;
         let t = &cal.thresholds;
-        let lrt = LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
-        let flow_lrt = LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
+        let lrt =
+            LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
+        let flow_lrt =
+            LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
         let cusum = Cusum::new(t.cusum_drift, t.cusum_h).map_err(|e| design_err(e.to_string()))?;
         let u0 = (q0 - fm.c / (1.0 - fm.a.iter().sum::<f64>())) / fm.dc_gain();
         Ok(KalmanStage {
@@ -178,7 +195,10 @@ impl KalmanStage {
 
     /// One sample (called once the diagnosis is armed).
     pub fn update(&mut self, s: &Sample) -> KalmanOutput {
-        let (Some(qi), Some(h2)) = (s.qi_cm3s, s.h2_cm.or(if self.single_tank { Some(0.0) } else { None })) else {
+        let (Some(qi), Some(h2)) = (
+            s.qi_cm3s,
+            s.h2_cm.or(if self.single_tank { Some(0.0) } else { None }),
+        ) else {
             return self.out;
         };
         if !self.armed {
@@ -187,13 +207,21 @@ impl KalmanStage {
             let mut x0 = SVector::<f64, N>::zeros();
             x0[0] = qi - self.q0;
             x0[NQ] = s.h1_cm - self.h1_0;
-            x0[NQ + 1] = if self.single_tank { 0.0 } else { h2 - self.h2_0 };
+            x0[NQ + 1] = if self.single_tank {
+                0.0
+            } else {
+                h2 - self.h2_0
+            };
             self.filter.reset(x0, s.u_pct - self.u0);
         }
         let y = SVector::<f64, M>::new(
             qi - self.q0,
             s.h1_cm - self.h1_0,
-            if self.single_tank { 0.0 } else { h2 - self.h2_0 },
+            if self.single_tank {
+                0.0
+            } else {
+                h2 - self.h2_0
+            },
         );
         let Ok(inn) = self.filter.step(s.u_pct - self.u0, &y) else {
             return self.out;
@@ -201,7 +229,13 @@ impl KalmanStage {
         self.since_arm = self.since_arm.saturating_add(1);
         let z_h = inn.normalized[1];
         let z_q = inn.normalized[0];
-        let mut out = KalmanOutput { armed: true, residual_norm: z_h, flow_residual_norm: z_q, nis: inn.nis, ..self.out };
+        let mut out = KalmanOutput {
+            armed: true,
+            residual_norm: z_h,
+            flow_residual_norm: z_q,
+            nis: inn.nis,
+            ..self.out
+        };
         if self.since_arm > self.warmup_samples {
             let d = self.lrt.update(z_h);
             out.lrt_alarm = d.alarm && d.direction < 0;

@@ -60,7 +60,8 @@ impl LimitChecks {
         let q_max = rig.pump_gain_cm3s_per_pct * 100.0;
         let noise_h = 6.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm / span_s;
         let noise_q = 6.0 * std::f64::consts::SQRT_2 * cal.noise.flow_sigma_cm3s / span_s;
-        let slew = q_max * rig.pump_a_per_s * rig.pump_b_per_s / (rig.pump_a_per_s + rig.pump_b_per_s);
+        let slew =
+            q_max * rig.pump_a_per_s * rig.pump_b_per_s / (rig.pump_a_per_s + rig.pump_b_per_s);
         LimitChecks {
             h_min_cm: -1.0,
             h1_max_cm: rig.height1_cm,
@@ -70,7 +71,8 @@ impl LimitChecks {
             h1_rate_max_cm_s: q_max / rig.area1_cm2 + noise_h,
             qi_rate_max_cm3s2: slew + noise_q,
             // 8 sigma of the difference of two noisy samples plus the fastest fill in one period.
-            h1_step_max_cm: 8.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm + q_max / rig.area1_cm2 * period_s,
+            h1_step_max_cm: 8.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm
+                + q_max / rig.area1_cm2 * period_s,
             span,
             span_s,
             persist: 3,
@@ -141,7 +143,10 @@ impl LimitChecks {
                 self.alarm = false;
             }
         }
-        LimitOutput { alarm: self.alarm, violations: v }
+        LimitOutput {
+            alarm: self.alarm,
+            violations: v,
+        }
     }
 }
 
@@ -150,7 +155,14 @@ mod tests {
     use super::*;
 
     fn sample(t: f64, h1: f64, qi: f64) -> Sample {
-        Sample { t_s: t, h1_cm: h1, h2_cm: Some(15.0), qi_cm3s: Some(qi), u_pct: 43.0, loop_closed: true }
+        Sample {
+            t_s: t,
+            h1_cm: h1,
+            h2_cm: Some(15.0),
+            qi_cm3s: Some(qi),
+            u_pct: 43.0,
+            loop_closed: true,
+        }
     }
 
     #[test]
@@ -160,7 +172,9 @@ mod tests {
         let mut x = 1u64;
         for k in 0..10_000 {
             // Deterministic pseudo-noise of +-3 sigma.
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let r = ((x >> 33) as f64 / (1u64 << 31) as f64) * 2.0 - 1.0;
             let out = l.update(&sample(k as f64 * 0.1, 30.0 + 0.15 * r, 42.9 + 0.9 * r));
             assert!(!out.alarm, "false alarm at sample {k}");

@@ -143,7 +143,11 @@ pub struct Diagnosis {
 
 impl Diagnosis {
     /// Build every stage from the calibration, for the given controller and sample period.
-    pub fn new(cal: &Calibration, ctrl: &ControllerParams, period_s: f64) -> Result<Self, DiagnosisError> {
+    pub fn new(
+        cal: &Calibration,
+        ctrl: &ControllerParams,
+        period_s: f64,
+    ) -> Result<Self, DiagnosisError> {
         cal.validate()?;
         let t = &cal.thresholds;
         Ok(Diagnosis {
@@ -171,7 +175,10 @@ impl Diagnosis {
         if !self.arm.update(s) {
             self.report = DiagReport {
                 t_s: s.t_s,
-                flags: StageFlags { limit: limit.alarm, ..StageFlags::default() },
+                flags: StageFlags {
+                    limit: limit.alarm,
+                    ..StageFlags::default()
+                },
                 ..self.report
             };
             return &self.report;
@@ -188,7 +195,9 @@ impl Diagnosis {
             rls: rls.alarm,
             ekf: ekf.alarm,
         };
-        let f = self.fusion.update(s.t_s, &flags, &limit, &slope, &kf, &rls, &ekf);
+        let f = self
+            .fusion
+            .update(s.t_s, &flags, &limit, &slope, &kf, &rls, &ekf);
         self.report = DiagReport {
             t_s: s.t_s,
             state: f.state,

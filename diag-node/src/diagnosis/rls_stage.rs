@@ -44,7 +44,13 @@ pub struct RlsOutput {
 
 impl Default for RlsOutput {
     fn default() -> Self {
-        RlsOutput { alarm: false, armed: false, a_hat: 1.0, pump_gain_ratio: 1.0, pump_gain_sigma: 0.0 }
+        RlsOutput {
+            alarm: false,
+            armed: false,
+            a_hat: 1.0,
+            pump_gain_ratio: 1.0,
+            pump_gain_sigma: 0.0,
+        }
     }
 }
 
@@ -74,7 +80,10 @@ pub struct RlsStage {
 
 fn theta3(v: &[f64], what: &str) -> Result<[f64; 3], DiagnosisError> {
     if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
-        return Err(DiagnosisError::Design { stage: "4 (RLS)", reason: format!("{what} needs 3 finite values [a, b, c], got {v:?}") });
+        return Err(DiagnosisError::Design {
+            stage: "4 (RLS)",
+            reason: format!("{what} needs 3 finite values [a, b, c], got {v:?}"),
+        });
     }
     Ok([v[0], v[1], v[2]])
 }
@@ -85,13 +94,29 @@ impl RlsStage {
         let t = &cal.thresholds;
         let f0 = theta3(&cal.rls.flow_theta0, "rls.flow_theta0")?;
         let height_theta0 = theta3(&cal.rls.height_theta0, "rls.height_theta0")?;
-        if !(f0[0].abs() < 1.0) {
-            return Err(DiagnosisError::Design { stage: "4 (RLS)", reason: format!("rls.flow_theta0 pole a = {} must be inside the unit circle", f0[0]) });
+        if f0[0].is_nan() || f0[0].abs() >= 1.0 {
+            return Err(DiagnosisError::Design {
+                stage: "4 (RLS)",
+                reason: format!(
+                    "rls.flow_theta0 pole a = {} must be inside the unit circle",
+                    f0[0]
+                ),
+            });
         }
-        let err = |e: crate::estimation::rls::RlsError| DiagnosisError::Design { stage: "4 (RLS)", reason: e.to_string() };
+        let err = |e: crate::estimation::rls::RlsError| DiagnosisError::Design {
+            stage: "4 (RLS)",
+            reason: e.to_string(),
+        };
         let flow_theta0 = [f0[1], f0[2]];
-        let flow = Rls::new(flow_theta0, [1e-4, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
-        let height = Rls::new(height_theta0, [1e-6, 1e-8, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
+        let flow =
+            Rls::new(flow_theta0, [1e-4, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
+        let height = Rls::new(
+            height_theta0,
+            [1e-6, 1e-8, 1e-2],
+            t.rls_lambda,
+            t.rls_trace_max,
+        )
+        .map_err(err)?;
         let d_flow = cal.rls.flow_delay;
         let d_height = cal.rls.height_delay;
         let n = d_flow.max(d_height) + 2;
@@ -161,8 +186,16 @@ impl RlsStage {
         let q_ref = self.flow_theta0[0] * x + self.flow_theta0[1];
         // Standard deviation of b x + c: sigma_e^2 [x 1] P [x 1]'.
         let var_q = self.err_var * (x * x * p[(0, 0)] + 2.0 * x * p[(0, 1)] + p[(1, 1)]);
-        let ratio = if q_ref.abs() > 1e-6 { q_now / q_ref } else { 1.0 };
-        let sigma_ratio = if q_ref.abs() > 1e-6 { var_q.max(0.0).sqrt() / q_ref.abs() } else { 0.0 };
+        let ratio = if q_ref.abs() > 1e-6 {
+            q_now / q_ref
+        } else {
+            1.0
+        };
+        let sigma_ratio = if q_ref.abs() > 1e-6 {
+            var_q.max(0.0).sqrt() / q_ref.abs()
+        } else {
+            0.0
+        };
         // With the pump nearly idle (single tank at rest) the flow says nothing about its gain.
         let off_now = self.since_arm > self.warmup
             && ratio.is_finite()
@@ -177,7 +210,11 @@ impl RlsStage {
         self.out = RlsOutput {
             alarm: self.off_since >= self.persist,
             armed: true,
-            a_hat: if hth[0].is_finite() { hth[0] } else { self.height_theta0[0] },
+            a_hat: if hth[0].is_finite() {
+                hth[0]
+            } else {
+                self.height_theta0[0]
+            },
             pump_gain_ratio: ratio,
             pump_gain_sigma: sigma_ratio,
         };

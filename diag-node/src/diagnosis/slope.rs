@@ -92,7 +92,11 @@ impl SlopeCheck {
         // of two quarter means over span_s, times A1), level noise through Torricelli.
         let (sq, sh) = (cal.noise.flow_sigma_cm3s, cal.noise.level_sigma_cm);
         let (h2_op, q_op) = cal.operating_point(cal.setpoint_cm);
-        let dqdh = if r.single_tank || q_op <= 0.0 { 0.0 } else { q_op / (2.0 * (cal.setpoint_cm - h2_op)) };
+        let dqdh = if r.single_tank || q_op <= 0.0 {
+            0.0
+        } else {
+            q_op / (2.0 * (cal.setpoint_cm - h2_op))
+        };
         let var = sq * sq / n as f64
             + (r.area1_cm2 * sh / span_s).powi(2) * 2.0 / quarter as f64
             + (dqdh * sh).powi(2) * 2.0 / n as f64;
@@ -125,7 +129,11 @@ impl SlopeCheck {
             run: 0,
             alarm: false,
             quiet: 0,
-            out: SlopeOutput { eps12_cm3s: f64::NAN, sigma_cm3s: sigma, ..Default::default() },
+            out: SlopeOutput {
+                eps12_cm3s: f64::NAN,
+                sigma_cm3s: sigma,
+                ..Default::default()
+            },
         }
     }
 
@@ -179,10 +187,16 @@ impl SlopeCheck {
         let inv_q = 1.0 / q as f64;
         in1 *= 0.5 * dt * inv_q;
         in12 *= 0.5 * dt * inv_q;
-        let dh1: f64 = (self.lin_h1[s..].iter().sum::<f64>() - self.lin_h1[..q].iter().sum::<f64>()) * inv_q;
-        let dh2: f64 = (self.lin_h2[s..].iter().sum::<f64>() - self.lin_h2[..q].iter().sum::<f64>()) * inv_q;
+        let dh1: f64 =
+            (self.lin_h1[s..].iter().sum::<f64>() - self.lin_h1[..q].iter().sum::<f64>()) * inv_q;
+        let dh2: f64 =
+            (self.lin_h2[s..].iter().sum::<f64>() - self.lin_h2[..q].iter().sum::<f64>()) * inv_q;
         let eps1 = (in1 - self.area1 * dh1) / span_s;
-        let eps12 = if self.single_tank { f64::NAN } else { (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s };
+        let eps12 = if self.single_tank {
+            f64::NAN
+        } else {
+            (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s
+        };
         (eps1, eps12)
     }
 
@@ -234,7 +248,13 @@ impl SlopeCheck {
                 }
             }
         }
-        self.out = SlopeOutput { alarm: self.alarm, valid: true, eps1_cm3s: eps1, eps12_cm3s: eps12, sigma_cm3s: self.sigma };
+        self.out = SlopeOutput {
+            alarm: self.alarm,
+            valid: true,
+            eps1_cm3s: eps1,
+            eps12_cm3s: eps12,
+            sigma_cm3s: self.sigma,
+        };
         self.out
     }
 }
@@ -253,7 +273,14 @@ mod tests {
         let dt = 0.01;
         for k in 0..(seconds / 0.1) as usize {
             let t = k as f64 * 0.1;
-            out.push(Sample { t_s: t, h1_cm: h1, h2_cm: Some(h2), qi_cm3s: Some(qi), u_pct: qi, loop_closed: true });
+            out.push(Sample {
+                t_s: t,
+                h1_cm: h1,
+                h2_cm: Some(h2),
+                qi_cm3s: Some(qi),
+                u_pct: qi,
+                loop_closed: true,
+            });
             for j in 0..10 {
                 let tt = t + j as f64 * dt;
                 let leak = if tt >= leak_at_s { leak_area_cm2 } else { 0.0 };
@@ -278,8 +305,16 @@ mod tests {
         let h1 = samples.last().unwrap().h1_cm;
         let leak_flow = area * (1960.0 * h1).sqrt();
         assert!(last.valid);
-        assert!((last.eps1_cm3s - leak_flow).abs() < 0.05 * leak_flow, "eps1 {} vs {leak_flow}", last.eps1_cm3s);
-        assert!((last.eps12_cm3s - leak_flow).abs() < 0.1 * leak_flow, "eps12 {} vs {leak_flow}", last.eps12_cm3s);
+        assert!(
+            (last.eps1_cm3s - leak_flow).abs() < 0.05 * leak_flow,
+            "eps1 {} vs {leak_flow}",
+            last.eps1_cm3s
+        );
+        assert!(
+            (last.eps12_cm3s - leak_flow).abs() < 0.1 * leak_flow,
+            "eps12 {} vs {leak_flow}",
+            last.eps12_cm3s
+        );
         assert!(last.alarm, "a 2.4 cm^3/s leak must raise possible leak");
     }
 
