@@ -298,31 +298,47 @@ fn vcan_candump_sees_the_same_frames_as_the_recording() {
         }
     }
     let (i, j) = best.expect("candump and the recording share no frame among their first 200");
-    let n = (dumped.len() - i).min(recorded.len() - j);
-    // Back-to-back identical frames in the recording (PlantLevels carries a sequence number).
-    let repeats = recorded
-        .windows(2)
-        .filter(|w| w[0] == w[1] && w[0].0 == 0x100)
-        .count();
-    for k in 0..n {
-        if dumped[i + k] != recorded[j + k] {
-            let lo = k.saturating_sub(3);
-            let hi = (k + 4).min(n);
-            panic!(
-                "frame {k} of the overlap (candump line {}, recording frame {}) differs; {repeats} repeated PlantLevels in the recording\ncandump:   {:?}\nrecording: {:?}",
-                i + k + 1,
-                j + k,
-                &dumped[i + lo..i + hi],
-                &recorded[j + lo..j + hi]
-            );
+    // vcan keeps each sending socket's frames in order for every receiver, but on a 2-CPU
+    // guest two senders' frames may interleave differently at two receivers (each CPU's
+    // backlog is drained on its own): a physical bus has one order, vcan only per sender. So
+    // compare the stream of each sender (the plant emulator's, the diag node's) in order.
+    let sender = |id: u32| {
+        if (0x200..0x300).contains(&id) || id == 0x602 {
+            1usize
+        } else {
+            0
         }
+    };
+    let mut streams: [[Vec<(u32, Vec<u8>)>; 2]; 2] = Default::default();
+    for f in &dumped[i..] {
+        streams[0][sender(f.0)].push(f.clone());
     }
-    assert!(
-        n as f64 >= 0.98 * recorded.len() as f64,
-        "overlap {n} frames of {} recorded / {} dumped",
-        recorded.len(),
-        dumped.len()
-    );
+    for f in &recorded[j..] {
+        streams[1][sender(f.0)].push(f.clone());
+    }
+    let mut n = 0;
+    for (who, name) in ["plant-emulator", "diag-node"].iter().enumerate() {
+        let (d, r) = (&streams[0][who], &streams[1][who]);
+        let m = d.len().min(r.len());
+        for k in 0..m {
+            if d[k] != r[k] {
+                let lo = k.saturating_sub(3);
+                let hi = (k + 4).min(m);
+                panic!(
+                    "{name}'s frame {k} of the overlap differs\ncandump:   {:?}\nrecording: {:?}",
+                    &d[lo..hi],
+                    &r[lo..hi]
+                );
+            }
+        }
+        assert!(
+            m as f64 >= 0.98 * r.len() as f64,
+            "{name}: overlap {m} frames of {} recorded / {} dumped",
+            r.len(),
+            d.len()
+        );
+        n += m;
+    }
     println!(
         "candump {} frames, recording {}, overlap {n} (offsets {i}, {j})",
         dumped.len(),

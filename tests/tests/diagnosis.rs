@@ -1,0 +1,107 @@
+//! The diagnosis end to end, lockstep in process (the same nodes and frames as `bench run`,
+//! without the recorder): detection and sizing under each controller, no alarm on leak-free
+//! runs over several seeds, and the isolation of each fault kind.
+
+use std::path::Path;
+
+use diag_node::diagnosis::Calibration;
+use tankbench::lockstep::Lockstep;
+use tankbench::scenario::Scenario;
+use tankbench::score::Summary;
+use tankbench::session::{RecordAndScore, scorer_for};
+
+fn run(toml: &str) -> Summary {
+    let s = Scenario::parse(toml, Path::new("<test>")).expect("valid scenario");
+    let mut ls = Lockstep::new(&s, Calibration::bundled()).expect("lockstep");
+    let mut scorer = scorer_for(&s, "lockstep");
+    ls.run(&mut RecordAndScore {
+        recorder: None,
+        scorer: &mut scorer,
+    })
+    .expect("run");
+    scorer.finish(s.duration_s)
+}
+
+fn scenario(kind: &str, seed: u64, duration_s: f64, fault: &str) -> String {
+    format!(
+        "name = \"t\"\nduration_s = {duration_s}\nseed = {seed}\n[controller]\nkind = \"{kind}\"\nsetpoint_cm = 30\n{fault}"
+    )
+}
+
+fn detected(s: &Summary, stage: &str) -> Option<f64> {
+    s.detections
+        .iter()
+        .find(|d| d.stage == stage)
+        .map(|d| d.delay_s)
+}
+
+#[test]
+fn a_3_percent_and_a_10_percent_leak_are_detected_isolated_and_sized_under_each_controller() {
+    // 3 % and 10 % of the nominal inflow (42.87 cm^3/s) at H1 = 30 cm: C_dl = pct Q0 / sqrt(2 g H1).
+    for (pct, degree) in [(3.0, "small"), (10.0, "medium")] {
+        let area = pct / 100.0 * 42.87 / (2.0f64 * 980.0 * 30.0).sqrt();
+        for kind in ["onoff", "p", "pi", "pid"] {
+            let fault = format!("[[fault]]\nkind = \"leak\"\nat_s = 400\narea_cm2 = {area}\n");
+            let s = run(&scenario(kind, 11, 700.0, &fault));
+            assert!(
+                s.false_alarms.is_empty(),
+                "{kind} {pct} %: false alarms {:?}",
+                s.false_alarms
+            );
+            let delay = detected(&s, "leak_detected")
+                .or(detected(&s, "leak_isolated_sized"))
+                .unwrap_or_else(|| panic!("{kind} {pct} %: leak not detected: {:?}", s.detections));
+            assert!(delay <= 60.0, "{kind} {pct} %: detected after {delay} s");
+            assert_eq!(s.estimate.state, "leak_isolated_sized", "{kind} {pct} %");
+            assert_eq!(s.estimate.isolated_fault, "tank_leak", "{kind} {pct} %");
+            assert_eq!(s.estimate.degree, degree, "{kind} {pct} %");
+            let err = (s.estimate.leak_area_cm2 - area).abs() / area;
+            assert!(
+                err < 0.1,
+                "{kind} {pct} %: area {} vs {area}",
+                s.estimate.leak_area_cm2
+            );
+        }
+    }
+}
+
+#[test]
+fn leak_free_runs_raise_no_alarm_over_several_seeds_under_each_controller() {
+    for kind in ["onoff", "p", "pi", "pid"] {
+        for seed in [21, 22, 23] {
+            let s = run(&scenario(kind, seed, 1800.0, ""));
+            assert!(
+                s.false_alarms.is_empty(),
+                "{kind} seed {seed}: {:?}",
+                s.false_alarms
+            );
+            assert_eq!(s.estimate.state, "normal", "{kind} seed {seed}");
+        }
+    }
+}
+
+#[test]
+fn each_non_leak_fault_kind_is_isolated_as_itself_not_as_a_leak() {
+    let cases = [
+        ("kind = \"pump\"\ngain = 0.85", "pump"),
+        ("kind = \"level_gain\"\ngain = 1.1", "level_sensor"),
+        ("kind = \"level_bias\"\nbias_cm = -1.0", "level_sensor"),
+        ("kind = \"flow_bias\"\nbias_cm3s = 2.5", "flow_sensor"),
+    ];
+    for kind in ["onoff", "pi"] {
+        for (fault, expected) in cases {
+            let s = run(&scenario(
+                kind,
+                31,
+                800.0,
+                &format!("[[fault]]\n{fault}\nat_s = 400\n"),
+            ));
+            assert_eq!(
+                s.estimate.state, "other_fault",
+                "{kind} / {fault}: {:?}",
+                s.detections
+            );
+            assert_eq!(s.estimate.isolated_fault, expected, "{kind} / {fault}");
+        }
+    }
+}
