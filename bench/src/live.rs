@@ -224,7 +224,7 @@ pub fn run_socketcan(
     let mut opts = RecorderOptions::new(RecordingMode::SocketCan, iface);
     let cal = crate::session::load_calibration(calibration, Some(ls))?;
     opts.metadata = crate::session::session_metadata(ls, &cal, Some(speed));
-    let mut scorer = crate::session::scorer_for(s, "socketcan");
+    let mut scorer = crate::session::scorer_for(s, "socketcan").with_speed(speed);
 
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -149,6 +149,9 @@ pub struct Scorer {
     mode: String,
     scenario: String,
     end_ns: u64,
+    /// Bench time runs this many times faster than the kernel clock (live runs at --speed):
+    /// latencies are reported in real time.
+    speed: f64,
 }
 
 impl Scorer {
@@ -191,7 +194,17 @@ impl Scorer {
             mode: mode.into(),
             scenario: scenario.into(),
             end_ns: 0,
+            speed: 1.0,
         }
+    }
+
+    /// Frames are observed in bench time that runs `speed` times faster than real time:
+    /// latencies are converted back to real time.
+    pub fn with_speed(mut self, speed: f64) -> Self {
+        if speed.is_finite() && speed > 0.0 {
+            self.speed = speed;
+        }
+        self
     }
 
     /// For a recording whose ground truth is unknown: faults come from TruthLeak frames.
@@ -356,7 +369,7 @@ impl Scorer {
             if lat.is_empty() {
                 0.0
             } else {
-                lat[((lat.len() - 1) as f64 * p).round() as usize] as f64 * 1e-6
+                lat[((lat.len() - 1) as f64 * p).round() as usize] as f64 * 1e-6 / self.speed
             }
         };
         let s = self.last_status;
