@@ -116,6 +116,70 @@ const STATES: [&str; 5] = [
     "other_fault",
 ];
 
+/// Latency quantiles in bounded memory whatever the session length: a histogram with bins
+/// 1 % wide on a log scale (a quantile is reported within 1 %), plus the exact maximum.
+#[derive(Clone, Debug)]
+pub struct LatencyHistogram {
+    bins: Vec<u64>,
+    count: u64,
+    max_ns: u64,
+}
+
+const LAT_RATIO: f64 = 1.01;
+
+impl LatencyHistogram {
+    /// Bins from 1 ns to about 1000 s.
+    pub fn new() -> Self {
+        LatencyHistogram {
+            bins: vec![0; 2800],
+            count: 0,
+            max_ns: 0,
+        }
+    }
+
+    fn bin(ns: u64) -> usize {
+        if ns == 0 {
+            0
+        } else {
+            1 + ((ns as f64).ln() / LAT_RATIO.ln()) as usize
+        }
+    }
+
+    /// Add one latency.
+    pub fn add(&mut self, ns: u64) {
+        let b = Self::bin(ns).min(self.bins.len() - 1);
+        self.bins[b] += 1;
+        self.count += 1;
+        self.max_ns = self.max_ns.max(ns);
+    }
+
+    /// The `p` quantile (nearest rank), ns: the geometric middle of its bin.
+    pub fn quantile_ns(&self, p: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        let rank = ((self.count - 1) as f64 * p).round() as u64 + 1;
+        let mut seen = 0;
+        for (b, &n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return if b == 0 {
+                    0.0
+                } else {
+                    LAT_RATIO.powf(b as f64 - 0.5).min(self.max_ns as f64)
+                };
+            }
+        }
+        self.max_ns as f64
+    }
+}
+
+impl Default for LatencyHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Builds a [`Summary`] from the frames.
 pub struct Scorer {
     faults: Vec<TruthFault>,
@@ -145,7 +209,7 @@ pub struct Scorer {
     n_e: u64,
     // Latency.
     last_sensor_ns: Option<u64>,
-    latencies_ns: Vec<u64>,
+    latencies: LatencyHistogram,
     mode: String,
     scenario: String,
     end_ns: u64,
@@ -190,7 +254,7 @@ impl Scorer {
             sum_e: 0.0,
             n_e: 0,
             last_sensor_ns: None,
-            latencies_ns: Vec::new(),
+            latencies: LatencyHistogram::new(),
             mode: mode.into(),
             scenario: scenario.into(),
             end_ns: 0,
@@ -282,7 +346,7 @@ impl Scorer {
             }
             PumpCmd::ID => {
                 if let Some(s) = self.last_sensor_ns.take() {
-                    self.latencies_ns.push(t_ns.saturating_sub(s));
+                    self.latencies.add(t_ns.saturating_sub(s));
                 }
                 if PumpCmd::decode(f).is_err() {
                     self.undecodable += 1;
@@ -363,15 +427,8 @@ impl Scorer {
             e.received += received;
             e.recorded += recorded;
         }
-        let mut lat = self.latencies_ns.clone();
-        lat.sort_unstable();
-        let pct = |p: f64| -> f64 {
-            if lat.is_empty() {
-                0.0
-            } else {
-                lat[((lat.len() - 1) as f64 * p).round() as usize] as f64 * 1e-6 / self.speed
-            }
-        };
+        let lat = &self.latencies;
+        let pct = |p: f64| -> f64 { lat.quantile_ns(p) * 1e-6 / self.speed };
         let s = self.last_status;
         let e = self.last_estimate;
         let t = self.last_truth;
@@ -424,10 +481,10 @@ impl Scorer {
                 },
             },
             latency: LatencyReport {
-                samples: lat.len() as u64,
+                samples: lat.count,
                 p50_ms: pct(0.5),
                 p99_ms: pct(0.99),
-                max_ms: pct(1.0),
+                max_ms: lat.max_ns as f64 * 1e-6 / self.speed,
             },
             diag_counters,
         }
@@ -447,6 +504,27 @@ pub fn value_label(message: &str, signal: &str, code: u8) -> String {
 
 fn fault_label(code: u8) -> String {
     value_label("TruthLeak", "TrueFaultKind", code)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latency_histogram_quantiles_are_within_one_percent_and_memory_is_bounded() {
+        let mut h = LatencyHistogram::new();
+        for ns in 1..=100_000u64 {
+            h.add(ns * 1000);
+        }
+        let p50 = h.quantile_ns(0.5);
+        assert!((p50 / 50_000_000.0 - 1.0).abs() < 0.01, "{p50}");
+        let p99 = h.quantile_ns(0.99);
+        assert!((p99 / 99_000_000.0 - 1.0).abs() < 0.01, "{p99}");
+        assert_eq!(h.max_ns, 100_000_000);
+        assert_eq!(h.bins.len(), 2800);
+        h.add(0);
+        assert_eq!(LatencyHistogram::new().quantile_ns(0.5), 0.0);
+    }
 }
 
 /// In lockstep every frame is sent by one node and received by the other.
