@@ -45,10 +45,10 @@ pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 /// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
 /// (73.1 vs 72.9 B/frame at zstd -3), costs no more, and loses less on a crash.
 pub const DEFAULT_CHUNK_SIZE: usize = 1024 * 1024;
-/// Default zstd level: -7, the fastest level that still compresses the JSON about 3x. Measured
-/// on one simulated hour (`bench perf`, one thread, loaded machine): the whole recorded
-/// lockstep loop took 0.091 s at -7, 0.119 s at -3 and 0.170 s at level 1; the file is 87
-/// B/frame at -7 against 63 at -3 and 57 at 1 (32 B of which are the uncompressed message
+/// Default zstd level: -10, a fast level that still compresses the JSON about 3x. Measured on
+/// one simulated hour (`bench perf`, one thread): the whole recorded lockstep loop took about
+/// 0.09 s at -10 and -7, 0.12 s at -3 and 0.17 s at level 1 (loaded machine); the file is
+/// 86 B/frame at -10 against 63 at -3 and 57 at 1 (32 B of which are the uncompressed message
 /// indexes). Per-frame costs: `bench/examples/mcap_recording_cost.rs`.
 pub const DEFAULT_ZSTD_LEVEL: i32 = -10;
 
