@@ -58,22 +58,31 @@ impl SignalRef {
     }
 }
 
-/// Which signals the node reads and writes. Defaults: the bundled DBC.
+/// Which signals the node reads and writes. Without a `[bindings]` table: the bundled DBC's
+/// signals ([`Bindings::default`]). A `[bindings]` table replaces them all: `h1_cm` and
+/// `pump_cmd_pct` are required, every other role is absent unless given (a rig's DBC rarely
+/// has a CtrlMode or sequence counter).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct Bindings {
     /// Level of tank 1, cm (required: the controlled variable). Its message paces the loop.
     pub h1_cm: SignalRef,
     /// Level of tank 2, cm (optional).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub h2_cm: Option<SignalRef>,
     /// Inflow (pump discharge), cm^3/s (optional, but the diagnosis needs it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub qi_cm3s: Option<SignalRef>,
     /// The pump command the node sends, %.
     pub pump_cmd_pct: SignalRef,
     /// Optional extra signals of the pump command message.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ctrl_mode: Option<SignalRef>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub interlock: Option<SignalRef>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensor_timeout: Option<SignalRef>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cmd_seq: Option<SignalRef>,
 }
 
@@ -355,5 +364,83 @@ impl ResolvedBindings {
             cmd_seq: same_msg("cmd_seq", opt("cmd_seq", &b.cmd_seq)?)?,
             pump_cmd_pct: pump,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::DiagNode;
+    use crate::diagnosis::Calibration;
+    use tankbench_dbc::{CanFrame, Node};
+
+    const RIG_DBC: &str = r#"VERSION ""
+NS_ :
+BS_:
+BU_: Rig Ctrl
+BO_ 1280 TankLevel: 4 Rig
+ SG_ Level1_mm : 0|16@1+ (0.1,0) [0|6553.5] "mm" Ctrl
+ SG_ Level2_mm : 16|16@1+ (0.1,0) [0|6553.5] "mm" Ctrl
+BO_ 1281 FlowMeter: 2 Rig
+ SG_ Flow_lpm : 0|16@1+ (0.001,0) [0|65.535] "l/min" Ctrl
+BO_ 1536 PumpDrive: 2 Ctrl
+ SG_ Speed_pct : 0|16@1+ (0.01,0) [0|100] "%" Rig
+"#;
+
+    const RIG_CONFIG: &str = r#"
+dbc = "rig.dbc"
+[controller]
+kind = "pi"
+setpoint_cm = 30
+[bindings.h1_cm]
+message = "TankLevel"
+signal = "Level1_mm"
+scale = 0.1
+[bindings.h2_cm]
+message = "TankLevel"
+signal = "Level2_mm"
+scale = 0.1
+[bindings.qi_cm3s]
+message = "FlowMeter"
+signal = "Flow_lpm"
+scale = 16.666666666666668
+[bindings.pump_cmd_pct]
+message = "PumpDrive"
+signal = "Speed_pct"
+"#;
+
+    #[test]
+    fn a_rig_with_its_own_dbc_and_ids_is_attached_by_configuration_alone() {
+        let cfg = DiagNodeConfig::from_toml(RIG_CONFIG, Path::new("rig.toml")).unwrap();
+        assert!(
+            cfg.bindings.ctrl_mode.is_none(),
+            "roles not given are absent"
+        );
+        let db = Database::parse(RIG_DBC, "rig.dbc").unwrap();
+        let mut node = DiagNode::new(cfg, db, Calibration::bundled(), 0).unwrap();
+        // Level 250 mm = 25 cm (below the 30 cm setpoint): the PI controller must pump.
+        let level = CanFrame::new(0x500, &[0xC4, 0x09, 0xE2, 0x04]); // 2500, 1250 (x0.1 mm)
+        let mut tx = Vec::new();
+        node.on_frame(1_000_000, &level, &mut tx);
+        let cmd = tx
+            .iter()
+            .find(|f| f.id == 0x600)
+            .expect("a PumpDrive frame with the rig's ID");
+        assert_eq!(cmd.dlc, 2);
+        let speed = u16::from_le_bytes([cmd.data[0], cmd.data[1]]) as f64 * 0.01;
+        assert!(speed > 40.0, "PI on a 5 cm error commands {speed} %");
+        assert_eq!(node.counters().unknown_id_frames, 0);
+        // A frame of the bundled DBC is unknown on this rig: counted, not decoded.
+        node.on_frame(2_000_000, &CanFrame::new(0x100, &[0; 8]), &mut tx);
+        assert_eq!(node.counters().unknown_id_frames, 1);
+    }
+
+    #[test]
+    fn a_bindings_table_without_the_required_roles_is_an_error_naming_the_key() {
+        let text = "[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[bindings.h2_cm]\nmessage = \"A\"\nsignal = \"B\"\n";
+        let e = DiagNodeConfig::from_toml(text, Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("c.toml") && e.contains("h1_cm"), "{e}");
     }
 }
