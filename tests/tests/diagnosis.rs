@@ -105,3 +105,80 @@ fn each_non_leak_fault_kind_is_isolated_as_itself_not_as_a_leak() {
         }
     }
 }
+
+#[test]
+fn calibration_from_a_scenario_and_from_its_recording_agree_and_recover_the_rig() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let scenario = root.join("scenarios/calibrate-default.toml");
+    let dir = std::env::temp_dir().join(format!("tankbench-cal-{}", std::process::id()));
+    let ls = Scenario::load(&scenario).expect("scenario");
+    tankbench::session::run_lockstep_session(
+        &ls,
+        tankbench::session::LockstepOptions {
+            out_dir: &dir,
+            calibration: Calibration::bundled(),
+            progress: false,
+        },
+    )
+    .expect("session");
+    let from_scenario = tankbench::calibrate::calibrate_from_path(&scenario, None)
+        .expect("from scenario")
+        .calibration;
+    let from_mcap = tankbench::calibrate::calibrate_from_path(&dir.join("session.mcap"), None)
+        .expect("from mcap")
+        .calibration;
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut a = from_scenario.clone();
+    a.source = from_mcap.source.clone();
+    assert_eq!(a, from_mcap, "the same frames give the same calibration");
+    let rig = &from_scenario.rig;
+    assert!(
+        (rig.c_db_cm2 - 0.25).abs() < 0.0025,
+        "C_db {}",
+        rig.c_db_cm2
+    );
+    assert!(
+        (rig.c_do_cm2 - 0.25).abs() < 0.0025,
+        "C_do {}",
+        rig.c_do_cm2
+    );
+    assert!(
+        (rig.pump_gain_cm3s_per_pct - 1.0).abs() < 0.02,
+        "pump gain {}",
+        rig.pump_gain_cm3s_per_pct
+    );
+    assert!((from_scenario.noise.level_sigma_cm - 0.05).abs() < 0.005);
+    assert!(
+        from_scenario
+            .aic_table
+            .iter()
+            .filter(|r| r.selected)
+            .count()
+            == 2,
+        "one selected order per model"
+    );
+    // The bundled calibration is this one (written by a release build: equal to rounding).
+    let bundled = Calibration::bundled();
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-9);
+    assert!(close(bundled.rig.c_db_cm2, rig.c_db_cm2) && close(bundled.rig.c_do_cm2, rig.c_do_cm2));
+    assert!(close(
+        bundled.rig.pump_gain_cm3s_per_pct,
+        rig.pump_gain_cm3s_per_pct
+    ));
+    let (fb, fs) = (&bundled.flow_model, &from_scenario.flow_model);
+    assert_eq!((fb.na, fb.nb, fb.d), (fs.na, fs.nb, fs.d));
+    // The least-squares fits are ill-conditioned enough that debug and release builds differ
+    // in the 5th digit: compare the coefficients to 1e-3.
+    let near = |a: f64, b: f64| (a - b).abs() <= 1e-3 * a.abs().max(b.abs()).max(1e-6);
+    assert!(
+        fb.a.iter()
+            .zip(&fs.a)
+            .chain(fb.b.iter().zip(&fs.b))
+            .all(|(x, y)| near(*x, *y)),
+        "{fb:?} vs {fs:?}"
+    );
+    assert_eq!(
+        bundled.thresholds.kalman_q_scale.round(),
+        from_scenario.thresholds.kalman_q_scale.round()
+    );
+}
