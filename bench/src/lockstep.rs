@@ -29,29 +29,6 @@ pub trait FrameSink {
     fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, sender: Sender) -> Result<(), Self::Error>;
 }
 
-/// A sink that does nothing (the "no recording" benchmark case).
-pub struct NullSink;
-
-impl FrameSink for NullSink {
-    type Error = std::convert::Infallible;
-    #[inline]
-    fn on_frame(&mut self, _: u64, _: &CanFrame, _: Sender) -> Result<(), Self::Error> {
-        Ok(())
-    }
-}
-
-/// Two sinks in turn.
-pub struct Both<'a, A, B>(pub &'a mut A, pub &'a mut B);
-
-impl<A: FrameSink, B: FrameSink<Error = A::Error>> FrameSink for Both<'_, A, B> {
-    type Error = A::Error;
-    #[inline]
-    fn on_frame(&mut self, t: u64, f: &CanFrame, s: Sender) -> Result<(), Self::Error> {
-        self.0.on_frame(t, f, s)?;
-        self.1.on_frame(t, f, s)
-    }
-}
-
 /// The two nodes of a lockstep run.
 pub struct Lockstep {
     pub emulator: EmulatorNode,

@@ -459,9 +459,10 @@ fn resolve_scenario(
 
 /// Run the diagnosis over the recording and compare; see the module docs.
 pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
-    // (InputError::Other: the chain printer would repeat an io::Error source.)
-    std::fs::metadata(&opts.input)
-        .map_err(|e| InputError::Other(format!("{}: cannot read: {e}", opts.input.display())))?;
+    std::fs::metadata(&opts.input).map_err(|cause| InputError::Read {
+        path: opts.input.clone(),
+        cause,
+    })?;
     let (source, scenario_meta, mut frames) = if opts.candump {
         (
             ReplaySource::Candump,

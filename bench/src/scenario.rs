@@ -97,11 +97,11 @@ pub struct Scenario {
 /// Why a scenario was refused. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    #[error("{path}: {source}")]
+    /// (The io error is part of the message, not a `source`: printing the chain would repeat it.)
+    #[error("{path}: {cause}")]
     Read {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("{path}: line {line}, column {column}: {message}")]
     Parse {
@@ -130,9 +130,9 @@ pub struct LoadedScenario {
 impl Scenario {
     /// Read, parse and validate a scenario file.
     pub fn load(path: &Path) -> Result<LoadedScenario, ScenarioError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+        let text = std::fs::read_to_string(path).map_err(|cause| ScenarioError::Read {
             path: path.into(),
-            source,
+            cause,
         })?;
         let scenario = Scenario::parse(&text, path)?;
         Ok(LoadedScenario {

@@ -2,8 +2,8 @@
 //! SocketCAN run and a replayed recording. Writes `summary.json`.
 //!
 //! - `frames`: per message, frames sent (by the nodes), received (by a node) and recorded;
-//! - `faults`: the ground truth (from the scenario; for a recording without one, from the
-//!   emulator-only `TruthLeak` frames);
+//! - `faults`: the ground truth (from the scenario); the emulator-only `TruthLeak` frames give
+//!   the true leak beside the estimate;
 //! - `detections`: per stage flag and diagnosis state, the first rising edge at or after the
 //!   first fault's onset, with its delay;
 //! - `false_alarms`: every rising edge before the first onset (or in a fault-free run);
@@ -108,13 +108,9 @@ pub struct Summary {
 }
 
 const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
-const STATES: [&str; 5] = [
-    "normal",
-    "possible_leak",
-    "leak_detected",
-    "leak_isolated_sized",
-    "other_fault",
-];
+/// Edge slots: the six stage flags, then the DiagState values 1.. (their names come from the
+/// DBC value table).
+const EDGE_SLOTS: usize = 11;
 
 /// Latency quantiles in bounded memory whatever the session length: a histogram with bins
 /// 1 % wide on a log scale (a quantile is reported within 1 %), plus the exact maximum.
@@ -184,7 +180,6 @@ impl Default for LatencyHistogram {
 pub struct Scorer {
     faults: Vec<TruthFault>,
     onset_ns: Option<u64>,
-    truth_from_frames: bool,
     setpoint_cm: f64,
     band_cm: f64,
     // Counts per CAN id: (sent, received, recorded).
@@ -192,7 +187,7 @@ pub struct Scorer {
     undecodable: u64,
     prev_flags: [bool; 6],
     prev_state: u8,
-    detected: [bool; 11],
+    detected: [bool; EDGE_SLOTS],
     detections: Vec<Detection>,
     false_alarms: Vec<FalseAlarm>,
     last_status: Option<DiagStatus>,
@@ -219,8 +214,7 @@ pub struct Scorer {
 }
 
 impl Scorer {
-    /// A scorer for a run with known ground truth (`faults`) and setpoint. With
-    /// `truth_from_frames`, the faults are taken from the TruthLeak frames instead.
+    /// A scorer for a run with known ground truth (`faults`, from the scenario) and setpoint.
     pub fn new(
         scenario: &str,
         mode: &str,
@@ -230,7 +224,6 @@ impl Scorer {
     ) -> Self {
         let onset_ns = faults.iter().map(|f| (f.onset_s * 1e9) as u64).min();
         Scorer {
-            truth_from_frames: false,
             faults,
             onset_ns,
             setpoint_cm,
@@ -239,7 +232,7 @@ impl Scorer {
             undecodable: 0,
             prev_flags: [false; 6],
             prev_state: 0,
-            detected: [false; 11],
+            detected: [false; EDGE_SLOTS],
             detections: vec![],
             false_alarms: vec![],
             last_status: None,
@@ -268,12 +261,6 @@ impl Scorer {
         if speed.is_finite() && speed > 0.0 {
             self.speed = speed;
         }
-        self
-    }
-
-    /// For a recording whose ground truth is unknown: faults come from TruthLeak frames.
-    pub fn truth_from_frames(mut self) -> Self {
-        self.truth_from_frames = true;
         self
     }
 
@@ -372,12 +359,10 @@ impl Scorer {
                     }
                     self.prev_flags[i] = on;
                 }
-                if s.diag_state != self.prev_state
-                    && s.diag_state > 0
-                    && (s.diag_state as usize) < STATES.len()
-                {
-                    let st = s.diag_state as usize;
-                    self.edge(6 + st - 1, STATES[st], t_ns);
+                let slot = STAGES.len() + s.diag_state as usize - 1;
+                if s.diag_state != self.prev_state && s.diag_state > 0 && slot < EDGE_SLOTS {
+                    let name = value_label("DiagStatus", "DiagState", s.diag_state);
+                    self.edge(slot, &name, t_ns);
                 }
                 self.prev_state = s.diag_state;
                 self.last_status = Some(s);
@@ -391,19 +376,7 @@ impl Scorer {
                 Err(_) => self.undecodable += 1,
             },
             TruthLeak::ID => match TruthLeak::decode(f) {
-                Ok(t) => {
-                    if self.truth_from_frames && t.true_fault_active != 0 && self.onset_ns.is_none()
-                    {
-                        self.onset_ns = Some(t_ns);
-                        self.faults.push(TruthFault {
-                            kind: fault_label(t.true_fault_kind),
-                            onset_s: t_ns as f64 * 1e-9,
-                            magnitude: t.true_fault_magnitude,
-                            ramp_s: 0.0,
-                        });
-                    }
-                    self.last_truth = Some(t);
-                }
+                Ok(t) => self.last_truth = Some(t),
                 Err(_) => self.undecodable += 1,
             },
             _ => {
@@ -506,6 +479,24 @@ fn fault_label(code: u8) -> String {
     value_label("TruthLeak", "TrueFaultKind", code)
 }
 
+/// In lockstep every frame is sent by one node and received by the other.
+impl FrameSink for Scorer {
+    type Error = std::convert::Infallible;
+    #[inline]
+    fn on_frame(
+        &mut self,
+        t_ns: u64,
+        frame: &CanFrame,
+        _sender: Sender,
+    ) -> Result<(), Self::Error> {
+        let c = self.counts.entry((frame.id, frame.extended)).or_default();
+        c.0 += 1;
+        c.1 += 1;
+        self.observe(t_ns, frame);
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -524,23 +515,5 @@ mod tests {
         assert_eq!(h.bins.len(), 2800);
         h.add(0);
         assert_eq!(LatencyHistogram::new().quantile_ns(0.5), 0.0);
-    }
-}
-
-/// In lockstep every frame is sent by one node and received by the other.
-impl FrameSink for Scorer {
-    type Error = std::convert::Infallible;
-    #[inline]
-    fn on_frame(
-        &mut self,
-        t_ns: u64,
-        frame: &CanFrame,
-        _sender: Sender,
-    ) -> Result<(), Self::Error> {
-        let c = self.counts.entry((frame.id, frame.extended)).or_default();
-        c.0 += 1;
-        c.1 += 1;
-        self.observe(t_ns, frame);
-        Ok(())
     }
 }

@@ -18,20 +18,27 @@ use crate::score::{Scorer, Summary, TruthFault};
 pub enum InputError {
     #[error(transparent)]
     Scenario(#[from] crate::scenario::ScenarioError),
-    #[error("{path}: {source}")]
+    /// (Causes are part of the messages, not `source`s: printing the chain would repeat them.)
+    #[error("{}", calibration_message(path, cause))]
     Calibration {
         path: PathBuf,
-        #[source]
-        source: diag_node::diagnosis::CalibrationError,
+        cause: diag_node::diagnosis::CalibrationError,
     },
-    #[error("{path}: cannot read: {source}")]
+    #[error("{path}: cannot read: {cause}")]
     Read {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     #[error("{0}")]
     Other(String),
+}
+
+/// A parse error already names the file; a validation error gets it prefixed.
+fn calibration_message(path: &Path, cause: &diag_node::diagnosis::CalibrationError) -> String {
+    match cause {
+        diag_node::diagnosis::CalibrationError::Parse { .. } => cause.to_string(),
+        _ => format!("{}: {cause}", path.display()),
+    }
 }
 
 /// Load the calibration a scenario asks for: an explicit path wins, then the scenario's
@@ -52,12 +59,12 @@ pub fn load_calibration(
     match path {
         None => Ok(Calibration::bundled()),
         Some(path) => {
-            let text = std::fs::read_to_string(&path).map_err(|source| InputError::Read {
+            let text = std::fs::read_to_string(&path).map_err(|cause| InputError::Read {
                 path: path.clone(),
-                source,
+                cause,
             })?;
             Calibration::from_toml(&text, &path.display().to_string())
-                .map_err(|source| InputError::Calibration { path, source })
+                .map_err(|cause| InputError::Calibration { path, cause })
         }
     }
 }

@@ -235,13 +235,18 @@ impl DiagNode {
             u_pct: u,
             loop_closed: !interlocked,
         };
-        let complete = (self.b.qi_cm3s.is_none() || sample.qi_cm3s.is_some())
-            && (self.b.h2_cm.is_none() || sample.h2_cm.is_some());
+        let complete = self.complete(&sample);
         self.pending = Some(sample);
         self.pending_t_ns = now_ns;
         if complete {
             self.flush_pending(true);
         }
+    }
+
+    /// A sample is complete when every bound sensor of its period has arrived.
+    fn complete(&self, s: &Sample) -> bool {
+        (self.b.qi_cm3s.is_none() || s.qi_cm3s.is_some())
+            && (self.b.h2_cm.is_none() || s.h2_cm.is_some())
     }
 
     fn flush_pending(&mut self, complete: bool) {
@@ -268,9 +273,8 @@ impl DiagNode {
             {
                 p.h2_cm = Some(v);
             }
-            let complete = (self.b.qi_cm3s.is_none() || p.qi_cm3s.is_some())
-                && (self.b.h2_cm.is_none() || p.h2_cm.is_some());
-            if complete {
+            let p = *p;
+            if self.complete(&p) {
                 self.flush_pending(true);
             }
         }

@@ -309,7 +309,9 @@ fn vcan_candump_sees_the_same_frames_as_the_recording() {
             0
         }
     };
-    let mut streams: [[Vec<(u32, Vec<u8>)>; 2]; 2] = Default::default();
+    type Stream = Vec<(u32, Vec<u8>)>;
+    // [candump, recording][plant-emulator, diag-node]
+    let mut streams: [[Stream; 2]; 2] = Default::default();
     for f in &dumped[i..] {
         streams[0][sender(f.0)].push(f.clone());
     }

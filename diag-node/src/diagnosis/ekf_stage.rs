@@ -48,7 +48,7 @@ impl EkfStage {
             leak_walk_cm2: cal.thresholds.ekf_leak_walk_cm2,
             ..EkfParams::default()
         };
-        LeakEkf::new(params.clone(), 0.0, 0.0).map_err(|e| DiagnosisError::Design {
+        params.validate().map_err(|e| DiagnosisError::Design {
             stage: "5 (EKF)",
             reason: e.to_string(),
         })?;
