@@ -65,9 +65,15 @@ enum Cmd {
         #[arg(long)]
         duration_s: Option<f64>,
     },
-    /// Identify the leak-free rig (theta0, AIC table and poles, Q, R, discharge coefficients)
-    /// from a leak-free scenario (run lockstep) or a recording, and write a calibration file
-    /// that the diag node loads.
+    /// Identify the leak-free rig (discharge coefficients, pump model with its AIC table and
+    /// poles, Q, R) with a standard error for each, from a leak-free scenario (run lockstep) or
+    /// a recording, and write a calibration file that the diag node loads.
+    ///
+    /// The data must pin the model: an on/off run of at least 1800 s at the setpoint the rig
+    /// will run at (the pump must be switched, tank 2 must move). The data are checked for a
+    /// leak or a flow-sensor offset whatever the scenario says (tank 2's mass balance against
+    /// tank 1's), and for a declared tank area they contradict. Refused data exit with code 2
+    /// and what to do instead.
     Calibrate {
         /// A leak-free scenario (.toml) or a session recording (.mcap).
         input: PathBuf,
@@ -244,7 +250,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         } => {
             let r = tankbench::calibrate::calibrate_from_path(&input, scenario.as_deref())?;
             let text = format!(
-                "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples after settling.\n{}",
+                "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples.\n{}",
                 input.display(),
                 r.samples,
                 r.calibration.to_toml()
@@ -252,23 +258,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let tmp = out.with_extension("toml.tmp");
             std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
             std::fs::rename(&tmp, &out).with_context(|| format!("writing {}", out.display()))?;
-            let c = &r.calibration;
-            println!(
-                "{}: C_db {:.5} C_do {:.5} cm^2; flow model na={} nb={} d={} (poles {:?}); height model na={} nb={} d={}; sigma_h {:.4} cm, sigma_q {:.4} cm^3/s; Kalman q {:.3}",
-                out.display(),
-                c.rig.c_db_cm2,
-                c.rig.c_do_cm2,
-                c.flow_model.na,
-                c.flow_model.nb,
-                c.flow_model.d,
-                c.flow_model.poles,
-                c.height_model.na,
-                c.height_model.nb,
-                c.height_model.d,
-                c.noise.level_sigma_cm,
-                c.noise.flow_sigma_cm3s,
-                c.thresholds.kalman_q_scale
-            );
+            print!("{}", r.report);
+            println!("written to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Replay {

@@ -237,6 +237,12 @@ impl Scenario {
         c.status_period_ms = self.node.status_period_ms;
         c.slow_period_ms = self.node.slow_period_ms;
         c.calibration = self.diagnosis.calibration.clone();
+        c.tank_config = Some(match self.plant.config {
+            plant_emulator::model::TankConfig::TwoTank => diag_node::config::TankConfig::TwoTank,
+            plant_emulator::model::TankConfig::SingleTank => {
+                diag_node::config::TankConfig::SingleTank
+            }
+        });
         c
     }
 }

@@ -138,6 +138,18 @@ pub struct DiagNodeConfig {
     /// Calibration file (from `bench calibrate`); `None` = the bundled default calibration.
     #[serde(default)]
     pub calibration: Option<PathBuf>,
+    /// The rig's tank configuration, checked against the calibration's at start (a mismatch
+    /// refuses the diagnosis); `None` = not checked.
+    #[serde(default)]
+    pub tank_config: Option<TankConfig>,
+}
+
+/// The rig's tank configuration as the node is told it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TankConfig {
+    TwoTank,
+    SingleTank,
 }
 
 fn d_period() -> u32 {
@@ -177,6 +189,7 @@ impl DiagNodeConfig {
             publish_status: true,
             bindings: Bindings::default(),
             calibration: None,
+            tank_config: None,
         }
     }
 

@@ -119,6 +119,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         return Err(InputError(format!("--speed must be > 0, got {}", args.speed)).into());
     }
     let mut node = DiagNode::new(cfg, db, cal, 0).map_err(|e| InputError(e.to_string()))?;
+    if let Some(why) = node.diagnosis().refused() {
+        tracing::warn!(
+            "diagnosis refused: {why}; the loop runs, only stage 1 diagnoses (DiagTrust.RigCheck = refused)"
+        );
+    }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

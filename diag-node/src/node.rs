@@ -5,7 +5,9 @@
 //! 2. interlock and controller -> pump command, sent at once;
 //! 3. when the sample is complete (H1 and, if bound, Qi and H2 of the same period), the
 //!    diagnosis ([`crate::diagnosis::Diagnosis`]) runs its stages in order;
-//! 4. timers publish DiagStatus (100 ms), DiagEstimate, DiagCounters and DiagHeartbeat (1 s).
+//! 4. timers publish DiagStatus (100 ms), DiagEstimate, DiagCounters, DiagHeartbeat and
+//!    DiagTrust (1 s; DiagTrust also at the next status tick after a change of the rig check or
+//!    the fault set).
 //!
 //! A sensor that stops arriving raises the sensor-timeout fault: the node commands the pump
 //! off (safe state) and says so on the bus; a stale value is never reused for control or
@@ -14,12 +16,12 @@
 use std::collections::BTreeMap;
 
 use tankbench_dbc::generic::Database;
-use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus};
+use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust};
 use tankbench_dbc::{CanFrame, Node};
 
 use crate::config::{ConfigError, DiagNodeConfig, ResolvedBindings};
 use crate::control::{Controller, ControllerParams, Interlock};
-use crate::diagnosis::{Calibration, DiagReport, Diagnosis, Sample};
+use crate::diagnosis::{Calibration, DiagReport, Diagnosis, NodeContext, Sample};
 
 /// IDs 0x780-0x7FF of the bundled DBC are emulator-only ground truth: the diag node
 /// refuses to bind to them.
@@ -73,6 +75,8 @@ pub struct DiagNode {
     counters: NodeCounters,
     pump_template: CanFrame,
     pump_flags: Option<(bool, bool)>,
+    /// (RigCheck, Rig* flags, Fault* flags) of the last DiagTrust sent.
+    trust_sent: Option<(u8, u8, u8)>,
 }
 
 impl DiagNode {
@@ -105,7 +109,16 @@ impl DiagNode {
         let nominal_u = cal.nominal_u_pct(cfg.controller.setpoint_cm);
         let params: ControllerParams = cfg.controller.resolve(nominal_u)?;
         let period_s = cfg.period_ms as f64 / 1000.0;
-        let diag = Diagnosis::new(&cal, &params, period_s)
+        let ctx = NodeContext {
+            period_s,
+            single_tank: cfg
+                .tank_config
+                .map(|c| c == crate::config::TankConfig::SingleTank),
+            has_h2: b.h2_cm.is_some(),
+            has_qi: b.qi_cm3s.is_some(),
+            setpoint_cm: cfg.controller.setpoint_cm,
+        };
+        let diag = Diagnosis::new(&cal, &params, &ctx)
             .map_err(|e| ConfigError::Calibration(e.to_string()))?;
         let pump_id = b.pump_cmd_pct.binding.id();
         let mut pump_template =
@@ -141,6 +154,7 @@ impl DiagNode {
             counters: NodeCounters::default(),
             pump_template,
             pump_flags: None,
+            trust_sent: None,
         })
     }
 
@@ -304,6 +318,45 @@ impl DiagNode {
         s.encode()
     }
 
+    fn trust_key(&self) -> (u8, u8, u8) {
+        let r = self.diag.report();
+        (r.rig_check as u8, r.rig_reasons, r.faults)
+    }
+
+    fn trust_frame(&mut self) -> CanFrame {
+        use crate::diagnosis::fusion::fault_set;
+        use crate::diagnosis::rig_check::reason;
+        let r = self.diag.report();
+        let bit = |set: u8, b: u8| (set & b != 0) as u8;
+        let first_reason = reason::NAMES
+            .iter()
+            .position(|(b, _)| r.rig_reasons & b != 0)
+            .map(|i| i as u8 + 1)
+            .unwrap_or(0);
+        let ratio = |x: f64| if x.is_finite() { x } else { 0.0 };
+        let f = DiagTrust {
+            rig_check: r.rig_check as u8,
+            rig_reason: first_reason,
+            rig_period_mismatch: bit(r.rig_reasons, reason::PERIOD),
+            rig_config_mismatch: bit(r.rig_reasons, reason::CONFIG),
+            rig_model_mismatch: bit(r.rig_reasons, reason::MODEL),
+            rig_level_noise: bit(r.rig_reasons, reason::LEVEL_NOISE),
+            rig_flow_noise: bit(r.rig_reasons, reason::FLOW_NOISE),
+            rig_out_of_range: bit(r.rig_reasons, reason::OUT_OF_RANGE),
+            fault_tank_leak: bit(r.faults, fault_set::TANK_LEAK),
+            fault_pump: bit(r.faults, fault_set::PUMP),
+            fault_level_sensor: bit(r.faults, fault_set::LEVEL_SENSOR),
+            fault_flow_sensor: bit(r.faults, fault_set::FLOW_SENSOR),
+            level_noise_ratio: ratio(r.level_noise_ratio),
+            flow_noise_ratio: ratio(r.flow_noise_ratio),
+            pump_gain_ratio: ratio(r.pump_gain_ratio),
+            reference_inflow_cm3s: ratio(r.reference_inflow_cm3s),
+        }
+        .encode();
+        self.trust_sent = Some(self.trust_key());
+        f
+    }
+
     fn slow_frames(&mut self, tx: &mut Vec<CanFrame>) {
         let r = self.diag.report();
         let est = DiagEstimate {
@@ -329,7 +382,8 @@ impl DiagNode {
         }
         .encode();
         self.alive = (self.alive + 1) & 0x0F;
-        for f in [est, counters, hb] {
+        let trust = self.trust_frame();
+        for f in [est, counters, hb, trust] {
             self.send(f, tx);
         }
     }
@@ -401,6 +455,11 @@ impl Node for DiagNode {
             if now_ns >= self.next_status_ns {
                 let f = self.status_frame();
                 self.send(f, tx);
+                // DiagTrust at once on a change (besides its 1 s cycle).
+                if self.trust_sent.is_some_and(|k| k != self.trust_key()) {
+                    let t = self.trust_frame();
+                    self.send(t, tx);
+                }
                 self.next_status_ns += self.cfg.status_period_ms as u64 * 1_000_000;
                 if self.next_status_ns <= now_ns {
                     self.next_status_ns = now_ns + self.cfg.status_period_ms as u64 * 1_000_000;

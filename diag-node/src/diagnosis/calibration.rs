@@ -1,17 +1,30 @@
-//! The calibration: everything the diagnosis knows about the leak-free rig.
+//! The calibration: everything the diagnosis knows about the leak-free rig, with how well it is
+//! known and what it was measured on.
 //!
 //! Written by `bench calibrate` from a leak-free run (a scenario or a recording) and loaded by
-//! the diag node. It holds the identified leak-free models theta0 (the flow model of eq. 21
-//! and the height model of eq. 20, orders chosen by the AIC and the pole locations), the AIC
-//! table of every candidate order, the discharge coefficients identified from the leak-free
-//! operating point, the noise levels (R), the Kalman process-noise scale (Q) and the decision
-//! thresholds. The bundled default, `diag-node/calibration/default.toml`, was produced by
+//! the diag node. It holds
+//! - what the data were (`[data]`: configuration, sample period as configured and as measured,
+//!   duration, the operating range covered, the pump steps seen) and the tankbench version;
+//! - the rig: declared geometry (areas, heights, configuration) and the identified discharge
+//!   coefficients and pump (eqs. 1, 3, 4), with their standard errors (`[uncertainty]`);
+//! - the sensor noise (R of eq. 11) with its standard error;
+//! - theta0 of the flow model (eq. 21; orders chosen by the AIC and the pole locations, the
+//!   AIC table of the candidates) and of the stage-4 RLS;
+//! - the fit report (`[fit]`: the declared tank area against the one the data give, the
+//!   leak-in-the-data check, how well the leak-free model explains the data) and the verdict;
+//! - the decision settings of the stages (`[thresholds]`, `[degrees]`).
+//!
+//! The bundled default, `diag-node/calibration/default.toml`, was produced by
 //! `bench calibrate scenarios/calibrate-default.toml` on the default rig.
 
 use serde::{Deserialize, Serialize};
 
 /// The bundled calibration of the default rig.
 pub const DEFAULT_CALIBRATION_TOML: &str = include_str!("../../calibration/default.toml");
+
+/// The calibration file format this build reads and writes. Files of another format are
+/// refused (recalibrate with `bench calibrate`).
+pub const CALIBRATION_FORMAT: u32 = 2;
 
 /// A calibration that is unusable; the message names the field.
 #[derive(Debug, thiserror::Error)]
@@ -27,22 +40,25 @@ pub enum CalibrationError {
     Invalid { field: String, reason: String },
 }
 
-/// What is known of the rig's construction (datasheet values and identified coefficients).
+/// What is known of the rig's construction (declared geometry) and what was identified.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RigKnowledge {
-    /// Link valve closed (Section VI single-tank configuration).
+    /// Link valve closed (Section VI single-tank configuration). Declared.
     pub single_tank: bool,
+    /// Tank cross-sections and tops, declared (the rig's construction).
     pub area1_cm2: f64,
     pub area2_cm2: f64,
     pub height1_cm: f64,
     pub height2_cm: f64,
     pub g_cm_s2: f64,
-    /// Identified from the leak-free operating point: Q = C_db sqrt(2g(H1-H2)) (eq. 3).
+    /// Identified from the leak-free data: tank 1's mass balance, Q = C_db sqrt(2g(H1-H2))
+    /// (eq. 3). 0 in the single-tank configuration.
     pub c_db_cm2: f64,
-    /// Identified from the leak-free operating point: Q = C_do sqrt(2g H2) (eq. 4).
+    /// Identified from tank 2's mass balance, Q = C_do sqrt(2g H2) (eq. 4). Not used in the
+    /// single-tank configuration.
     pub c_do_cm2: f64,
-    /// Steady pump gain, cm^3/s per % (from the flow model's DC gain).
+    /// Steady pump gain, cm^3/s per % (the flow model's DC gain).
     pub pump_gain_cm3s_per_pct: f64,
     /// Pump lags of eq. (1), 1/s (from the flow model's poles).
     pub pump_a_per_s: f64,
@@ -51,15 +67,69 @@ pub struct RigKnowledge {
     pub pump_delay_s: f64,
 }
 
-/// Sensor noise standard deviations (R of eq. 11).
+/// What the calibration data were.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct NoiseLevels {
+pub struct DataRecord {
+    /// "two-tank" or "single-tank" (the declared configuration).
+    pub tank_config: String,
+    /// The controller of the calibration run, when known ("onoff", ..., or "unknown").
+    pub controller: String,
+    /// Complete samples used.
+    pub samples: u64,
+    /// From the first to the last sample, s.
+    pub duration_s: f64,
+    /// The median spacing of the samples, s (the configured period is `period_s`).
+    pub period_measured_s: f64,
+    /// Breaks in the sample stream longer than 1.5 periods (fits never straddle one).
+    pub gaps: u64,
+    /// When H1 first reached the setpoint, s after the first sample; the operating-point
+    /// quantities use the data from 60 s later on.
+    pub reached_setpoint_s: f64,
+    /// Steps of the pump command larger than 20 % of its range (the pump's excitation).
+    pub pump_steps: u64,
+    /// The operating range covered after settling: [min, max].
+    pub h1_range_cm: [f64; 2],
+    pub h2_range_cm: [f64; 2],
+    pub qi_range_cm3s: [f64; 2],
+    pub u_range_pct: [f64; 2],
+}
+
+/// One-sigma standard errors of the identified quantities, from the spread of independent
+/// batches of the calibration data (batch means: it carries the noise and any model misfit
+/// that varies over the run).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Uncertainty {
+    /// Independent batches the standard errors come from.
+    pub batches: u32,
+    pub c_db_cm2: f64,
+    pub c_do_cm2: f64,
+    /// Correlation of the C_db and C_do errors.
+    pub c_db_c_do_corr: f64,
+    /// Relative standard error of the pump's delivered flow at the operating point (theta0
+    /// of stage 4).
+    pub pump_flow_rel: f64,
+    /// The leak-free inflow at the calibration setpoint, Q0 (cm^3/s), and its standard error.
+    pub operating_inflow_cm3s: f64,
+    pub operating_inflow_se_cm3s: f64,
+    /// Standard errors of the noise levels.
     pub level_sigma_cm: f64,
     pub flow_sigma_cm3s: f64,
 }
 
-/// An identified ARX model y(k) = sum a_i y(k-i) + sum b_j u(k-d-j) + c.
+/// Sensor noise standard deviations (R of eq. 11), measured on the calibration data the same
+/// way the running rig check measures them (see `diagnosis::noise`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseLevels {
+    /// H1 (and H2, same sensor type) level noise, cm.
+    pub level_sigma_cm: f64,
+    /// Qi flow noise, cm^3/s.
+    pub flow_sigma_cm3s: f64,
+}
+
+/// An identified ARX model y(k) = sum a_i y(k-i) + sum b_j u(k-d-j+1) + c.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArxModel {
@@ -88,20 +158,17 @@ impl ArxModel {
     }
 }
 
-/// theta0 of the two RLS models of stage 4 (eqs. 20-21, first order with an offset, as in
-/// the paper): `[a, b, c]` and the input delay in samples.
+/// theta0 of the stage-4 RLS flow model (eq. 21, first order with an offset, as in the
+/// paper): `[a, b, c]` and the input delay in samples.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RlsTheta0 {
-    /// Flow model, eq. (21): qi(k) = a qi(k-1) + b u(k-1-d) + c.
+    /// qi(k) = a qi(k-1) + b u(k-1-d) + c, with b and c fitted in output-error form.
     pub flow_theta0: Vec<f64>,
     pub flow_delay: usize,
-    /// Height model, eq. (20): h1(k) = a h1(k-1) + b u(k-d) + c.
-    pub height_theta0: Vec<f64>,
-    pub height_delay: usize,
 }
 
-/// One row of the AIC table.
+/// One row of the AIC table (the best delay of each candidate order, and the selected model).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AicEntry {
@@ -117,16 +184,60 @@ pub struct AicEntry {
     pub note: String,
 }
 
-/// Decision thresholds of the stages.
+/// How well the leak-free model explains the calibration data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FitReport {
+    /// Tank 1's area as the data give it (mass balance with the area free) and its standard
+    /// error, against the declared `rig.area1_cm2`. NaN when the level did not move enough.
+    pub area1_identified_cm2: f64,
+    pub area1_se_cm2: f64,
+    /// C_db from tank 2's mass balance alone (levels only; eq. 4), and its standard error. A
+    /// leak in tank 1 or a flow-sensor offset does not move it; tank 1's C_db (`rig.c_db_cm2`)
+    /// would move.
+    pub tank2_c_db_cm2: f64,
+    pub tank2_c_db_se_cm2: f64,
+    /// Tank 1's outflow that tank 2's view of the link valve does not explain, cm^3/s, and its
+    /// standard error: a leak or a flow-sensor offset in the calibration data shows here.
+    pub extra_outflow_cm3s: f64,
+    pub extra_outflow_se_cm3s: f64,
+    /// Measured spread of tank 1's mass-balance excess over stage-2 windows (cm^3/s) against
+    /// the spread the noise levels predict: about 1 when the model explains the data.
+    pub eps1_sigma_cm3s: f64,
+    pub eps1_sigma_predicted_cm3s: f64,
+    /// Residual of the selected flow model simulated from u, cm^3/s (1 sigma).
+    pub flow_model_residual_cm3s: f64,
+    /// Long-run variance of stage 3's normalised level residual (1 for white residuals): the
+    /// LRT and CUSUM thresholds scale with its square root.
+    pub kalman_residual_lrv: f64,
+}
+
+/// The calibration's verdict. A refused calibration is never written.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Verdict {
+    /// "ok".
+    pub status: String,
+    /// What the checks found (each check with its figure).
+    pub notes: Vec<String>,
+}
+
+/// Decision settings of the stages.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Thresholds {
-    /// Diagnosis arms once |H1 - r| stayed below this band for `arm_s`.
+    /// Diagnosis arms once |H1 - r| stayed below this band (widened to the calibrated range
+    /// when the node runs at the calibration setpoint) for `arm_s`.
     pub arm_band_cm: f64,
     pub arm_s: f64,
+    /// The rig check's baseline after arming, s: an excess already present there is a model
+    /// mismatch (or a leak older than the start), not a new leak.
+    pub baseline_s: f64,
     /// Stage 2: window length, s, and alarm threshold on the mass-balance excess, in sigma.
     pub slope_window_s: f64,
     pub slope_sigma: f64,
+    /// Calibration errors are allowed this many standard errors before they raise an alarm.
+    pub calibration_k: f64,
     /// Stage 3: LRT window (samples) and false-alarm probability per window.
     pub lrt_window: usize,
     pub lrt_pfa: f64,
@@ -138,21 +249,25 @@ pub struct Thresholds {
     /// Stage 4: RLS forgetting factor and covariance trace bound.
     pub rls_lambda: f64,
     pub rls_trace_max: f64,
-    /// Stage 4: relative change of the pump DC gain that counts as a fault.
+    /// Stage 4: relative change of the pump's delivered flow that counts as a fault.
     pub rls_gain_change: f64,
-    /// Stage 5: EKF random-walk standard deviation of the leak area per sample, cm^2.
+    /// Stage 5: EKF random-walk standard deviation of the leak area per sqrt(s), cm^2.
     pub ekf_leak_walk_cm2: f64,
     /// Stage 5: alarm when the leak-area lower 95 % bound exceeds this, cm^2.
     pub ekf_area_min_cm2: f64,
+    /// Rig check: measured over calibrated noise outside [1/r, r] is a noise mismatch.
+    pub noise_ratio_max: f64,
 }
 
 /// Degree bounds (Section VI: none, small, medium, large, very large), as leak flow in percent
-/// of the nominal inflow: `[small, medium, large, very_large]` lower bounds.
+/// of the leak-free inflow at the present operating point: `[small, medium, large,
+/// very_large]` lower bounds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DegreeBounds {
     pub lower_pct: [f64; 4],
-    /// The nominal inflow the percentages refer to, cm^3/s.
+    /// The reference inflow where the rig has no leak-free outflow (single tank: the pump at
+    /// 50 %), cm^3/s; the two-tank rig uses the leak-free inflow at the present level.
     pub nominal_inflow_cm3s: f64,
 }
 
@@ -160,24 +275,56 @@ pub struct DegreeBounds {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
+    /// File format ([`CALIBRATION_FORMAT`]).
+    pub format: u32,
+    /// The tankbench version that wrote it.
+    pub tankbench_version: String,
     /// What it was identified from.
     pub source: String,
+    /// The sample period it was identified at, s (the node refuses to diagnose at another).
     pub period_s: f64,
     /// Setpoint of the calibration run, cm.
     pub setpoint_cm: f64,
+    pub data: DataRecord,
     pub rig: RigKnowledge,
+    pub uncertainty: Uncertainty,
     pub noise: NoiseLevels,
     /// theta0 of the flow model, eq. (21): u -> Qi.
     pub flow_model: ArxModel,
-    /// theta0 of the height model, eq. (20): u -> H1.
-    pub height_model: ArxModel,
-    /// theta0 of the stage-4 RLS models.
+    /// theta0 of the stage-4 RLS model.
     pub rls: RlsTheta0,
     pub thresholds: Thresholds,
     pub degrees: DegreeBounds,
-    /// Every candidate order tried, with its AIC and poles.
+    pub fit: FitReport,
+    pub verdict: Verdict,
+    /// The candidate orders tried (best delay per order), with their AIC and poles.
     #[serde(default)]
     pub aic_table: Vec<AicEntry>,
+}
+
+/// Decision settings that do not depend on the rig (calibrate adapts the period-dependent
+/// ones).
+pub fn default_thresholds(period_s: f64) -> Thresholds {
+    Thresholds {
+        arm_band_cm: 2.5,
+        arm_s: 60.0,
+        baseline_s: 120.0,
+        slope_window_s: 20.0,
+        slope_sigma: 5.0,
+        calibration_k: 3.0,
+        lrt_window: ((20.0 / period_s).round() as usize).max(20),
+        lrt_pfa: 1e-7,
+        cusum_drift: 0.25,
+        cusum_h: 25.0,
+        kalman_q_scale: 1.0,
+        // A memory of 100 s at any period.
+        rls_lambda: (1.0 - period_s / 100.0).clamp(0.9001, 1.0),
+        rls_trace_max: 1e4,
+        rls_gain_change: 0.05,
+        ekf_leak_walk_cm2: 2e-5,
+        ekf_area_min_cm2: 0.0015,
+        noise_ratio_max: 1.6,
+    }
 }
 
 impl Calibration {
@@ -192,6 +339,24 @@ impl Calibration {
 
     /// Parse a calibration file.
     pub fn from_toml(text: &str, origin: &str) -> Result<Calibration, CalibrationError> {
+        // A file of another format names its format before anything else goes wrong.
+        if let Ok(v) = toml::from_str::<toml::Table>(text) {
+            match v.get("format").and_then(|f| f.as_integer()) {
+                Some(f) if f == CALIBRATION_FORMAT as i64 => {}
+                other => {
+                    return Err(CalibrationError::Invalid {
+                        field: "format".into(),
+                        reason: format!(
+                            "{origin}: calibration format {} but this tankbench reads format \
+                             {CALIBRATION_FORMAT}: recalibrate with `bench calibrate`",
+                            other
+                                .map(|f| f.to_string())
+                                .unwrap_or_else(|| "1 (none given)".into())
+                        ),
+                    });
+                }
+            }
+        }
         let cal: Calibration = toml::from_str(text).map_err(|e| {
             let (line, column) = e
                 .span()
@@ -213,13 +378,30 @@ impl Calibration {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# serialisation failed: {e}\n"))
     }
 
-    /// Nominal values of the default rig, from its datasheet rather than identified: the
-    /// starting point of a calibration and of unit tests.
+    /// Nominal values of the default rig, from its datasheet rather than identified, with
+    /// standard errors of a good calibration: the starting point of unit tests.
     pub fn nominal() -> Calibration {
+        let q0 = 0.25 * (2.0f64 * 980.0 * 15.0).sqrt();
         Calibration {
+            format: CALIBRATION_FORMAT,
+            tankbench_version: env!("CARGO_PKG_VERSION").into(),
             source: "nominal datasheet values of the default rig".into(),
             period_s: 0.1,
             setpoint_cm: 30.0,
+            data: DataRecord {
+                tank_config: "two-tank".into(),
+                controller: "onoff".into(),
+                samples: 18_000,
+                duration_s: 1800.0,
+                period_measured_s: 0.1,
+                gaps: 0,
+                reached_setpoint_s: 80.0,
+                pump_steps: 100,
+                h1_range_cm: [29.0, 31.0],
+                h2_range_cm: [14.0, 16.0],
+                qi_range_cm3s: [0.0, 100.0],
+                u_range_pct: [0.0, 100.0],
+            },
             rig: RigKnowledge {
                 single_tank: false,
                 area1_cm2: 100.0,
@@ -233,6 +415,17 @@ impl Calibration {
                 pump_a_per_s: 2.0,
                 pump_b_per_s: 5.0,
                 pump_delay_s: 1.0,
+            },
+            uncertainty: Uncertainty {
+                batches: 30,
+                c_db_cm2: 2.5e-5,
+                c_do_cm2: 2.5e-4,
+                c_db_c_do_corr: 0.0,
+                pump_flow_rel: 0.002,
+                operating_inflow_cm3s: q0,
+                operating_inflow_se_cm3s: 0.004,
+                level_sigma_cm: 0.0005,
+                flow_sigma_cm3s: 0.003,
             },
             noise: NoiseLevels {
                 level_sigma_cm: 0.05,
@@ -250,43 +443,30 @@ impl Calibration {
                 sigma2: 0.09,
                 poles: vec![[(-0.2f64).exp(), 0.0], [(-0.5f64).exp(), 0.0]],
             },
-            height_model: ArxModel {
-                output: "h1_cm".into(),
-                input: "u_pct".into(),
-                na: 1,
-                nb: 1,
-                d: 17,
-                a: vec![0.9986],
-                b: vec![0.001],
-                c: 0.0,
-                sigma2: 0.0025,
-                poles: vec![[0.9986, 0.0]],
-            },
             rls: RlsTheta0 {
                 flow_theta0: vec![0.867, 0.133, 0.0],
                 flow_delay: 10,
-                height_theta0: vec![0.9986, 0.001, 0.0],
-                height_delay: 17,
             },
-            thresholds: Thresholds {
-                arm_band_cm: 2.5,
-                arm_s: 60.0,
-                slope_window_s: 20.0,
-                slope_sigma: 5.0,
-                lrt_window: 200,
-                lrt_pfa: 1e-7,
-                cusum_drift: 0.25,
-                cusum_h: 25.0,
-                kalman_q_scale: 1.0,
-                rls_lambda: 0.999,
-                rls_trace_max: 1e4,
-                rls_gain_change: 0.05,
-                ekf_leak_walk_cm2: 2e-5,
-                ekf_area_min_cm2: 0.0015,
-            },
+            thresholds: default_thresholds(0.1),
             degrees: DegreeBounds {
                 lower_pct: [1.0, 5.0, 15.0, 30.0],
-                nominal_inflow_cm3s: 42.87,
+                nominal_inflow_cm3s: 50.0,
+            },
+            fit: FitReport {
+                area1_identified_cm2: 100.0,
+                area1_se_cm2: 0.2,
+                tank2_c_db_cm2: 0.25,
+                tank2_c_db_se_cm2: 0.001,
+                extra_outflow_cm3s: 0.0,
+                extra_outflow_se_cm3s: 0.2,
+                eps1_sigma_cm3s: 0.04,
+                eps1_sigma_predicted_cm3s: 0.04,
+                flow_model_residual_cm3s: 0.3,
+                kalman_residual_lrv: 1.0,
+            },
+            verdict: Verdict {
+                status: "ok".into(),
+                notes: vec![],
             },
             aic_table: vec![],
         }
@@ -307,8 +487,48 @@ impl Calibration {
                 bad(field, format!("must be > 0, got {v}"))
             }
         };
+        let non_neg = |field: &str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                bad(field, format!("must be finite and >= 0, got {v}"))
+            }
+        };
+        if self.format != CALIBRATION_FORMAT {
+            return bad(
+                "format",
+                format!(
+                    "{} but this tankbench reads format {CALIBRATION_FORMAT}: recalibrate",
+                    self.format
+                ),
+            );
+        }
+        if self.verdict.status != "ok" {
+            return bad(
+                "verdict.status",
+                format!(
+                    "{:?}: `bench calibrate` refused these data ({})",
+                    self.verdict.status,
+                    self.verdict.notes.join("; ")
+                ),
+            );
+        }
         pos("period_s", self.period_s)?;
         pos("setpoint_cm", self.setpoint_cm)?;
+        let expected_config = if self.rig.single_tank {
+            "single-tank"
+        } else {
+            "two-tank"
+        };
+        if self.data.tank_config != expected_config {
+            return bad(
+                "data.tank_config",
+                format!(
+                    "{:?} disagrees with rig.single_tank = {}",
+                    self.data.tank_config, self.rig.single_tank
+                ),
+            );
+        }
         pos("rig.area1_cm2", self.rig.area1_cm2)?;
         pos("rig.area2_cm2", self.rig.area2_cm2)?;
         pos("rig.height1_cm", self.rig.height1_cm)?;
@@ -326,25 +546,59 @@ impl Calibration {
         pos("rig.pump_b_per_s", self.rig.pump_b_per_s)?;
         pos("noise.level_sigma_cm", self.noise.level_sigma_cm)?;
         pos("noise.flow_sigma_cm3s", self.noise.flow_sigma_cm3s)?;
-        for (name, m) in [
-            ("flow_model", &self.flow_model),
-            ("height_model", &self.height_model),
+        let u = &self.uncertainty;
+        for (f, v) in [
+            ("uncertainty.c_db_cm2", u.c_db_cm2),
+            ("uncertainty.c_do_cm2", u.c_do_cm2),
+            ("uncertainty.pump_flow_rel", u.pump_flow_rel),
+            ("uncertainty.operating_inflow_cm3s", u.operating_inflow_cm3s),
+            (
+                "uncertainty.operating_inflow_se_cm3s",
+                u.operating_inflow_se_cm3s,
+            ),
+            ("uncertainty.level_sigma_cm", u.level_sigma_cm),
+            ("uncertainty.flow_sigma_cm3s", u.flow_sigma_cm3s),
+            ("fit.eps1_sigma_cm3s", self.fit.eps1_sigma_cm3s),
         ] {
-            if m.a.len() != m.na || m.b.len() != m.nb || m.nb == 0 {
-                return bad(
-                    name,
-                    format!(
-                        "na = {}, nb = {} but {} a and {} b coefficients",
-                        m.na,
-                        m.nb,
-                        m.a.len(),
-                        m.b.len()
-                    ),
-                );
+            non_neg(f, v)?;
+        }
+        if !(u.c_db_c_do_corr.is_finite() && u.c_db_c_do_corr.abs() <= 1.0) {
+            return bad(
+                "uncertainty.c_db_c_do_corr",
+                format!("must be in [-1, 1], got {}", u.c_db_c_do_corr),
+            );
+        }
+        if !(self.fit.kalman_residual_lrv.is_finite() && self.fit.kalman_residual_lrv > 0.0) {
+            return bad(
+                "fit.kalman_residual_lrv",
+                format!("must be > 0, got {}", self.fit.kalman_residual_lrv),
+            );
+        }
+        for (f, r) in [
+            ("data.h1_range_cm", self.data.h1_range_cm),
+            ("data.h2_range_cm", self.data.h2_range_cm),
+            ("data.qi_range_cm3s", self.data.qi_range_cm3s),
+            ("data.u_range_pct", self.data.u_range_pct),
+        ] {
+            if !(r[0].is_finite() && r[1].is_finite() && r[0] <= r[1]) {
+                return bad(f, format!("must be [min, max], got {r:?}"));
             }
-            if m.a.iter().chain(&m.b).any(|x| !x.is_finite()) {
-                return bad(name, "coefficients must be finite".into());
-            }
+        }
+        let m = &self.flow_model;
+        if m.a.len() != m.na || m.b.len() != m.nb || m.nb == 0 {
+            return bad(
+                "flow_model",
+                format!(
+                    "na = {}, nb = {} but {} a and {} b coefficients",
+                    m.na,
+                    m.nb,
+                    m.a.len(),
+                    m.b.len()
+                ),
+            );
+        }
+        if m.a.iter().chain(&m.b).any(|x| !x.is_finite()) || !m.c.is_finite() {
+            return bad("flow_model", "coefficients must be finite".into());
         }
         let t = &self.thresholds;
         if !(t.rls_lambda > 0.9 && t.rls_lambda <= 1.0) {
@@ -365,6 +619,14 @@ impl Calibration {
         pos("thresholds.cusum_h", t.cusum_h)?;
         pos("thresholds.slope_window_s", t.slope_window_s)?;
         pos("thresholds.kalman_q_scale", t.kalman_q_scale)?;
+        non_neg("thresholds.calibration_k", t.calibration_k)?;
+        non_neg("thresholds.baseline_s", t.baseline_s)?;
+        if !(t.noise_ratio_max.is_finite() && t.noise_ratio_max > 1.0) {
+            return bad(
+                "thresholds.noise_ratio_max",
+                format!("must be > 1, got {}", t.noise_ratio_max),
+            );
+        }
         pos(
             "degrees.nominal_inflow_cm3s",
             self.degrees.nominal_inflow_cm3s,
@@ -384,14 +646,35 @@ impl Calibration {
         }
         // C_db^2 (H1 - H2) = C_do^2 H2  =>  H2 = H1 C_db^2 / (C_db^2 + C_do^2).
         let (cb2, co2) = (r.c_db_cm2 * r.c_db_cm2, r.c_do_cm2 * r.c_do_cm2);
-        let h2 = h1_cm * cb2 / (cb2 + co2);
+        let h2 = h1_cm.max(0.0) * cb2 / (cb2 + co2);
         let q = r.c_do_cm2 * (2.0 * r.g_cm_s2 * h2).sqrt();
         (h2, q)
+    }
+
+    /// The inflow the leak degrees refer to at level `h1_cm`: the leak-free inflow there
+    /// (two tanks), or the nominal inflow (single tank, which has no leak-free outflow).
+    pub fn reference_inflow_cm3s(&self, h1_cm: f64) -> f64 {
+        let (_, q) = self.operating_point(h1_cm);
+        if self.rig.single_tank || q <= 0.0 {
+            self.degrees.nominal_inflow_cm3s
+        } else {
+            q
+        }
     }
 
     /// The leak-free pump command that holds `h1_cm`, %.
     pub fn nominal_u_pct(&self, h1_cm: f64) -> f64 {
         self.operating_point(h1_cm).1 / self.rig.pump_gain_cm3s_per_pct
+    }
+
+    /// Standard error of the leak-free link flow at level `h1_cm` coming from the
+    /// calibration's C_db (the bias a leak estimate from tank 1's balance carries), cm^3/s.
+    pub fn link_flow_se_cm3s(&self, h1_cm: f64) -> f64 {
+        if self.rig.single_tank {
+            return 0.0;
+        }
+        let (h2, _) = self.operating_point(h1_cm);
+        self.uncertainty.c_db_cm2 * (2.0 * self.rig.g_cm_s2 * (h1_cm - h2).max(0.0)).sqrt()
     }
 }
 
@@ -403,6 +686,7 @@ mod tests {
     fn bundled_calibration_parses_and_validates() {
         let c = Calibration::bundled();
         assert!(c.validate().is_ok());
+        assert_eq!(c.format, CALIBRATION_FORMAT);
     }
 
     #[test]
@@ -428,5 +712,33 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cal.toml") && e.contains("perid_s"), "{e}");
+    }
+
+    #[test]
+    fn a_calibration_of_the_old_format_is_refused_with_what_to_do() {
+        let text = Calibration::nominal()
+            .to_toml()
+            .replacen("format = 2", "format = 1", 1);
+        let e = Calibration::from_toml(&text, "old.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("format 1") && e.contains("recalibrate"), "{e}");
+        let text = Calibration::nominal()
+            .to_toml()
+            .replacen("format = 2\n", "", 1);
+        let e = Calibration::from_toml(&text, "older.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("none given") && e.contains("recalibrate"), "{e}");
+    }
+
+    #[test]
+    fn reference_inflow_follows_the_level_on_two_tanks_and_is_nominal_on_one() {
+        let c = Calibration::nominal();
+        assert!((c.reference_inflow_cm3s(30.0) - c.operating_point(30.0).1).abs() < 1e-12);
+        assert!(c.reference_inflow_cm3s(40.0) > c.reference_inflow_cm3s(30.0));
+        let mut s = c.clone();
+        s.rig.single_tank = true;
+        assert_eq!(s.reference_inflow_cm3s(30.0), s.degrees.nominal_inflow_cm3s);
     }
 }

@@ -26,6 +26,20 @@
 //! - an LRT on the normalised Qi residual (either sign) raises the flow-channel flag used by
 //!   the isolation (pump or flow-sensor fault).
 //!
+//! ## Thresholds that carry what is not known
+//! The tests assume white unit-variance residuals. Three things break that, and each widens
+//! the test by what it is measured to be:
+//! - colour (the linearisation, the nonlinearity under on/off): the long-run variance of the
+//!   normalised level residual on the calibration data (`fit.kalman_residual_lrv`) divides
+//!   the residual by its square root;
+//! - noise above the calibrated: the residual is divided by the measured over calibrated
+//!   noise ratio when that exceeds 1 ([`KalmanStage::set_noise_ratio`]);
+//! - the calibration's error: a C_db off by `calibration_k` standard errors is a constant
+//!   flow error into tank 1, which leaves a steady residual the filter computes exactly
+//!   ([`KalmanFilter::steady_normalized_innovation`]); the LRT threshold grows by that bias
+//!   times sqrt(N) and the CUSUM drift by the bias. The flow channel gets the same from the
+//!   pump model's standard error.
+//!
 //! The filter starts when the diagnosis arms (the loop has been near the setpoint for `arm_s`:
 //! the linearisation holds there), and its decisions wait 30 s for the filter transient.
 
@@ -63,6 +77,10 @@ pub struct KalmanOutput {
 /// Stage 3.
 pub struct KalmanStage {
     filter: KalmanFilter<N, M>,
+    /// 1 / sqrt(long-run variance) of the level residual.
+    level_scale: f64,
+    level_noise_ratio: f64,
+    flow_noise_ratio: f64,
     lrt: LrtDetector,
     flow_lrt: LrtDetector,
     cusum: Cusum,
@@ -164,14 +182,33 @@ impl KalmanStage {
             .and_then(|d| d.design())
             .map_err(|e| design_err(e.to_string()))?;
         let t = &cal.thresholds;
-        let lrt =
-            LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
-        let flow_lrt =
-            LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| design_err(e.to_string()))?;
-        let cusum = Cusum::new(t.cusum_drift, t.cusum_h).map_err(|e| design_err(e.to_string()))?;
+        let level_scale = 1.0 / cal.fit.kalman_residual_lrv.max(1.0).sqrt();
+        // The steady residual a calibration error leaves (module docs): C_db off by k SE is a
+        // link flow off by flow_err, taken from tank 1 and given to tank 2 every sample.
+        let flow_err = t.calibration_k * cal.link_flow_se_cm3s(h1_0);
+        let mut w = SVector::<f64, N>::zeros();
+        w[NQ] = -period_s / r.area1_cm2;
+        w[NQ + 1] = period_s / r.area2_cm2;
+        let bias_h = filter
+            .steady_normalized_innovation(&(w * flow_err))
+            .map(|z| z[1].abs() * level_scale)
+            .unwrap_or(0.0);
+        let s_q = filter.innovation_covariance()[(0, 0)].sqrt();
+        let bias_q = t.calibration_k * cal.uncertainty.pump_flow_rel * q0.abs() / s_q;
+        let z0 = crate::estimation::detect::inverse_normal_cdf(1.0 - t.lrt_pfa / 2.0);
+        let sqrt_n = (t.lrt_window as f64).sqrt();
+        let lrt = LrtDetector::with_threshold(t.lrt_window, z0 + bias_h * sqrt_n, 1)
+            .map_err(|e| design_err(e.to_string()))?;
+        let flow_lrt = LrtDetector::with_threshold(t.lrt_window, z0 + bias_q * sqrt_n, 1)
+            .map_err(|e| design_err(e.to_string()))?;
+        let cusum =
+            Cusum::new(t.cusum_drift + bias_h, t.cusum_h).map_err(|e| design_err(e.to_string()))?;
         let u0 = (q0 - fm.c / (1.0 - fm.a.iter().sum::<f64>())) / fm.dc_gain();
         Ok(KalmanStage {
             filter,
+            level_scale,
+            level_noise_ratio: 1.0,
+            flow_noise_ratio: 1.0,
             lrt,
             flow_lrt,
             cusum,
@@ -186,6 +223,16 @@ impl KalmanStage {
             single_tank: r.single_tank,
             out: KalmanOutput::default(),
         })
+    }
+
+    /// Measured over calibrated noise (level, flow); ratios above 1 widen the tests.
+    pub fn set_noise_ratio(&mut self, level: f64, flow: f64) {
+        if level.is_finite() {
+            self.level_noise_ratio = level.max(1.0);
+        }
+        if flow.is_finite() {
+            self.flow_noise_ratio = flow.max(1.0);
+        }
     }
 
     /// The designed filter (for the calibration report and tests).
@@ -227,8 +274,8 @@ impl KalmanStage {
             return self.out;
         };
         self.since_arm = self.since_arm.saturating_add(1);
-        let z_h = inn.normalized[1];
-        let z_q = inn.normalized[0];
+        let z_h = inn.normalized[1] * self.level_scale / self.level_noise_ratio;
+        let z_q = inn.normalized[0] / self.flow_noise_ratio;
         let mut out = KalmanOutput {
             armed: true,
             residual_norm: z_h,

@@ -36,6 +36,10 @@ pub struct LimitChecks {
     h1_rate_max_cm_s: f64,
     qi_rate_max_cm3s2: f64,
     h1_step_max_cm: f64,
+    q_max: f64,
+    area1: f64,
+    slew: f64,
+    period_s: f64,
     span: usize,
     span_s: f64,
     persist: u32,
@@ -51,28 +55,38 @@ pub struct LimitChecks {
 impl LimitChecks {
     /// Limits from the rig knowledge in the calibration: levels within [-1 cm, tank top],
     /// inflow within [-5 cm^3/s, 1.2 x the pump's maximum], H1 rate below the fastest
-    /// physical fill (Qmax / A1) plus a 6-sigma noise margin over the span, Qi rate below the
-    /// pump's fastest slew (Qmax * ab/(a+b)) plus a 6-sigma noise margin.
+    /// physical fill (1.1 Qmax / A1) plus a 6-sigma noise margin over the span, Qi rate below
+    /// the pump's fastest slew (the calibrated flow model's largest change over the span for a
+    /// full-range command step, plus 20 %) plus a 6-sigma noise margin.
     pub fn new(cal: &Calibration, period_s: f64) -> Self {
         let rig = &cal.rig;
         let span = ((1.0 / period_s).round() as usize).max(1);
         let span_s = span as f64 * period_s;
         let q_max = rig.pump_gain_cm3s_per_pct * 100.0;
-        let noise_h = 6.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm / span_s;
-        let noise_q = 6.0 * std::f64::consts::SQRT_2 * cal.noise.flow_sigma_cm3s / span_s;
-        let slew =
-            q_max * rig.pump_a_per_s * rig.pump_b_per_s / (rig.pump_a_per_s + rig.pump_b_per_s);
-        LimitChecks {
+        let m = &cal.flow_model;
+        let mut sim = super::noise::FlowModelSim::new(&m.a, &m.b, 0.0, m.d);
+        let n_sim = m.d + span + ((20.0 / period_s) as usize).max(10);
+        let step: Vec<f64> = std::iter::once(sim.step(0.0))
+            .chain((0..n_sim).map(|_| sim.step(100.0)))
+            .collect();
+        let max_change = step
+            .windows(span + 1)
+            .map(|w| (w[span] - w[0]).abs())
+            .fold(0.0, f64::max);
+        let slew = 1.2 * max_change / span_s;
+        let mut l = LimitChecks {
             h_min_cm: -1.0,
             h1_max_cm: rig.height1_cm,
             h2_max_cm: rig.height2_cm,
             qi_min_cm3s: -5.0,
             qi_max_cm3s: 1.2 * q_max,
-            h1_rate_max_cm_s: q_max / rig.area1_cm2 + noise_h,
-            qi_rate_max_cm3s2: slew + noise_q,
-            // 8 sigma of the difference of two noisy samples plus the fastest fill in one period.
-            h1_step_max_cm: 8.0 * std::f64::consts::SQRT_2 * cal.noise.level_sigma_cm
-                + q_max / rig.area1_cm2 * period_s,
+            h1_rate_max_cm_s: 0.0,
+            qi_rate_max_cm3s2: 0.0,
+            h1_step_max_cm: 0.0,
+            q_max,
+            area1: rig.area1_cm2,
+            slew,
+            period_s,
             span,
             span_s,
             persist: 3,
@@ -83,7 +97,21 @@ impl LimitChecks {
             run: 0,
             quiet: 0,
             alarm: false,
-        }
+        };
+        l.set_noise(cal.noise.level_sigma_cm, cal.noise.flow_sigma_cm3s);
+        l
+    }
+
+    /// The noise levels the rate and step limits allow for (the calibrated ones, or the
+    /// measured ones when they are higher).
+    pub fn set_noise(&mut self, level_sigma_cm: f64, flow_sigma_cm3s: f64) {
+        let noise_h = 6.0 * std::f64::consts::SQRT_2 * level_sigma_cm / self.span_s;
+        let noise_q = 6.0 * std::f64::consts::SQRT_2 * flow_sigma_cm3s / self.span_s;
+        self.h1_rate_max_cm_s = 1.1 * self.q_max / self.area1 + noise_h;
+        self.qi_rate_max_cm3s2 = self.slew + noise_q;
+        // 8 sigma of the difference of two noisy samples plus the fastest fill in one period.
+        self.h1_step_max_cm = 8.0 * std::f64::consts::SQRT_2 * level_sigma_cm
+            + 1.1 * self.q_max / self.area1 * self.period_s;
     }
 
     /// Check one sample.

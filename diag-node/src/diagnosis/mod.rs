@@ -10,18 +10,26 @@
 //! | 5 EKF, leak as augmented state | [`ekf_stage`] | Sec. IX (future work) | leak area and flow with CI |
 //!
 //! [`fusion`] turns the stage outputs into the diagnosis state (normal, possible leak, leak
-//! detected, leak isolated and sized, other fault).
+//! detected, leak isolated and sized, other fault, rig mismatch) and the set of isolated
+//! faults. [`rig_check`] says whether the rig still matches its calibration (at start: the
+//! period and the configuration; while running: the mass balances at the start, the noise, the
+//! operating range), measuring the noise as the calibration did ([`noise`]); every threshold
+//! uses the measured noise where it is higher than the calibrated, and the calibration's
+//! standard errors.
 
 pub mod calibration;
 pub mod ekf_stage;
 pub mod fusion;
 pub mod kalman_stage;
 pub mod limits;
+pub mod noise;
+pub mod rig_check;
 pub mod rls_stage;
 pub mod slope;
 
 pub use calibration::{Calibration, CalibrationError};
 pub use fusion::{DiagState, IsolatedFault, LeakDegree};
+pub use rig_check::{NodeContext, RigCheckState};
 
 use crate::control::ControllerParams;
 
@@ -61,19 +69,32 @@ pub struct DiagReport {
     pub state: DiagState,
     pub flags: StageFlags,
     pub isolated: IsolatedFault,
+    /// Every isolated fault ([`fusion::fault_set`] bits).
+    pub faults: u8,
     pub degree: LeakDegree,
     /// Stage 3 residual e(k) (eq. 13) of the level channel over its standard deviation.
     pub residual_norm: f64,
     /// Stage 3 CUSUM statistic, in units of sigma.
     pub cusum_stat: f64,
-    /// Stage 5 leak area estimate, cm^2.
+    /// Leak area estimate, cm^2 (stage 5; tank 2's balance during a level-sensor fault).
     pub leak_area_cm2: f64,
-    /// Stage 5 leak flow estimate, cm^3/s.
+    /// Leak flow estimate, cm^3/s.
     pub leak_flow_cm3s: f64,
-    /// 95 % half-width of the leak flow estimate, cm^3/s.
+    /// 95 % half-width of the leak flow estimate (calibration uncertainty included), cm^3/s.
     pub leak_flow_ci95_cm3s: f64,
-    /// Stage 4 estimated pole of the height model (eq. 20).
+    /// The leak's pole of eq. (20): 1 without a leak (stage 5).
     pub a_hat: f64,
+    /// The inflow the degree refers to (leak-free inflow at the present level), cm^3/s.
+    pub reference_inflow_cm3s: f64,
+    /// Stage 4: flow the pump delivers at the present operating point over theta0's.
+    pub pump_gain_ratio: f64,
+    /// The rig check.
+    pub rig_check: RigCheckState,
+    /// Its reasons ([`rig_check::reason`] bits).
+    pub rig_reasons: u8,
+    /// Measured over calibrated noise (NaN until measured).
+    pub level_noise_ratio: f64,
+    pub flow_noise_ratio: f64,
 }
 
 impl Default for DiagReport {
@@ -83,6 +104,7 @@ impl Default for DiagReport {
             state: DiagState::Normal,
             flags: StageFlags::default(),
             isolated: IsolatedFault::None,
+            faults: 0,
             degree: LeakDegree::None,
             residual_norm: 0.0,
             cusum_stat: 0.0,
@@ -90,6 +112,12 @@ impl Default for DiagReport {
             leak_flow_cm3s: 0.0,
             leak_flow_ci95_cm3s: 0.0,
             a_hat: 1.0,
+            reference_inflow_cm3s: 0.0,
+            pump_gain_ratio: 1.0,
+            rig_check: RigCheckState::Starting,
+            rig_reasons: 0,
+            level_noise_ratio: f64::NAN,
+            flow_noise_ratio: f64::NAN,
         }
     }
 }
@@ -103,9 +131,11 @@ pub enum DiagnosisError {
     Design { stage: &'static str, reason: String },
 }
 
-/// The diagnosis arms once the level has stayed within `arm_band_cm` of the setpoint for
+/// The diagnosis arms once the level has stayed within the arm band of the setpoint for
 /// `arm_s`: the operating point the linearised models (eqs. 5-7) and the calibration refer to.
-/// Stage 1 runs from the first sample; stages 2-5 from arming on. Arming latches.
+/// The band is `arm_band_cm`, widened to the level range the calibration covered when the node
+/// runs at the calibration's setpoint (an on/off loop swings as it did then). Stage 1 runs
+/// from the first sample; stages 2-5 from arming on. Arming latches.
 #[derive(Clone, Debug)]
 struct ArmGate {
     setpoint_cm: f64,
@@ -129,50 +159,145 @@ impl ArmGate {
     }
 }
 
-/// The whole pipeline.
-pub struct Diagnosis {
-    arm: ArmGate,
-    limits: limits::LimitChecks,
+/// Stages 2-5 (absent when the rig check refused the calibration).
+struct ModelStages {
     slope: slope::SlopeCheck,
     kalman: kalman_stage::KalmanStage,
     rls: rls_stage::RlsStage,
     ekf: ekf_stage::EkfStage,
+    flow_sim: noise::FlowModelSim,
+}
+
+/// The whole pipeline.
+pub struct Diagnosis {
+    cal: Calibration,
+    arm: ArmGate,
+    limits: limits::LimitChecks,
+    stages: Option<ModelStages>,
+    rig: rig_check::RigCheck,
     fusion: fusion::Fusion,
+    noise_in_use: (f64, f64),
     report: DiagReport,
 }
 
+/// Blocks of the running noise estimate before the thresholds follow it.
+const NOISE_BLOCKS_FOR_THRESHOLDS: u64 = 3;
+
 impl Diagnosis {
-    /// Build every stage from the calibration, for the given controller and sample period.
+    /// Build every stage from the calibration, for the given controller and the node's side of
+    /// the rig check (its period, configuration and bound sensors). A calibration the start
+    /// check refuses (another period or configuration) gives a diagnosis that runs stage 1 only
+    /// and reports the refusal ([`Diagnosis::refused`]).
     pub fn new(
         cal: &Calibration,
         ctrl: &ControllerParams,
-        period_s: f64,
+        node: &NodeContext,
     ) -> Result<Self, DiagnosisError> {
         cal.validate()?;
         let t = &cal.thresholds;
+        let period_s = node.period_s;
+        let rig = rig_check::RigCheck::new(cal, node);
+        let refused = rig.output().state == RigCheckState::Refused;
+        let stages = if refused {
+            None
+        } else {
+            let m = &cal.flow_model;
+            Some(ModelStages {
+                slope: slope::SlopeCheck::new(cal, period_s, ctrl.setpoint_cm),
+                kalman: kalman_stage::KalmanStage::new(cal, ctrl, period_s)?,
+                rls: rls_stage::RlsStage::new(cal, period_s)?,
+                ekf: ekf_stage::EkfStage::new(cal, period_s)?,
+                flow_sim: noise::FlowModelSim::new(&m.a, &m.b, m.c, m.d),
+            })
+        };
+        let same_setpoint = (ctrl.setpoint_cm - cal.setpoint_cm).abs() < 1e-6;
+        let band = if same_setpoint {
+            let r = cal.data.h1_range_cm;
+            t.arm_band_cm
+                .max(1.2 * (r[1] - ctrl.setpoint_cm).max(ctrl.setpoint_cm - r[0]))
+        } else {
+            t.arm_band_cm
+        };
+        let mut report = DiagReport {
+            rig_check: rig.output().state,
+            rig_reasons: rig.output().reasons,
+            reference_inflow_cm3s: cal.reference_inflow_cm3s(ctrl.setpoint_cm),
+            ..DiagReport::default()
+        };
+        if refused {
+            report.state = DiagState::RigMismatch;
+        }
         Ok(Diagnosis {
+            cal: cal.clone(),
             arm: ArmGate {
                 setpoint_cm: ctrl.setpoint_cm,
-                band_cm: t.arm_band_cm,
+                band_cm: band,
                 need: (t.arm_s / period_s).round() as u32,
                 in_band: 0,
                 armed: false,
             },
             limits: limits::LimitChecks::new(cal, period_s),
-            slope: slope::SlopeCheck::new(cal, period_s),
-            kalman: kalman_stage::KalmanStage::new(cal, ctrl, period_s)?,
-            rls: rls_stage::RlsStage::new(cal, period_s)?,
-            ekf: ekf_stage::EkfStage::new(cal, period_s)?,
+            stages,
+            rig,
             fusion: fusion::Fusion::new(cal),
-            report: DiagReport::default(),
+            noise_in_use: (cal.noise.level_sigma_cm, cal.noise.flow_sigma_cm3s),
+            report,
         })
+    }
+
+    /// Why the start check refused the calibration (None: the model stages run).
+    pub fn refused(&self) -> Option<&'static str> {
+        self.rig.output().refused_because
+    }
+
+    /// Follow the measured noise where it is above the calibrated (every threshold then uses
+    /// it; the calibrated one stays the floor).
+    fn follow_noise(&mut self) {
+        let (level, flow) = self.rig.measured_noise_early(NOISE_BLOCKS_FOR_THRESHOLDS);
+        let level = level.unwrap_or(0.0).max(self.cal.noise.level_sigma_cm);
+        let flow = flow.unwrap_or(0.0).max(self.cal.noise.flow_sigma_cm3s);
+        // Only a change of more than 5 % is worth redesigning the thresholds for.
+        let (l0, f0) = self.noise_in_use;
+        if (level / l0 - 1.0).abs() < 0.05 && (flow / f0 - 1.0).abs() < 0.05 {
+            return;
+        }
+        self.noise_in_use = (level, flow);
+        self.limits.set_noise(level, flow);
+        if let Some(st) = &mut self.stages {
+            st.slope.set_noise(level, flow);
+            st.ekf.set_noise(level, flow);
+            st.kalman.set_noise_ratio(
+                level / self.cal.noise.level_sigma_cm,
+                flow / self.cal.noise.flow_sigma_cm3s,
+            );
+        }
     }
 
     /// Run the stages in order on one sample and fuse them.
     pub fn update(&mut self, s: &Sample) -> &DiagReport {
         let limit = self.limits.update(s);
-        self.rls.observe_input(s.u_pct);
-        if !self.arm.update(s) {
+        let q_model = match &mut self.stages {
+            None => {
+                self.report = DiagReport {
+                    t_s: s.t_s,
+                    flags: StageFlags {
+                        limit: limit.alarm,
+                        ..StageFlags::default()
+                    },
+                    ..self.report
+                };
+                return &self.report;
+            }
+            Some(st) => {
+                st.rls.observe_input(s.u_pct);
+                st.flow_sim.step(s.u_pct)
+            }
+        };
+        self.rig
+            .observe_noise(s.h1_cm, s.h2_cm, s.qi_cm3s.map(|q| q - q_model));
+        self.follow_noise();
+        let armed = self.arm.update(s);
+        let Some(st) = self.stages.as_mut().filter(|_| armed) else {
             self.report = DiagReport {
                 t_s: s.t_s,
                 flags: StageFlags {
@@ -182,11 +307,11 @@ impl Diagnosis {
                 ..self.report
             };
             return &self.report;
-        }
-        let slope = self.slope.update(s);
-        let kf = self.kalman.update(s);
-        let rls = self.rls.update(s);
-        let ekf = self.ekf.update(s);
+        };
+        let slope = st.slope.update(s);
+        let kf = st.kalman.update(s);
+        let rls = st.rls.update(s);
+        let ekf = st.ekf.update(s);
         let flags = StageFlags {
             limit: limit.alarm,
             slope: slope.alarm,
@@ -195,21 +320,48 @@ impl Diagnosis {
             rls: rls.alarm,
             ekf: ekf.alarm,
         };
-        let f = self
-            .fusion
-            .update(s.t_s, &flags, &limit, &slope, &kf, &rls, &ekf);
+        let rig = if slope.fresh {
+            let evidence = flags.slope
+                || flags.kalman_lrt
+                || flags.cusum
+                || flags.rls
+                || kf.flow_alarm
+                || slope.eps1_significant(4.0, self.cal.thresholds.calibration_k);
+            self.rig.update(&slope, evidence)
+        } else {
+            *self.rig.output()
+        };
+        let f = self.fusion.update(
+            s.t_s,
+            &flags,
+            &limit,
+            &slope,
+            &kf,
+            &rls,
+            &ekf,
+            rig.suspend_decisions,
+            rig.state == RigCheckState::Mismatch,
+        );
+        st.ekf.set_inflow_offset(f.inflow_offset_cm3s);
         self.report = DiagReport {
             t_s: s.t_s,
             state: f.state,
             flags,
             isolated: f.isolated,
+            faults: f.faults,
             degree: f.degree,
             residual_norm: kf.residual_norm,
             cusum_stat: kf.cusum_stat,
-            leak_area_cm2: ekf.area_cm2,
-            leak_flow_cm3s: ekf.flow_cm3s,
-            leak_flow_ci95_cm3s: ekf.flow_ci95_cm3s,
-            a_hat: rls.a_hat,
+            leak_area_cm2: f.leak_area_cm2,
+            leak_flow_cm3s: f.leak_flow_cm3s,
+            leak_flow_ci95_cm3s: f.leak_flow_ci95_cm3s,
+            a_hat: ekf.a_hat,
+            reference_inflow_cm3s: f.reference_inflow_cm3s,
+            pump_gain_ratio: rls.pump_gain_ratio,
+            rig_check: rig.state,
+            rig_reasons: rig.reasons,
+            level_noise_ratio: rig.level_noise_ratio,
+            flow_noise_ratio: rig.flow_noise_ratio,
         };
         &self.report
     }

@@ -1,6 +1,6 @@
-//! Stage 4: recursive least squares on the flow model (eq. 21) and the height model (eq. 20),
-//! eqs. (22)-(25) with a forgetting factor, compared with the leak-free theta0 of the
-//! calibration: theta_hat - theta0 is the diagnostic picture (Section V).
+//! Stage 4: recursive least squares on the flow model (eq. 21), eqs. (22)-(25) with a
+//! forgetting factor, compared with the leak-free theta0 of the calibration: theta_hat -
+//! theta0 is the diagnostic picture of the pump and the flow sensor (Section V).
 //!
 //! ## Flow model (eq. 21): the pump's fingerprint
 //! `qi(k) = a_q qi(k-1) + b_q u(k-1-d) + c_q`. Regressing on the *measured* qi(k-1) biases the
@@ -16,14 +16,18 @@
 //! cannot raise a false alarm. The flag `rls` rises when the delivered flow differs from
 //! theta0's by more than `rls_gain_change` (relative) and 4 sigma, for 10 s.
 //!
-//! ## Height model (eq. 20): a_hat
-//! `h1(k) = a h1(k-1) + b u(k-d) + c`, estimated in output-error form (the regressor is the
-//! model's own simulated level, not the noisy measurement), so a_hat is not attenuated by the
-//! level noise. a_hat is reported (the paper: a_hat = 1 without leak in the single tank, < 1
-//! with one); it is weakly identified at a steady setpoint and not used for decisions: the
-//! leak size comes from stage 5.
+//! The flag's threshold carries the calibration's uncertainty: theta0's delivered flow is
+//! known to `uncertainty.pump_flow_rel` (relative standard error), so the change must also
+//! exceed `calibration_k` times that.
 //!
-//! Both estimators are Bierman UD factorised with a trace bound (P stays symmetric positive
+//! ## Why no height model here
+//! Eq. (20)'s height model `h1(k) = a h1(k-1) + b u(k-d) + c` is not identified at a steady
+//! setpoint (a and c trade along a line), and its RLS estimate drifted to its floor in
+//! leak-free P/PI/PID runs. The pole the paper reads the leak from is published instead from
+//! the leak estimate itself (stage 5: [`super::ekf_stage`]), where it is 1 without a leak at
+//! any operating point.
+//!
+//! The estimator is Bierman UD factorised with a trace bound (P stays symmetric positive
 //! definite; see [`crate::estimation::rls`]).
 
 use super::{Calibration, DiagnosisError, Sample};
@@ -34,12 +38,15 @@ use crate::estimation::rls::Rls;
 pub struct RlsOutput {
     pub alarm: bool,
     pub armed: bool,
-    /// Estimated pole of the height model (eq. 20).
-    pub a_hat: f64,
     /// Flow the pump delivers at the present operating point over theta0's.
     pub pump_gain_ratio: f64,
-    /// Its standard deviation.
+    /// Its standard deviation (estimation and calibration).
     pub pump_gain_sigma: f64,
+    /// Measured inflow minus theta0's flow at the present operating point, cm^3/s: the flow
+    /// channel's residual (a pump delivering less, or a flow sensor reading high).
+    pub flow_residual_cm3s: f64,
+    /// Its standard deviation, cm^3/s.
+    pub flow_residual_sigma_cm3s: f64,
 }
 
 impl Default for RlsOutput {
@@ -47,9 +54,10 @@ impl Default for RlsOutput {
         RlsOutput {
             alarm: false,
             armed: false,
-            a_hat: 1.0,
             pump_gain_ratio: 1.0,
             pump_gain_sigma: 0.0,
+            flow_residual_cm3s: 0.0,
+            flow_residual_sigma_cm3s: 0.0,
         }
     }
 }
@@ -57,17 +65,15 @@ impl Default for RlsOutput {
 /// Stage 4.
 pub struct RlsStage {
     flow: Rls<2>,
-    height: Rls<3>,
     a_q: f64,
     flow_theta0: [f64; 2],
-    height_theta0: [f64; 3],
     d_flow: usize,
-    d_height: usize,
     u_hist: Vec<f64>,
     head: usize,
     x_filt: f64,
-    h_sim: Option<f64>,
     gain_change: f64,
+    cal_rel: f64,
+    cal_k: f64,
     warmup: u32,
     since_arm: u32,
     off_since: u32,
@@ -78,23 +84,18 @@ pub struct RlsStage {
     out: RlsOutput,
 }
 
-fn theta3(v: &[f64], what: &str) -> Result<[f64; 3], DiagnosisError> {
-    if v.len() != 3 || v.iter().any(|x| !x.is_finite()) {
-        return Err(DiagnosisError::Design {
-            stage: "4 (RLS)",
-            reason: format!("{what} needs 3 finite values [a, b, c], got {v:?}"),
-        });
-    }
-    Ok([v[0], v[1], v[2]])
-}
-
 impl RlsStage {
-    /// Build both estimators from theta0 of the calibration.
+    /// Build the estimator from theta0 of the calibration.
     pub fn new(cal: &Calibration, period_s: f64) -> Result<Self, DiagnosisError> {
         let t = &cal.thresholds;
-        let f0 = theta3(&cal.rls.flow_theta0, "rls.flow_theta0")?;
-        let height_theta0 = theta3(&cal.rls.height_theta0, "rls.height_theta0")?;
-        if f0[0].is_nan() || f0[0].abs() >= 1.0 {
+        let f0 = &cal.rls.flow_theta0;
+        if f0.len() != 3 || f0.iter().any(|x| !x.is_finite()) {
+            return Err(DiagnosisError::Design {
+                stage: "4 (RLS)",
+                reason: format!("rls.flow_theta0 needs 3 finite values [a, b, c], got {f0:?}"),
+            });
+        }
+        if f0[0].abs() >= 1.0 {
             return Err(DiagnosisError::Design {
                 stage: "4 (RLS)",
                 reason: format!(
@@ -110,29 +111,18 @@ impl RlsStage {
         let flow_theta0 = [f0[1], f0[2]];
         let flow =
             Rls::new(flow_theta0, [1e-4, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
-        let height = Rls::new(
-            height_theta0,
-            [1e-6, 1e-8, 1e-2],
-            t.rls_lambda,
-            t.rls_trace_max,
-        )
-        .map_err(err)?;
         let d_flow = cal.rls.flow_delay;
-        let d_height = cal.rls.height_delay;
-        let n = d_flow.max(d_height) + 2;
         Ok(RlsStage {
             flow,
-            height,
             a_q: f0[0],
             flow_theta0,
-            height_theta0,
             d_flow,
-            d_height,
-            u_hist: vec![0.0; n],
+            u_hist: vec![0.0; d_flow + 2],
             head: 0,
             x_filt: 0.0,
-            h_sim: None,
             gain_change: t.rls_gain_change,
+            cal_rel: cal.uncertainty.pump_flow_rel,
+            cal_k: t.calibration_k,
             warmup: (120.0 / period_s) as u32,
             since_arm: 0,
             off_since: 0,
@@ -171,37 +161,32 @@ impl RlsStage {
             // Prediction-error variance with the estimator's memory.
             self.err_var = self.lambda * self.err_var + (1.0 - self.lambda) * e * e;
         }
-        // Height model in output-error form: the regressor is the simulated level.
-        let h_prev = self.h_sim.unwrap_or(s.h1_cm);
-        let phi = [h_prev, self.u_lag(self.d_height), 1.0];
-        self.height.update(&phi, s.h1_cm);
-        let hth = self.height.theta();
-        let h_next = hth[0] * h_prev + hth[1] * phi[1] + hth[2];
-        self.h_sim = Some(if h_next.is_finite() { h_next } else { s.h1_cm });
-
         self.since_arm = self.since_arm.saturating_add(1);
         let th = self.flow.theta();
         let p = self.flow.covariance();
         let q_now = th[0] * x + th[1];
         let q_ref = self.flow_theta0[0] * x + self.flow_theta0[1];
-        // Standard deviation of b x + c: sigma_e^2 [x 1] P [x 1]'.
+        // Standard deviation of b x + c: sigma_e^2 [x 1] P [x 1]', and theta0's own.
         let var_q = self.err_var * (x * x * p[(0, 0)] + 2.0 * x * p[(0, 1)] + p[(1, 1)]);
+        let sigma_q = var_q.max(0.0).sqrt();
+        let sigma_cal = self.cal_rel * q_ref.abs();
         let ratio = if q_ref.abs() > 1e-6 {
             q_now / q_ref
         } else {
             1.0
         };
         let sigma_ratio = if q_ref.abs() > 1e-6 {
-            var_q.max(0.0).sqrt() / q_ref.abs()
+            sigma_q.hypot(sigma_cal) / q_ref.abs()
         } else {
             0.0
         };
         // With the pump nearly idle (single tank at rest) the flow says nothing about its gain.
+        let dev = (ratio - 1.0).abs();
         let off_now = self.since_arm > self.warmup
             && ratio.is_finite()
             && q_ref.abs() > self.q_min
-            && (ratio - 1.0).abs() > self.gain_change
-            && (ratio - 1.0).abs() > 4.0 * sigma_ratio;
+            && dev > self.gain_change + self.cal_k * self.cal_rel
+            && dev > 4.0 * (sigma_q / q_ref.abs()) + self.cal_k * self.cal_rel;
         if off_now {
             self.off_since += 1;
         } else {
@@ -210,13 +195,10 @@ impl RlsStage {
         self.out = RlsOutput {
             alarm: self.off_since >= self.persist,
             armed: true,
-            a_hat: if hth[0].is_finite() {
-                hth[0]
-            } else {
-                self.height_theta0[0]
-            },
             pump_gain_ratio: ratio,
             pump_gain_sigma: sigma_ratio,
+            flow_residual_cm3s: q_now - q_ref,
+            flow_residual_sigma_cm3s: sigma_q.hypot(sigma_cal),
         };
         self.out
     }

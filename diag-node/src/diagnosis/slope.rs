@@ -23,8 +23,16 @@
 //!
 //! The level change is taken from the means of the first and last quarter of the window (less
 //! noise than two samples), with the flows integrated over exactly the same intervals, so the
-//! balance is exact for any trajectory. It is evaluated once per second. The standard deviation of `eps1`
-//! follows from the calibrated noise levels, so the threshold is in sigma.
+//! balance is exact for any trajectory. It is evaluated once per second.
+//!
+//! ## The threshold carries what is not known
+//! The standard deviation of `eps1` follows from the noise levels (the calibrated ones, or the
+//! measured ones once they are higher: [`SlopeCheck::set_noise`]) and the window, and is never
+//! below the spread measured on the calibration data. On top of the noise, the calibration's
+//! own error is a bias: C_db is known to its standard error, so the link flow C_db sqrt(2g(H1 -
+//! H2)) is off by up to `calibration_k` times `SE(C_db) sqrt(2g(H1 - H2))`. The alarm threshold
+//! is `slope_sigma * sigma + calibration_k * bias_se`: a calibration error inside its own
+//! interval raises no alarm. The same holds for `eps12` (with C_do's standard error).
 
 use super::{Calibration, Sample};
 
@@ -35,12 +43,37 @@ pub struct SlopeOutput {
     pub alarm: bool,
     /// True once a full window has been seen since arming.
     pub valid: bool,
+    /// True on the samples where a new window was evaluated (once per second).
+    pub fresh: bool,
     /// Mass-balance excess of tank 1, cm^3/s (eq. 3).
     pub eps1_cm3s: f64,
-    /// The same seen through tank 2, cm^3/s (eq. 4); NaN in the single-tank configuration.
+    /// The same seen through both tanks (eq. 3 + eq. 4, no link flow involved), cm^3/s; NaN
+    /// in the single-tank configuration.
     pub eps12_cm3s: f64,
-    /// Standard deviation of `eps1` from the calibrated noise, cm^3/s.
+    /// Noise standard deviation of `eps1`, cm^3/s.
     pub sigma_cm3s: f64,
+    /// Noise standard deviation of `eps12`, cm^3/s.
+    pub sigma12_cm3s: f64,
+    /// Standard error of the calibration's bias on `eps1` (C_db) and `eps12` (C_do), cm^3/s.
+    pub bias_se_cm3s: f64,
+    pub bias12_se_cm3s: f64,
+    /// The alarm threshold on `eps1`, cm^3/s.
+    pub threshold_cm3s: f64,
+    /// Mean H1 and Qi over the window.
+    pub h1_mean_cm: f64,
+    pub qi_mean_cm3s: f64,
+}
+
+impl SlopeOutput {
+    /// `eps1` is significant at `k` noise sigmas plus the allowed calibration error.
+    pub fn eps1_significant(&self, k: f64, cal_k: f64) -> bool {
+        self.valid && self.eps1_cm3s.abs() > k * self.sigma_cm3s + cal_k * self.bias_se_cm3s
+    }
+
+    /// The tolerance on `eps12` at `k` sigmas plus the allowed calibration error.
+    pub fn tol12(&self, k: f64, cal_k: f64) -> f64 {
+        k * self.sigma12_cm3s + cal_k * self.bias12_se_cm3s
+    }
 }
 
 /// Stage 2.
@@ -57,16 +90,27 @@ pub struct SlopeCheck {
     // Ring buffers of per-sample values.
     h1: Vec<f64>,
     h2: Vec<f64>,
+    qi: Vec<f64>,
     /// Qi - Q_link (tank 1's net inflow without storage) per sample.
     f1: Vec<f64>,
     /// Qi - Q_out (both tanks' net inflow without storage) per sample.
     f12: Vec<f64>,
     k: usize,
     filled: usize,
-    // Running sums over the window.
-    sigma: f64,
-    threshold: f64,
     period_s: f64,
+    span_s: f64,
+    // Noise geometry: var(eps1) = g_q sq^2 + g_h sh^2, var(eps12) = g_q sq^2 + g12_h sh^2.
+    g_q: f64,
+    g_h: f64,
+    g12_h: f64,
+    sigma_floor: f64,
+    sigma: f64,
+    sigma12: f64,
+    bias_se: f64,
+    bias12_se: f64,
+    slope_sigma: f64,
+    cal_k: f64,
+    threshold: f64,
     lin_h1: Vec<f64>,
     lin_h2: Vec<f64>,
     lin_f1: Vec<f64>,
@@ -81,8 +125,9 @@ pub struct SlopeCheck {
 }
 
 impl SlopeCheck {
-    /// Window and threshold from the calibration.
-    pub fn new(cal: &Calibration, period_s: f64) -> Self {
+    /// Window and threshold from the calibration, at the operating level `h1_op_cm` (the
+    /// node's setpoint).
+    pub fn new(cal: &Calibration, period_s: f64, h1_op_cm: f64) -> Self {
         let n = ((cal.thresholds.slope_window_s / period_s).round() as usize).max(8);
         let quarter = n / 4;
         let span_s = (n - quarter) as f64 * period_s;
@@ -90,18 +135,29 @@ impl SlopeCheck {
         let two_g = 2.0 * r.g_cm_s2;
         // sigma of eps1: flow noise averaged over n, level noise through the slope (difference
         // of two quarter means over span_s, times A1), level noise through Torricelli.
-        let (sq, sh) = (cal.noise.flow_sigma_cm3s, cal.noise.level_sigma_cm);
-        let (h2_op, q_op) = cal.operating_point(cal.setpoint_cm);
-        let dqdh = if r.single_tank || q_op <= 0.0 {
+        let (h2_op, q_op) = cal.operating_point(h1_op_cm);
+        let (dqdh, dq2dh2) = if r.single_tank || q_op <= 0.0 {
+            (0.0, 0.0)
+        } else {
+            (
+                q_op / (2.0 * (h1_op_cm - h2_op).max(1e-6)),
+                q_op / (2.0 * h2_op.max(1e-6)),
+            )
+        };
+        let g_q = 1.0 / n as f64;
+        let g_h =
+            (r.area1_cm2 / span_s).powi(2) * 2.0 / quarter as f64 + dqdh * dqdh * 2.0 / n as f64;
+        let g12_h = (r.area1_cm2.powi(2) + r.area2_cm2.powi(2)) / (span_s * span_s) * 2.0
+            / quarter as f64
+            + dq2dh2 * dq2dh2 * 2.0 / n as f64;
+        let bias_se = cal.link_flow_se_cm3s(h1_op_cm);
+        let bias12_se = if r.single_tank {
             0.0
         } else {
-            q_op / (2.0 * (cal.setpoint_cm - h2_op))
+            cal.uncertainty.c_do_cm2 * (two_g * h2_op.max(0.0)).sqrt()
         };
-        let var = sq * sq / n as f64
-            + (r.area1_cm2 * sh / span_s).powi(2) * 2.0 / quarter as f64
-            + (dqdh * sh).powi(2) * 2.0 / n as f64;
-        let sigma = var.sqrt();
-        SlopeCheck {
+        let t = &cal.thresholds;
+        let mut s = SlopeCheck {
             area1: r.area1_cm2,
             area2: r.area2_cm2,
             c_db: r.c_db_cm2,
@@ -112,13 +168,24 @@ impl SlopeCheck {
             quarter,
             h1: vec![0.0; n],
             h2: vec![0.0; n],
+            qi: vec![0.0; n],
             f1: vec![0.0; n],
             f12: vec![0.0; n],
             k: 0,
             filled: 0,
-            sigma,
-            threshold: cal.thresholds.slope_sigma * sigma,
             period_s,
+            span_s,
+            g_q,
+            g_h,
+            g12_h,
+            sigma_floor: cal.fit.eps1_sigma_cm3s,
+            sigma: 0.0,
+            sigma12: 0.0,
+            bias_se,
+            bias12_se,
+            slope_sigma: t.slope_sigma,
+            cal_k: t.calibration_k,
+            threshold: 0.0,
             lin_h1: vec![0.0; n],
             lin_h2: vec![0.0; n],
             lin_f1: vec![0.0; n],
@@ -131,10 +198,32 @@ impl SlopeCheck {
             quiet: 0,
             out: SlopeOutput {
                 eps12_cm3s: f64::NAN,
-                sigma_cm3s: sigma,
                 ..Default::default()
             },
-        }
+        };
+        s.set_noise(cal.noise.level_sigma_cm, cal.noise.flow_sigma_cm3s);
+        s
+    }
+
+    /// The noise levels the threshold uses (the calibrated ones, or the measured ones when
+    /// they are higher).
+    pub fn set_noise(&mut self, level_sigma_cm: f64, flow_sigma_cm3s: f64) {
+        let (sh2, sq2) = (level_sigma_cm.powi(2), flow_sigma_cm3s.powi(2));
+        self.sigma = (self.g_q * sq2 + self.g_h * sh2)
+            .sqrt()
+            .max(self.sigma_floor);
+        self.sigma12 = (self.g_q * sq2 + self.g12_h * sh2).sqrt();
+        self.threshold = self.slope_sigma * self.sigma + self.cal_k * self.bias_se;
+        self.out.sigma_cm3s = self.sigma;
+        self.out.sigma12_cm3s = self.sigma12;
+        self.out.bias_se_cm3s = self.bias_se;
+        self.out.bias12_se_cm3s = self.bias12_se;
+        self.out.threshold_cm3s = self.threshold;
+    }
+
+    /// The window length, s.
+    pub fn window_s(&self) -> f64 {
+        self.n as f64 * self.period_s
     }
 
     /// Forget the window (at arming, or after a gap in the data).
@@ -144,6 +233,7 @@ impl SlopeCheck {
         self.run = 0;
         self.since_eval = 0;
         self.out.valid = false;
+        self.out.fresh = false;
     }
 
     /// The latest output.
@@ -155,6 +245,7 @@ impl SlopeCheck {
     /// mean over the q pairs (i, i + s) of H(i + s) - H(i) (first and last quarter, s = n - q),
     /// and the flows are integrated over exactly the same intervals (trapezoid rule per sample
     /// interval, weighted by how many pairs span it). Returns (eps1, eps12) in cm^3/s.
+    #[allow(clippy::needless_range_loop)]
     fn evaluate(&mut self) -> (f64, f64) {
         let n = self.n;
         let q = self.quarter;
@@ -183,7 +274,7 @@ impl SlopeCheck {
             in12 += w * (self.lin_f12[j] + self.lin_f12[j + 1]);
         }
         let dt = self.period_s;
-        let span_s = s as f64 * dt;
+        let span_s = self.span_s;
         let inv_q = 1.0 / q as f64;
         in1 *= 0.5 * dt * inv_q;
         in12 *= 0.5 * dt * inv_q;
@@ -198,6 +289,14 @@ impl SlopeCheck {
             (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s
         };
         (eps1, eps12)
+    }
+
+    fn means(&self) -> (f64, f64) {
+        let inv = 1.0 / self.n as f64;
+        (
+            self.h1.iter().sum::<f64>() * inv,
+            self.qi.iter().sum::<f64>() * inv,
+        )
     }
 
     /// Add one sample. Samples without Qi reset the window (no stale value is reused).
@@ -220,9 +319,11 @@ impl SlopeCheck {
         }
         self.h1[slot] = s.h1_cm;
         self.h2[slot] = h2;
+        self.qi[slot] = qi;
         self.f1[slot] = qi - qlink;
         self.f12[slot] = qi - qout2;
         self.k += 1;
+        self.out.fresh = false;
         if self.filled < self.n {
             return self.out;
         }
@@ -248,12 +349,16 @@ impl SlopeCheck {
                 }
             }
         }
+        let (h1_mean_cm, qi_mean_cm3s) = self.means();
         self.out = SlopeOutput {
             alarm: self.alarm,
             valid: true,
+            fresh: true,
             eps1_cm3s: eps1,
             eps12_cm3s: eps12,
-            sigma_cm3s: self.sigma,
+            h1_mean_cm,
+            qi_mean_cm3s,
+            ..self.out
         };
         self.out
     }
@@ -295,7 +400,7 @@ mod tests {
     #[test]
     fn excess_equals_the_true_leak_flow_on_noise_free_data() {
         let cal = Calibration::nominal();
-        let mut s = SlopeCheck::new(&cal, 0.1);
+        let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
         let area = 0.01;
         let samples = simulate(area, 100.0, 200.0);
         let mut last = SlopeOutput::default();
@@ -321,7 +426,7 @@ mod tests {
     #[test]
     fn leak_free_steady_state_gives_zero_excess_and_no_alarm() {
         let cal = Calibration::nominal();
-        let mut s = SlopeCheck::new(&cal, 0.1);
+        let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
         let mut last = SlopeOutput::default();
         for x in &simulate(0.0, 0.0, 100.0) {
             last = s.update(x);
@@ -333,7 +438,7 @@ mod tests {
     #[test]
     fn a_missing_inflow_resets_the_window_instead_of_reusing_a_stale_value() {
         let cal = Calibration::nominal();
-        let mut s = SlopeCheck::new(&cal, 0.1);
+        let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
         let mut samples = simulate(0.0, 0.0, 30.0);
         for x in &samples {
             s.update(x);

@@ -93,12 +93,6 @@ pub struct ArxOrder {
     pub d: usize,
 }
 
-impl ArxOrder {
-    fn k_min(&self) -> usize {
-        self.na.max(self.d + self.nb - 1)
-    }
-}
-
 /// An identified ARX model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ArxModel {
@@ -114,6 +108,8 @@ pub struct ArxModel {
     pub sigma2: f64,
     /// Number of fitted samples N.
     pub n_samples: usize,
+    /// Covariance of `[a.., b.., c?]`, row-major p x p (`sigma^2 G^-1`).
+    pub covariance: Vec<f64>,
 }
 
 impl ArxModel {
@@ -162,98 +158,239 @@ fn check_data(y: &[f64], u: &[f64]) -> Result<(), ArxError> {
     Ok(())
 }
 
-#[inline]
-fn regressor(y: &[f64], u: &[f64], o: &ArxOrder, constant: bool, k: usize, phi: &mut [f64]) {
-    for i in 0..o.na {
-        phi[i] = y[k - 1 - i];
-    }
-    for j in 0..o.nb {
-        phi[o.na + j] = u[k - o.d - j];
-    }
-    if constant {
-        phi[o.na + o.nb] = 1.0;
-    }
+/// The lagged second moments of (y, u): the sufficient statistics of every ARX candidate with
+/// up to `na_max` output lags and input lags `0..=u_lag_max`, accumulated one sample at a time
+/// (memory independent of the number of samples, so a calibration over any recording length
+/// stays flat). Every candidate is fitted on the same samples: those with a full history.
+///
+/// Layout of the moment vector `z(k) = [y(k), y(k-1)..y(k-na_max), u(k)..u(k-u_lag_max), 1]`,
+/// accumulated as `sum z z^T` on data centred at the first sample (less cancellation in the
+/// sums; the fits undo the centring exactly).
+#[derive(Clone, Debug)]
+pub struct ArxMoments {
+    na_max: usize,
+    u_lag_max: usize,
+    dim: usize,
+    y_hist: Vec<f64>,
+    u_hist: Vec<f64>,
+    filled: usize,
+    z: Vec<f64>,
+    m: Vec<f64>,
+    n: usize,
+    origin: Option<(f64, f64)>,
 }
 
-fn fit_from(
-    y: &[f64],
-    u: &[f64],
-    o: ArxOrder,
-    constant: bool,
-    k_start: usize,
-) -> Result<ArxModel, ArxError> {
-    if o.nb == 0 {
-        return Err(ArxError::InvalidOrder("nb must be >= 1".into()));
+impl ArxMoments {
+    /// Moments for candidates with `na <= na_max` and `d + nb - 1 <= u_lag_max`.
+    pub fn new(na_max: usize, u_lag_max: usize) -> Self {
+        let dim = 1 + na_max + u_lag_max + 1 + 1;
+        ArxMoments {
+            na_max,
+            u_lag_max,
+            dim,
+            y_hist: vec![0.0; na_max + 1],
+            u_hist: vec![0.0; u_lag_max + 1],
+            filled: 0,
+            z: vec![0.0; dim],
+            m: vec![0.0; dim * dim],
+            n: 0,
+            origin: None,
+        }
     }
-    let p = o.na + o.nb + usize::from(constant);
-    let n = y.len().saturating_sub(k_start);
-    if n <= p + 1 {
-        return Err(ArxError::TooFewSamples {
-            na: o.na,
-            nb: o.nb,
-            d: o.d,
-            needed: k_start + p + 1,
-            got: y.len(),
-        });
+
+    /// Samples accumulated (those with a full history).
+    pub fn samples(&self) -> usize {
+        self.n
     }
-    let mut g = DMatrix::<f64>::zeros(p, p);
-    let mut h = DVector::<f64>::zeros(p);
-    let mut phi = vec![0.0; p];
-    for k in k_start..y.len() {
-        regressor(y, u, &o, constant, k, &mut phi);
-        for r in 0..p {
-            h[r] += phi[r] * y[k];
-            for c in r..p {
-                g[(r, c)] += phi[r] * phi[c];
+
+    /// A break in the data (a gap, a restart): no regressor reaches across it.
+    pub fn break_history(&mut self) {
+        self.filled = 0;
+    }
+
+    /// Add sample k; non-finite values break the history instead of entering the sums.
+    pub fn push(&mut self, y: f64, u: f64) {
+        if !(y.is_finite() && u.is_finite()) {
+            self.break_history();
+            return;
+        }
+        let (y0, u0) = *self.origin.get_or_insert((y, u));
+        self.y_hist.rotate_right(1);
+        self.y_hist[0] = y - y0;
+        self.u_hist.rotate_right(1);
+        self.u_hist[0] = u - u0;
+        self.filled += 1;
+        if self.filled <= self.na_max.max(self.u_lag_max) {
+            return;
+        }
+        let (ny, nu) = (self.na_max + 1, self.u_lag_max + 1);
+        self.z[..ny].copy_from_slice(&self.y_hist);
+        self.z[ny..ny + nu].copy_from_slice(&self.u_hist);
+        self.z[ny + nu] = 1.0;
+        let d = self.dim;
+        for r in 0..d {
+            let zr = self.z[r];
+            let row = &mut self.m[r * d..(r + 1) * d];
+            for (c, zc) in self.z.iter().enumerate().skip(r) {
+                row[c] += zr * zc;
             }
         }
+        self.n += 1;
     }
-    for r in 0..p {
-        for c in 0..r {
-            g[(r, c)] = g[(c, r)];
+
+    fn idx_y(&self, lag: usize) -> usize {
+        lag
+    }
+    fn idx_u(&self, lag: usize) -> usize {
+        self.na_max + 1 + lag
+    }
+    fn idx_c(&self) -> usize {
+        self.dim - 1
+    }
+
+    /// The centred moment `sum z_i z_j`.
+    fn centred(&self, i: usize, j: usize) -> f64 {
+        let (r, c) = if i <= j { (i, j) } else { (j, i) };
+        self.m[r * self.dim + c]
+    }
+
+    /// The moment of the raw data: `z = z~ + z0` with `z0` the origin (0 for the constant).
+    fn raw(&self, i: usize, j: usize) -> f64 {
+        let (y0, u0) = self.origin.unwrap_or((0.0, 0.0));
+        let c = self.idx_c();
+        let off = |k: usize| {
+            if k == c {
+                0.0
+            } else if k <= self.na_max {
+                y0
+            } else {
+                u0
+            }
+        };
+        let (oi, oj) = (off(i), off(j));
+        self.centred(i, j)
+            + oj * self.centred(i, c)
+            + oi * self.centred(c, j)
+            + oi * oj * self.centred(c, c)
+    }
+
+    /// Least-squares fit of one candidate from the moments, with the parameter covariance
+    /// `sigma^2 G^-1` (`sigma^2 = RSS / (N - p)`).
+    pub fn fit(&self, o: ArxOrder, constant: bool) -> Result<ArxModel, ArxError> {
+        if o.nb == 0 {
+            return Err(ArxError::InvalidOrder("nb must be >= 1".into()));
         }
-    }
-    // Equilibrate: G_s = D^-1 G D^-1, D = sqrt(diag G).
-    let scale: Vec<f64> = (0..p).map(|i| g[(i, i)].sqrt().max(1e-300)).collect();
-    let gs = DMatrix::from_fn(p, p, |r, c| g[(r, c)] / (scale[r] * scale[c]));
-    let hs = DVector::from_fn(p, |r, _| h[r] / scale[r]);
-    let svd = gs.svd(true, true);
-    let sv = &svd.singular_values;
-    let (smax, smin) = (sv.max(), sv.min());
-    let condition = if smin > 0.0 {
-        smax / smin
-    } else {
-        f64::INFINITY
-    };
-    if condition.is_nan() || condition >= 1e13 {
-        return Err(ArxError::Singular {
+        if o.na > self.na_max || o.d + o.nb - 1 > self.u_lag_max {
+            return Err(ArxError::InvalidOrder(format!(
+                "ARX({},{},{}) exceeds the accumulated lags (na <= {}, d + nb - 1 <= {})",
+                o.na, o.nb, o.d, self.na_max, self.u_lag_max
+            )));
+        }
+        let p = o.na + o.nb + usize::from(constant);
+        if self.n <= p + 1 {
+            return Err(ArxError::TooFewSamples {
+                na: o.na,
+                nb: o.nb,
+                d: o.d,
+                needed: self.na_max.max(self.u_lag_max) + p + 2,
+                got: self.n + self.na_max.max(self.u_lag_max),
+            });
+        }
+        let mut idx = Vec::with_capacity(p);
+        idx.extend((1..=o.na).map(|i| self.idx_y(i)));
+        idx.extend((0..o.nb).map(|j| self.idx_u(o.d + j)));
+        if constant {
+            idx.push(self.idx_c());
+        }
+        // With a constant the fit is done on the centred data (the constant absorbs the
+        // origin exactly); without one it needs the raw moments.
+        let mom = |i: usize, j: usize| {
+            if constant {
+                self.centred(i, j)
+            } else {
+                self.raw(i, j)
+            }
+        };
+        let g = DMatrix::from_fn(p, p, |r, c| mom(idx[r], idx[c]));
+        let h = DVector::from_fn(p, |r, _| mom(idx[r], 0));
+        let yy = mom(0, 0);
+        let singular = |condition: f64| ArxError::Singular {
             na: o.na,
             nb: o.nb,
             d: o.d,
             condition,
-        });
+        };
+        if !(g.iter().all(|v| v.is_finite()) && h.iter().all(|v| v.is_finite())) {
+            return Err(singular(f64::INFINITY));
+        }
+        // Equilibrate: G_s = D^-1 G D^-1, D = sqrt(diag G).
+        let scale: Vec<f64> = (0..p).map(|i| g[(i, i)].sqrt()).collect();
+        if scale.iter().any(|s| s.is_nan() || *s <= 1e-300) {
+            return Err(singular(f64::INFINITY));
+        }
+        let gs = DMatrix::from_fn(p, p, |r, c| g[(r, c)] / (scale[r] * scale[c]));
+        let hs = DVector::from_fn(p, |r, _| h[r] / scale[r]);
+        // nalgebra's SVD can iterate forever on degenerate input: bounded iterations.
+        let svd = nalgebra::linalg::SVD::try_new(gs, true, true, f64::EPSILON, 500)
+            .ok_or_else(|| singular(f64::INFINITY))?;
+        let sv = &svd.singular_values;
+        let (smax, smin) = (sv.max(), sv.min());
+        let condition = if smin > 0.0 {
+            smax / smin
+        } else {
+            f64::INFINITY
+        };
+        if condition.is_nan() || condition >= 1e13 {
+            return Err(singular(condition));
+        }
+        let ts = svd.solve(&hs, 0.0).map_err(|_| singular(condition))?;
+        let mut theta: Vec<f64> = (0..p).map(|i| ts[i] / scale[i]).collect();
+        let gt = &g * DVector::from_column_slice(&theta);
+        let th = DVector::from_column_slice(&theta);
+        let rss = (yy - 2.0 * th.dot(&h) + th.dot(&gt)).max(0.0);
+        let n = self.n;
+        let sigma2 = rss / n as f64;
+        // Covariance sigma^2 G^-1 with the unbiased sigma^2; G^-1 = D^-1 Gs^-1 D^-1.
+        let gs_inv = svd.pseudo_inverse(0.0).map_err(|_| singular(condition))?;
+        let s2 = rss / (n - p) as f64;
+        let mut cov: Vec<f64> = (0..p * p)
+            .map(|k| {
+                let (r, c) = (k / p, k % p);
+                s2 * gs_inv[(r, c)] / (scale[r] * scale[c])
+            })
+            .collect();
+        if constant {
+            // Undo the centring: c = c' + y0 (1 - sum a) - u0 sum b, a linear map J of theta
+            // (identity but the last row), so the covariance becomes J cov J^T.
+            let (y0, u0) = self.origin.unwrap_or((0.0, 0.0));
+            let sa: f64 = theta[..o.na].iter().sum();
+            let sb: f64 = theta[o.na..o.na + o.nb].iter().sum();
+            theta[p - 1] += y0 * (1.0 - sa) - u0 * sb;
+            let mut jac = DMatrix::<f64>::identity(p, p);
+            for i in 0..o.na {
+                jac[(p - 1, i)] = -y0;
+            }
+            for j in 0..o.nb {
+                jac[(p - 1, o.na + j)] = -u0;
+            }
+            let c0 = DMatrix::from_row_slice(p, p, &cov);
+            let c1 = &jac * c0 * jac.transpose();
+            for r in 0..p {
+                for c in 0..p {
+                    cov[r * p + c] = c1[(r, c)];
+                }
+            }
+        }
+        Ok(ArxModel {
+            order: o,
+            a: theta[..o.na].to_vec(),
+            b: theta[o.na..o.na + o.nb].to_vec(),
+            constant: constant.then(|| theta[p - 1]),
+            sigma2,
+            n_samples: n,
+            covariance: cov,
+        })
     }
-    let ts = svd.solve(&hs, 0.0).map_err(|_| ArxError::Singular {
-        na: o.na,
-        nb: o.nb,
-        d: o.d,
-        condition,
-    })?;
-    let theta: Vec<f64> = (0..p).map(|i| ts[i] / scale[i]).collect();
-    let mut rss = 0.0;
-    for k in k_start..y.len() {
-        regressor(y, u, &o, constant, k, &mut phi);
-        let pred: f64 = phi.iter().zip(&theta).map(|(a, b)| a * b).sum();
-        rss += (y[k] - pred).powi(2);
-    }
-    Ok(ArxModel {
-        order: o,
-        a: theta[..o.na].to_vec(),
-        b: theta[o.na..o.na + o.nb].to_vec(),
-        constant: constant.then(|| theta[p - 1]),
-        sigma2: rss / n as f64,
-        n_samples: n,
-    })
 }
 
 /// Batch least-squares fit of one ARX model on samples `k >= max(na, d + nb - 1)`.
@@ -267,7 +404,11 @@ pub fn fit_arx(
     if order.nb == 0 {
         return Err(ArxError::InvalidOrder("nb must be >= 1".into()));
     }
-    fit_from(y, u, order, with_constant, order.k_min())
+    let mut m = ArxMoments::new(order.na, order.d + order.nb - 1);
+    for (&yk, &uk) in y.iter().zip(u) {
+        m.push(yk, uk);
+    }
+    m.fit(order, with_constant)
 }
 
 /// Pole-location rules for accepting a candidate.
@@ -421,15 +562,28 @@ pub fn select_order(
     let na_max = grid.na.iter().copied().max().unwrap_or(0);
     let nb_max = grid.nb.iter().copied().max().unwrap_or(1);
     let d_max = grid.d.iter().copied().max().unwrap_or(0);
-    let k_start = na_max.max(d_max + nb_max - 1);
+    let mut moments = ArxMoments::new(na_max, d_max + nb_max - 1);
+    for (&yk, &uk) in y.iter().zip(u) {
+        moments.push(yk, uk);
+    }
+    Ok(select_order_from(&moments, grid, with_constant, check))
+}
+
+/// [`select_order`] on accumulated moments (every candidate on the same samples).
+pub fn select_order_from(
+    moments: &ArxMoments,
+    grid: &ArxGrid,
+    with_constant: bool,
+    check: &PoleCheck,
+) -> AicTable {
     let mut rows = Vec::new();
     let mut best: Option<(usize, f64)> = None;
-    let mut n_samples = y.len().saturating_sub(k_start);
+    let mut n_samples = moments.samples();
     for &na in &grid.na {
         for &nb in &grid.nb {
             for &d in &grid.d {
                 let o = ArxOrder { na, nb, d };
-                let row = match fit_from(y, u, o, with_constant, k_start) {
+                let row = match moments.fit(o, with_constant) {
                     Ok(m) => {
                         n_samples = m.n_samples;
                         let p = m.params().len() as f64;
@@ -474,11 +628,11 @@ pub fn select_order(
             }
         }
     }
-    Ok(AicTable {
+    AicTable {
         rows,
         best: best.map(|b| b.0),
         n_samples,
-    })
+    }
 }
 
 #[cfg(test)]
@@ -568,6 +722,7 @@ mod tests {
             constant: None,
             sigma2: 1.0,
             n_samples: 100,
+            covariance: vec![],
         };
         let check = PoleCheck::default();
         // Poles 0.9 and 0.5, zero at 0.51: cancellation.
@@ -597,6 +752,7 @@ mod tests {
             constant: None,
             sigma2: 1.0,
             n_samples: 10,
+            covariance: vec![],
         };
         let mut p = m.poles();
         p.sort_by(|a, b| a.1.total_cmp(&b.1));

@@ -231,6 +231,26 @@ impl LeakEkf {
         &self.p
     }
 
+    /// New sensor noise levels (R and the inflow part of Q), e.g. measured ones higher than
+    /// the calibrated; the state and its covariance carry on.
+    pub fn set_noise(&mut self, level_sigma_cm: f64, flow_sigma_cm3s: f64) {
+        if !(level_sigma_cm.is_finite()
+            && level_sigma_cm > 0.0
+            && flow_sigma_cm3s.is_finite()
+            && flow_sigma_cm3s >= 0.0)
+        {
+            return;
+        }
+        self.p.level_sigma_cm = level_sigma_cm;
+        self.p.flow_sigma_cm3s = flow_sigma_cm3s;
+        let t = self.p.period_s;
+        let var_h = level_sigma_cm * level_sigma_cm;
+        let q_inflow = (t * flow_sigma_cm3s / self.p.area1_cm2).powi(2);
+        let q_model = self.p.model_sigma_cm * self.p.model_sigma_cm * t;
+        self.q[(0, 0)] = q_inflow + q_model;
+        self.r = Matrix2::from_diagonal(&Vector2::new(var_h, var_h));
+    }
+
     /// Continuous dynamics f(x, Qi) and its Jacobian ∂f/∂x.
     #[inline]
     fn dynamics(&self, x: &Vector3<f64>, qi: f64) -> (Vector3<f64>, Matrix3<f64>) {

@@ -658,6 +658,17 @@ impl<const N: usize, const M: usize> KalmanFilter<N, M> {
         &self.s_cov
     }
 
+    /// The steady normalised innovation `e_i / sqrt(S_ii)` a constant unmodelled disturbance
+    /// `w` (entering the state as `x(k+1) = A0 x + B0 u + w`) leaves once the filter has
+    /// settled: the error obeys `e(k+1) = (A0 - K0 C0) e(k) + w`, so `e = (I - A0 + K0 C0)^-1
+    /// w` and the innovation is `C0 e`. None if `I - A0 + K0 C0` is singular.
+    pub fn steady_normalized_innovation(&self, w: &SVector<f64, N>) -> Option<SVector<f64, M>> {
+        let f = SMatrix::<f64, N, N>::identity() - self.a0 + self.k0 * self.c0;
+        let e = f.try_inverse()? * w;
+        let inn = self.c0 * e;
+        Some(inn.component_mul(&self.inv_sqrt_s_diag))
+    }
+
     /// Spectral radius of the error loop A0 - K0 C0 (< 1 by construction).
     pub fn error_loop_spectral_radius(&self) -> f64 {
         self.spectral_radius
