@@ -55,9 +55,9 @@ use anyhow::Context;
 use diag_node::control::{ControllerConfig, ControllerKind};
 use diag_node::diagnosis::calibration::{
     AicEntry, ArxModel, CALIBRATION_FORMAT, Calibration, DataRecord, DegreeBounds, FitReport,
-    NoiseLevels, RigKnowledge, RlsTheta0, Uncertainty, Verdict, default_thresholds,
+    NoiseLevels, RigKnowledge, Uncertainty, Verdict, default_thresholds,
 };
-use diag_node::diagnosis::noise::{FlowModelSim, NoiseEstimator};
+use diag_node::diagnosis::noise::{FlowModelSim, NoiseEstimator, NoiseMeter};
 use diag_node::diagnosis::{Sample, kalman_stage::KalmanStage, slope::SlopeCheck};
 use diag_node::estimation::arx::{self, ArxMoments, ArxOrder};
 use tankbench_dbc::TimedFrame;
@@ -253,6 +253,10 @@ pub const SETTLE_S: f64 = 60.0;
 pub const MIN_SETTLED_S: f64 = 900.0;
 /// Mass-balance window, s (stage 2's).
 pub const WINDOW_S: f64 = 20.0;
+/// Chunks of the flow moments (the jackknife of the pump's flow), s, and how many are kept
+/// before adjacent ones are merged (memory bound).
+const CHUNK_S: f64 = 60.0;
+const MAX_CHUNKS: usize = 32;
 /// Window records kept before adjacent ones are merged (memory bound).
 const MAX_WINDOWS: usize = 4096;
 /// Batches of the batch-means standard errors.
@@ -450,15 +454,90 @@ fn averages(w: &WindowRec, a1: f64, a2: f64) -> WinAvg {
     }
 }
 
-/// Solve the symmetric 2x2 system [[a, b], [b, d]] x = [u, v] (NaN when singular).
-fn solve2(a: f64, b: f64, d: f64, u: f64, v: f64) -> (f64, f64) {
-    let det = a * d - b * b;
-    if det.is_nan() || det.abs() <= 1e-12 * (a * d).abs().max(1e-300) {
-        (f64::NAN, f64::NAN)
-    } else {
-        ((d * u - b * v) / det, (a * v - b * u) / det)
+/// Weighted least squares over windows with a Newey-West (Bartlett kernel) covariance: the
+/// regressors and response of window i are `f(w_i)`, its weight the span. Returns the
+/// estimate and its covariance, `B^-1 S B^-1` with `B = sum w x x'` and `S` the long-run
+/// covariance of the scores `w x e` up to [`HAC_LAGS`] windows apart (the residuals of
+/// neighbouring windows may share a slow misfit). For the fits that lean on the fill (one
+/// stretch of the run holds most of the information), where deleting that stretch leaves a
+/// jackknife replicate nothing to fit.
+fn hac_fit(w: &[WinAvg], p: usize, f: &dyn Fn(&WinAvg) -> ([f64; 2], f64)) -> (Vec<f64>, Vec<f64>) {
+    // p <= 2: the 2 x 2 algebra by hand (a matrix crate for it would be the only use here).
+    let inv = |m: [[f64; 2]; 2]| -> Option<[[f64; 2]; 2]> {
+        if p == 1 {
+            return (m[0][0] != 0.0).then(|| [[1.0 / m[0][0], 0.0], [0.0, 0.0]]);
+        }
+        let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+        (det.abs() > 1e-300 && det.is_finite()).then(|| {
+            [
+                [m[1][1] / det, -m[0][1] / det],
+                [-m[1][0] / det, m[0][0] / det],
+            ]
+        })
+    };
+    let mul = |a: [[f64; 2]; 2], b: [[f64; 2]; 2]| -> [[f64; 2]; 2] {
+        let mut c = [[0.0; 2]; 2];
+        for i in 0..2 {
+            for j in 0..2 {
+                c[i][j] = a[i][0] * b[0][j] + a[i][1] * b[1][j];
+            }
+        }
+        c
+    };
+    let mut bm = [[0.0; 2]; 2];
+    let mut r = [0.0; 2];
+    for win in w {
+        let (x, y) = f(win);
+        for i in 0..p {
+            r[i] += win.span * x[i] * y;
+            for j in 0..p {
+                bm[i][j] += win.span * x[i] * x[j];
+            }
+        }
     }
+    let Some(b_inv) = inv(bm) else {
+        return (vec![f64::NAN; p], vec![f64::NAN; p * p]);
+    };
+    let theta = [
+        b_inv[0][0] * r[0] + b_inv[0][1] * r[1],
+        b_inv[1][0] * r[0] + b_inv[1][1] * r[1],
+    ];
+    let scores: Vec<[f64; 2]> = w
+        .iter()
+        .map(|win| {
+            let (x, y) = f(win);
+            let e = y - x[0] * theta[0] - if p == 2 { x[1] * theta[1] } else { 0.0 };
+            [
+                win.span * x[0] * e,
+                if p == 2 { win.span * x[1] * e } else { 0.0 },
+            ]
+        })
+        .collect();
+    let mut sm = [[0.0; 2]; 2];
+    for (i, si) in scores.iter().enumerate() {
+        for a in 0..2 {
+            for c in 0..2 {
+                sm[a][c] += si[a] * si[c];
+            }
+        }
+        for l in 1..=HAC_LAGS.min(i) {
+            let k = 1.0 - l as f64 / (HAC_LAGS as f64 + 1.0);
+            let sj = &scores[i - l];
+            for a in 0..2 {
+                for c in 0..2 {
+                    sm[a][c] += k * (si[a] * sj[c] + sj[a] * si[c]);
+                }
+            }
+        }
+    }
+    let cov = mul(mul(b_inv, sm), b_inv);
+    let theta: Vec<f64> = theta[..p].to_vec();
+    let cov: Vec<f64> = (0..p * p).map(|k| cov[k / p][k % p]).collect();
+    (theta, cov)
 }
+
+/// Lags of the Newey-West covariance, windows.
+const HAC_LAGS: usize = 8;
 
 /// The windows `keep` selects.
 fn kept<'a>(w: &'a [WinAvg], keep: Keep<'a>) -> impl Iterator<Item = &'a WinAvg> + 'a {
@@ -478,20 +557,6 @@ fn tank1_c_db(w: &[WinAvg], keep: Keep<'_>) -> f64 {
     xy / xx
 }
 
-/// Tank 2 (eq. 4) on its own, levels only: y2 = C_db x1 - C_do x2; returns C_db.
-fn tank2_c_db(w: &[WinAvg], keep: Keep<'_>) -> f64 {
-    let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for r in kept(w, keep) {
-        let s = r.span;
-        a11 += s * r.x1 * r.x1;
-        a12 -= s * r.x1 * r.x2;
-        a22 += s * r.x2 * r.x2;
-        b1 += s * r.x1 * r.y2;
-        b2 -= s * r.x2 * r.y2;
-    }
-    solve2(a11, a12, a22, b1, b2).0
-}
-
 /// C_do with a given C_db (tank 2's balance): C_do x2 = C_db x1 - y2.
 fn c_do_given(w: &[WinAvg], c_db: f64, keep: Keep<'_>) -> f64 {
     let (mut num, mut den) = (0.0, 0.0);
@@ -500,24 +565,6 @@ fn c_do_given(w: &[WinAvg], c_db: f64, keep: Keep<'_>) -> f64 {
         den += r.span * r.x2 * r.x2;
     }
     num / den
-}
-
-/// Tank 1 with its area free: mean Qi = C_db x1 + A1 dH1/dt (single tank: C_db = 0).
-fn area1_fit(w: &[WinAvg], single: bool, keep: Keep<'_>) -> f64 {
-    let (mut c11, mut c12, mut c22, mut e1, mut e2) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for r in kept(w, keep) {
-        let s = r.span;
-        c11 += s * r.x1 * r.x1;
-        c12 += s * r.x1 * r.dh1;
-        c22 += s * r.dh1 * r.dh1;
-        e1 += s * r.x1 * r.qm;
-        e2 += s * r.dh1 * r.qm;
-    }
-    if single {
-        if c22 > 0.0 { e2 / c22 } else { f64::NAN }
-    } else {
-        solve2(c11, c12, c22, e1, e2).1
-    }
 }
 
 /// The mean of tank 1's balance (single tank: any outflow is extra).
@@ -548,6 +595,10 @@ struct Pass1 {
     windows: WindowBuilder,
     all_windows: WindowBuilder,
     flow: ArxMoments,
+    /// The flow moments in chunks of [`CHUNK_S`] (merged pairwise past [`MAX_CHUNKS`]): their
+    /// sum is the whole record's, and the jackknife of the pump's flow deletes one at a time.
+    flow_chunks: Vec<ArxMoments>,
+    chunk_samples: u64,
     d_max: usize,
 }
 
@@ -571,6 +622,8 @@ impl Pass1 {
             windows: WindowBuilder::new(decl.period_s, decl.g_cm_s2),
             all_windows: WindowBuilder::new(decl.period_s, decl.g_cm_s2),
             flow: ArxMoments::new(3, d_max + 2),
+            flow_chunks: Vec::new(),
+            chunk_samples: 0,
             d_max,
         }
     }
@@ -604,6 +657,10 @@ impl Pass1 {
         }
         self.last_u = Some(s.u_pct);
         self.flow.push(s.qi_cm3s, s.u_pct);
+        self.chunk_samples += 1;
+        if self.chunk_samples as f64 * self.decl.period_s >= CHUNK_S {
+            self.close_chunk();
+        }
         self.all_windows.push(s);
         if self.reached_s.is_none() && s.h1_cm >= self.decl.setpoint_cm - 0.5 {
             self.reached_s = Some(s.t_s);
@@ -626,6 +683,39 @@ impl Pass1 {
             self.level2.push(s.h2_cm);
         }
         self.windows.push(s);
+    }
+
+    fn close_chunk(&mut self) {
+        self.chunk_samples = 0;
+        let c = self.flow.take_sums();
+        if c.samples() == 0 {
+            return;
+        }
+        self.flow_chunks.push(c);
+        if self.flow_chunks.len() > MAX_CHUNKS {
+            let merged: Vec<ArxMoments> = self
+                .flow_chunks
+                .chunks(2)
+                .map(|p| {
+                    let mut a = p[0].clone();
+                    if let Some(b) = p.get(1) {
+                        a.add(b, 1.0);
+                    }
+                    a
+                })
+                .collect();
+            self.flow_chunks = merged;
+        }
+    }
+
+    /// All flow moments, the chunks summed (closes the last chunk).
+    fn flow_total(&mut self) -> ArxMoments {
+        self.close_chunk();
+        let mut t = self.flow.take_sums();
+        for c in &self.flow_chunks {
+            t.add(c, 1.0);
+        }
+        t
     }
 
     fn break_history(&mut self) {
@@ -730,7 +820,8 @@ pub fn identify(
         nb: vec![1, 2, 3],
         d: (1..=p1.d_max).collect(),
     };
-    let mut table = arx::select_order_from(&p1.flow, &grid, true, &arx::PoleCheck::default());
+    let flow_all = p1.flow_total();
+    let mut table = arx::select_order_from(&flow_all, &grid, true, &arx::PoleCheck::default());
     reject_negative_poles(&mut table);
     let Some(best) = table.best_row().cloned() else {
         return Err(refuse(
@@ -738,8 +829,7 @@ pub fn identify(
             "no flow model order passed the pole check: the pump was not excited enough; calibrate from an on/off run".into(),
         ));
     };
-    let fit = p1
-        .flow
+    let fit = flow_all
         .fit(
             ArxOrder {
                 na: best.na,
@@ -750,28 +840,8 @@ pub fn identify(
         )
         .map_err(|e| refuse(source, format!("flow model: {e}")))?;
     let dc_rel_se = dc_gain_rel_se(&fit);
-    if dc_rel_se.is_nan() || dc_rel_se > 0.01 {
-        return Err(refuse(
-            source,
-            format!(
-                "the pump's gain is not pinned by the data (relative standard error {:.1} %); calibrate from an on/off run that switches the pump fully",
-                100.0 * dc_rel_se
-            ),
-        ));
-    }
     let flow_model = model_of(&fit, "qi_cm3s");
     let aic_table = compact_table(&table);
-    // First-order model with offset for stage 4 (eq. 21 as in the paper).
-    let first = (1..=p1.d_max)
-        .filter_map(|d| {
-            p1.flow
-                .fit(ArxOrder { na: 1, nb: 1, d }, true)
-                .ok()
-                .map(|m| (d, m))
-        })
-        .filter(|(_, m)| m.a[0].abs() < 1.0)
-        .min_by(|a, b| a.1.sigma2.total_cmp(&b.1.sigma2))
-        .ok_or_else(|| refuse(source, "no first-order flow model fits".into()))?;
     // Pump: DC gain and lags from the poles, delay from d.
     let pump_gain = flow_model.dc_gain();
     let rates: Vec<f64> = flow_model
@@ -813,30 +883,45 @@ pub fn identify(
     let every = |_: usize| true;
     // Operating values from the settled data; tank 2's own C_db and the area from the whole
     // run (the fill is what excites tank 2).
+    // Tank 2 on its own (eq. 4, levels only: A2 dH2/dt = C_db x1 - C_do x2) and tank 1 with
+    // its area free (mean Qi = C_db x1 + A1 dH1/dt; single tank: C_db = 0), over the whole
+    // run: they lean on the fill, so least squares with a Newey-West covariance (`hac_fit`).
+    let (t2, cov_t2) = hac_fit(&whole, 2, &|r| ([r.x1, -r.x2], r.y2));
+    let (fa, cov_a1) = if single {
+        hac_fit(&whole, 1, &|r| ([r.dh1, 0.0], r.qm))
+    } else {
+        hac_fit(&whole, 2, &|r| ([r.x1, r.dh1], r.qm))
+    };
     let (c_db1, c_db2) = if single {
         (0.0, 0.0)
     } else {
-        (tank1_c_db(&settled, &every), tank2_c_db(&whole, &every))
+        (tank1_c_db(&settled, &every), t2[0])
     };
     let c_do = if single {
         1.0 // not used on one tank; kept valid (> 0)
     } else {
         c_do_given(&settled, c_db1, &every)
     };
-    let area1 = area1_fit(&whole, single, &every);
+    let area1 = if single { fa[0] } else { fa[1] };
     let jk_db = jackknife(settled.len(), &|k| tank1_c_db(&settled, k));
     let jk_do = jackknife(settled.len(), &|k| {
         c_do_given(&settled, tank1_c_db(&settled, k), k)
     });
-    let jk_db2 = jackknife(whole.len(), &|k| tank2_c_db(&whole, k));
-    let jk_a1 = jackknife(whole.len(), &|k| area1_fit(&whole, single, k));
     let (se_db, se_do) = if single {
         (0.0, 0.0)
     } else {
         (jack_se(&jk_db), jack_se(&jk_do))
     };
-    let se_db2 = if single { 0.0 } else { jack_se(&jk_db2) };
-    let se_a1 = jack_se(&jk_a1);
+    let se_db2 = if single {
+        0.0
+    } else {
+        cov_t2[0].max(0.0).sqrt()
+    };
+    let se_a1 = if single {
+        cov_a1[0].max(0.0).sqrt()
+    } else {
+        cov_a1[3].max(0.0).sqrt()
+    };
     let corr = if single {
         0.0
     } else {
@@ -883,7 +968,9 @@ pub fn identify(
         let x1_op = (2.0 * g * (decl.setpoint_cm - h2_of(c_db1, c_do)).max(0.0)).sqrt();
         ((c_db1 - c_db2) * x1_op, se_db.hypot(se_db2) * x1_op)
     };
-    if !single && (se_extra.is_nan() || 3.0 * se_extra > 0.03 * q_ref) {
+    // A leak in the data must be ruled out down to 10 % of the inflow (4 standard errors);
+    // the figure it is ruled out to is in the notes.
+    if !single && (se_extra.is_nan() || 4.0 * se_extra > 0.10 * q_ref) {
         return Err(refuse(
             source,
             format!(
@@ -907,8 +994,9 @@ pub fn identify(
         ));
     }
     notes.push(format!(
-        "no leak in the data: tank 1's unexplained outflow {extra:+.3} +- {se_extra:.3} cm^3/s ({:+.2} % of the inflow)",
-        100.0 * extra / q_ref.max(1e-9)
+        "no leak in the data: tank 1's unexplained outflow {extra:+.3} +- {se_extra:.3} cm^3/s ({:+.2} % of the inflow); a leak above {:.1} % of the inflow is ruled out (4 SE)",
+        100.0 * extra / q_ref.max(1e-9),
+        100.0 * 4.0 * se_extra / q_ref.max(1e-9)
     ));
     if area1.is_finite() && se_a1.is_finite() {
         let dev = area1 - a1;
@@ -926,7 +1014,8 @@ pub fn identify(
             area1, se_a1
         ));
     }
-    // Noise (R, eq. 11), pooled over H1 and H2 as the rig check does.
+    // A preliminary level noise (all second differences), pooled over H1 and H2; pass 2
+    // measures it as the rig check does.
     let (l1, l1se) = (p1.level1.mean(), p1.level1.standard_error());
     let (level, level_se) = if single || p1.level2.blocks() < 2 {
         (l1, l1se)
@@ -985,10 +1074,6 @@ pub fn identify(
             flow_sigma_cm3s: fit.sigma2.sqrt(),
         },
         flow_model: flow_model.clone(),
-        rls: RlsTheta0 {
-            flow_theta0: vec![first.1.a[0], 0.0, 0.0],
-            flow_delay: first.0.saturating_sub(1),
-        },
         thresholds: thresholds.clone(),
         degrees: DegreeBounds {
             lower_pct: [1.0, 5.0, 15.0, 30.0],
@@ -1013,23 +1098,45 @@ pub fn identify(
         aic_table,
     };
     // ---- Pass 2.
-    let mut p2 = Pass2::new(&cal, &first.1, reached, p1.samples)?;
+    let mut p2 = Pass2::new(&cal, reached);
     src.for_each(&mut |s| p2.sample(s))?;
-    let (flow_sigma, flow_se) = (p2.flow_noise.mean(), p2.flow_noise.standard_error());
-    if !(flow_sigma.is_finite() && flow_sigma > 0.0) {
+    // The noise (R, eq. 11) as the rig check measures it (`NoiseMeter`).
+    let (level, level_se) = p2.noise.level();
+    let (flow_sigma, flow_se) = p2.noise.flow();
+    if !(level.is_finite() && level > 0.0 && flow_sigma.is_finite() && flow_sigma > 0.0) {
         return Err(refuse(
             source,
-            "the flow noise could not be measured".into(),
+            "the sensor noise could not be measured (too few samples away from the pump's transients)".into(),
         ));
     }
+    cal.noise.level_sigma_cm = level;
+    cal.uncertainty.level_sigma_cm = level_se;
     cal.noise.flow_sigma_cm3s = flow_sigma;
     cal.uncertainty.flow_sigma_cm3s = flow_se;
     // The delivered flow is judged at the operating command (the single tank idles at the
     // setpoint: there at half the pump's range).
     let u_op = cal.nominal_u_pct(decl.setpoint_cm);
     let u_op = if u_op < 5.0 { 50.0 } else { u_op };
-    let (b_oe, c_oe, rel) = p2.output_error(u_op, &first.1)?;
-    cal.rls.flow_theta0 = vec![first.1.a[0], b_oe, c_oe];
+    let rel = pump_flow_rel(&p1.flow_chunks, &fit, u_op);
+    // Stage 4 flags a pump that delivers `rls_gain_change` (5 %) less: the delivered flow must
+    // be known to a third of that.
+    let gain_change = cal.thresholds.rls_gain_change;
+    if rel.is_nan() || 3.0 * rel > gain_change {
+        return Err(refuse(
+            source,
+            format!(
+                "the pump's delivered flow is not pinned by the data (relative standard error {:.2} %, at most {:.2} % to see a {:.0} % pump fault); calibrate from a longer on/off run that switches the pump fully",
+                100.0 * rel,
+                100.0 * gain_change / 3.0,
+                100.0 * gain_change
+            ),
+        ));
+    }
+    notes.push(format!(
+        "pump: delivered flow at the operating point known to {:.2} %, steady gain to {:.2} % (the flow model's covariance)",
+        100.0 * rel,
+        100.0 * dc_rel_se
+    ));
     cal.uncertainty.pump_flow_rel = rel;
     cal.fit.flow_model_residual_cm3s = p2.flow_resid_rms();
     // ---- Pass 3: Q by likelihood, the stage-3 residual's long-run variance, stage 2's spread.
@@ -1178,119 +1285,42 @@ fn sample_of(s: &CalSample, single: bool) -> Sample {
     }
 }
 
-/// Batch sums of the output-error fit `y = b x + c`.
-#[derive(Clone, Copy, Debug, Default)]
-struct OeSums {
-    n: f64,
-    sx: f64,
-    sy: f64,
-    sxx: f64,
-    sxy: f64,
-    syy: f64,
-}
-
-impl OeSums {
-    fn add(&mut self, x: f64, y: f64) {
-        self.n += 1.0;
-        self.sx += x;
-        self.sy += y;
-        self.sxx += x * x;
-        self.sxy += x * y;
-        self.syy += y * y;
-    }
-
-    /// The centred spread of x: the information the batch holds about the slope.
-    fn info(&self) -> f64 {
-        if self.n > 0.0 {
-            (self.sxx - self.sx * self.sx / self.n).max(0.0)
-        } else {
-            0.0
-        }
-    }
-    fn merge(&mut self, o: &OeSums) {
-        self.n += o.n;
-        self.sx += o.sx;
-        self.sy += o.sy;
-        self.sxx += o.sxx;
-        self.sxy += o.sxy;
-        self.syy += o.syy;
-    }
-    fn solve(&self) -> Option<(f64, f64)> {
-        let det = self.n * self.sxx - self.sx * self.sx;
-        (det.abs() > 1e-9 * (self.n * self.sxx).abs().max(1e-300)).then(|| {
-            (
-                (self.n * self.sxy - self.sx * self.sy) / det,
-                (self.sxx * self.sy - self.sx * self.sxy) / det,
-            )
-        })
-    }
-}
-
-/// Pass 2: flow noise and stage 4's theta0.
+/// Pass 2: the sensor noise as the rig check measures it, and the flow model's residual.
 struct Pass2 {
     settle_from: f64,
     sim: FlowModelSim,
-    flow_noise: NoiseEstimator,
+    noise: NoiseMeter,
     resid2: f64,
     resid_n: f64,
-    // Output-error fit.
-    a_q: f64,
-    d: usize,
-    u_hist: Vec<f64>,
-    x: f64,
-    batch_len: u64,
-    seen: u64,
-    batches: Vec<OeSums>,
 }
 
 impl Pass2 {
-    fn new(
-        cal: &Calibration,
-        first: &arx::ArxModel,
-        reached: f64,
-        samples: u64,
-    ) -> anyhow::Result<Self> {
+    fn new(cal: &Calibration, reached: f64) -> Self {
         let m = &cal.flow_model;
-        let d = first.order.d.saturating_sub(1);
-        Ok(Pass2 {
+        Pass2 {
             settle_from: reached + SETTLE_S,
             sim: FlowModelSim::new(&m.a, &m.b, m.c, m.d),
-            flow_noise: NoiseEstimator::new(),
+            // The preliminary noise levels of pass 1 set which differences are left out.
+            noise: NoiseMeter::new(
+                cal.noise.level_sigma_cm,
+                cal.noise.flow_sigma_cm3s,
+                cal.rig.area1_cm2,
+                cal.period_s,
+                cal.rig.single_tank,
+            ),
             resid2: 0.0,
             resid_n: 0.0,
-            a_q: first.a[0],
-            d,
-            u_hist: vec![f64::NAN; d + 2],
-            x: 0.0,
-            batch_len: (samples / MAX_BATCHES as u64).max(1),
-            seen: 0,
-            batches: vec![OeSums::default()],
-        })
+        }
     }
 
     fn sample(&mut self, s: &CalSample) {
         let q_model = self.sim.step(s.u_pct);
-        // Stage 4's filtered input x(k) = a x(k-1) + u(k-1-d).
-        self.u_hist.rotate_right(1);
-        self.u_hist[0] = s.u_pct;
-        let u_del = self.u_hist[self.d + 1];
-        self.x = self.a_q * self.x + if u_del.is_finite() { u_del } else { s.u_pct };
-        // The output-error fit uses the whole run (the fill is the single tank's only pump
-        // excitation), in batches of equal sample counts for the jackknife.
-        if self.seen >= self.batch_len * self.batches.len() as u64
-            && self.batches.len() < MAX_BATCHES
-        {
-            self.batches.push(OeSums::default());
-        }
-        self.seen += 1;
-        if let Some(b) = self.batches.last_mut() {
-            b.add(self.x, s.qi_cm3s);
-        }
         if s.t_s < self.settle_from {
             return;
         }
+        self.noise
+            .push(s.h1_cm, Some(s.h2_cm), Some(s.qi_cm3s), q_model);
         let r = s.qi_cm3s - q_model;
-        self.flow_noise.push(r);
         self.resid2 += r * r;
         self.resid_n += 1.0;
     }
@@ -1298,51 +1328,71 @@ impl Pass2 {
     fn flow_resid_rms(&self) -> f64 {
         (self.resid2 / self.resid_n.max(1.0)).sqrt()
     }
+}
 
-    /// theta0's (b, c) and the relative standard error of the delivered flow at the
-    /// operating command `u0`.
-    fn output_error(&self, u0: f64, first: &arx::ArxModel) -> anyhow::Result<(f64, f64, f64)> {
-        let mut all = OeSums::default();
-        for b in &self.batches {
-            all.merge(b);
-        }
-        let (b, c) = all.solve().ok_or_else(|| {
-            anyhow::anyhow!("stage 4's flow model (output-error fit) is not identifiable: the pump was not excited")
-        })?;
-        // At the operating point x = u0 / (1 - a).
-        let x_op = u0 / (1.0 - first.a[0]);
-        let q_op = b * x_op + c;
-        // Jackknife (delete one batch at a time), unless one batch holds most of the
-        // information (the single tank's fill): deleting it leaves nothing to fit, and the
-        // least-squares covariance with the residual variance is the honest figure.
-        let without = |skip: usize| {
-            let mut s = OeSums::default();
-            for (i, bs) in self.batches.iter().enumerate() {
-                if i != skip {
-                    s.merge(bs);
-                }
-            }
-            s
-        };
-        let fragile = (0..self.batches.len()).any(|k| without(k).info() < 0.5 * all.info());
-        if fragile || self.batches.len() < 2 {
-            let s2 = ((all.syy - b * all.sxy - c * all.sy) / (all.n - 2.0).max(1.0)).max(0.0);
-            let det = all.n * all.sxx - all.sx * all.sx;
-            let var = s2 * (all.n * x_op * x_op - 2.0 * all.sx * x_op + all.sxx) / det;
-            let rel = var.max(0.0).sqrt() / q_op.abs().max(1e-9);
-            return Ok((b, c, rel));
-        }
-        let reps: Vec<f64> = (0..self.batches.len())
-            .filter_map(|k| without(k).solve().map(|(bb, cc)| bb * x_op + cc))
-            .collect();
-        let se = jack_se(&reps);
-        let rel = if q_op.abs() > 1e-6 && se.is_finite() {
-            se / q_op.abs()
-        } else {
-            0.0
-        };
-        Ok((b, c, rel))
+/// The steady flow of an ARX model at command `u`: (sum b u + c) / (1 - sum a).
+fn steady_flow(m: &arx::ArxModel, u: f64) -> f64 {
+    let sa: f64 = m.a.iter().sum();
+    let sb: f64 = m.b.iter().sum();
+    (sb * u + m.constant.unwrap_or(0.0)) / (1.0 - sa)
+}
+
+/// Relative standard error of the flow model's steady flow at `u` (what stage 4 compares the
+/// pump with): the delete-one-chunk jackknife of the selected order fitted on the moments of
+/// all chunks but one (the chunk moments add up exactly; an equation-error covariance would
+/// take the measurement noise for white equation noise). When one chunk holds most of the
+/// information (the single tank's fill) its replicate is ill-posed, and the model's
+/// least-squares covariance (delta method) is used instead.
+fn pump_flow_rel(chunks: &[ArxMoments], fit: &arx::ArxModel, u: f64) -> f64 {
+    let q = steady_flow(fit, u);
+    let Some(total) = chunks.iter().cloned().reduce(|mut a, b| {
+        a.add(&b, 1.0);
+        a
+    }) else {
+        return f64::NAN;
+    };
+    let reps: Vec<f64> = chunks
+        .iter()
+        .filter_map(|c| {
+            let mut m = total.clone();
+            m.add(c, -1.0);
+            m.fit(fit.order, true).ok().map(|f| steady_flow(&f, u))
+        })
+        .collect();
+    let fragile = reps.len() < chunks.len()
+        || reps.len() < 2
+        || reps
+            .iter()
+            .any(|r| !r.is_finite() || (r - q).abs() > 0.5 * q.abs());
+    if fragile {
+        return steady_flow_rel_ls(fit, u);
     }
+    jack_se(&reps) / q.abs().max(1e-9)
+}
+
+/// Relative standard error of the steady flow at `u` from the least-squares covariance.
+fn steady_flow_rel_ls(m: &arx::ArxModel, u: f64) -> f64 {
+    let (na, nb) = (m.a.len(), m.b.len());
+    let p = m.params().len();
+    let sa: f64 = m.a.iter().sum();
+    let q = steady_flow(m, u);
+    let mut grad = vec![0.0; p];
+    for g in grad.iter_mut().take(na) {
+        *g = q / (1.0 - sa);
+    }
+    for g in grad.iter_mut().skip(na).take(nb) {
+        *g = u / (1.0 - sa);
+    }
+    if m.constant.is_some() {
+        grad[p - 1] = 1.0 / (1.0 - sa);
+    }
+    let mut var = 0.0;
+    for r in 0..p {
+        for c in 0..p {
+            var += grad[r] * m.covariance[r * p + c] * grad[c];
+        }
+    }
+    var.max(0.0).sqrt() / q.abs().max(1e-9)
 }
 
 /// One stage-3 filter of the Q grid: its likelihood and its residual's window means.

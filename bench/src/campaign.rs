@@ -220,7 +220,7 @@ pub struct CampaignReport {
 }
 
 /// splitmix64 finaliser: a bijection on u64 with good avalanche.
-fn mix64(mut z: u64) -> u64 {
+pub(crate) fn mix64(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -518,7 +518,7 @@ pub fn run_campaign(opts: &CampaignOptions) -> anyhow::Result<String> {
     run_campaign_with(opts, &CampaignPlan::default()).map(|r| r.markdown)
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
@@ -606,7 +606,7 @@ fn true_degree(r: &RunResult, cal: &Calibration) -> &'static str {
 // Statistics.
 
 /// Median (mean of the two middle values for an even count).
-fn median(v: &[f64]) -> Option<f64> {
+pub(crate) fn median(v: &[f64]) -> Option<f64> {
     if v.is_empty() {
         return None;
     }
@@ -621,7 +621,7 @@ fn median(v: &[f64]) -> Option<f64> {
 }
 
 /// Nearest-rank percentile: the smallest value with at least `p` of the values at or below it.
-fn percentile(v: &[f64], p: f64) -> Option<f64> {
+pub(crate) fn percentile(v: &[f64], p: f64) -> Option<f64> {
     if v.is_empty() {
         return None;
     }
@@ -631,7 +631,7 @@ fn percentile(v: &[f64], p: f64) -> Option<f64> {
     Some(s[rank - 1])
 }
 
-fn pct_of(k: usize, n: usize) -> Option<f64> {
+pub(crate) fn pct_of(k: usize, n: usize) -> Option<f64> {
     (n > 0).then(|| 100.0 * k as f64 / n as f64)
 }
 
@@ -642,7 +642,7 @@ fn fmt_opt(v: Option<f64>, decimals: usize, unit: &str) -> String {
     }
 }
 
-fn fmt_rate(k: usize, n: usize) -> String {
+pub(crate) fn fmt_rate(k: usize, n: usize) -> String {
     match pct_of(k, n) {
         Some(p) => format!("{p:.0} % ({k}/{n})"),
         None => "–".into(),
@@ -652,7 +652,7 @@ fn fmt_rate(k: usize, n: usize) -> String {
 // ---------------------------------------------------------------------------------------------
 // CSV.
 
-fn csv_field(out: &mut String, v: &str) {
+pub(crate) fn csv_field(out: &mut String, v: &str) {
     if v.contains([',', '"', '\n']) {
         out.push('"');
         out.push_str(&v.replace('"', "\"\""));

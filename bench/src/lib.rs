@@ -14,6 +14,7 @@ pub mod lockstep;
 pub mod perf;
 pub mod recording;
 pub mod replay;
+pub mod rig_campaign;
 pub mod scenario;
 pub mod score;
 pub mod session;

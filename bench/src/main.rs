@@ -137,6 +137,15 @@ enum Cmd {
         /// Calibration file (default: the bundled one).
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Instead of the default rig: this many random rigs from the documented ranges, each
+        /// calibrated by `bench calibrate` on its own leak-free run, then run leak-free and
+        /// with leaks and a leak during a pump fault. Writes OUT/rig-campaign.md,
+        /// rig-runs.csv, rigs.csv, rig-runs.jsonl.
+        #[arg(long)]
+        rigs: Option<usize>,
+        /// With --rigs: leak-free simulated hours per rig.
+        #[arg(long, default_value_t = 4.0)]
+        rig_hours: f64,
     },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
     /// recording, without recording, and the plant + controller alone; and peak memory.
@@ -294,10 +303,32 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Cmd::Campaign {
             out,
+            rigs: Some(rigs),
+            rig_hours,
+            threads,
+            ..
+        } => {
+            let r = tankbench::rig_campaign::run_rig_campaign(
+                &tankbench::rig_campaign::RigCampaignOptions {
+                    out_dir: out,
+                    rigs,
+                    leak_free_hours: rig_hours,
+                    threads,
+                    campaign_seed: tankbench::rig_campaign::RIG_CAMPAIGN_SEED,
+                    progress: true,
+                },
+            )?;
+            println!("{}", r.markdown);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Campaign {
+            out,
             seeds,
             leak_free_hours,
             threads,
             calibration,
+            rigs: None,
+            ..
         } => {
             let table = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
                 out_dir: out,

@@ -9,13 +9,19 @@
 //! - `false_alarms`: every rising edge before the first onset (or in a fault-free run);
 //! - `estimate`: the last `DiagEstimate`/`DiagStatus` beside the true leak;
 //! - `control`: IAE and max |e| of the measured H1 after settling;
-//! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps).
+//! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps);
+//! - `rig_check`: the diag node's rig check (DiagTrust): its last state and reasons, and every
+//!   reason with the times it was raised and cleared;
+//! - `isolated_faults`: every fault the diagnosis isolated (DiagTrust's fault set), with the
+//!   time it was isolated and the delay after the onset of the ground-truth fault of its kind.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, PlantLevels, PumpCmd, TruthLeak};
+use tankbench_dbc::msg::{
+    self, DiagEstimate, DiagStatus, DiagTrust, PlantLevels, PumpCmd, TruthLeak,
+};
 
 use crate::lockstep::{FrameSink, Sender};
 
@@ -34,6 +40,44 @@ pub struct TruthFault {
     pub onset_s: f64,
     pub magnitude: f64,
     pub ramp_s: f64,
+    /// When the fault ends (None: it lasts to the end of the run).
+    pub until_s: Option<f64>,
+}
+
+/// One reason of the rig check, raised at `from_s` and cleared at `until_s` (None: still
+/// raised at the end).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RigCheckEvent {
+    pub reason: String,
+    pub from_s: f64,
+    pub until_s: Option<f64>,
+}
+
+/// The rig check as the diag node published it (DiagTrust).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct RigCheckReport {
+    /// The last state: starting, ok, mismatch or refused ("" when no DiagTrust was seen).
+    pub state: String,
+    /// The reasons raised at the end.
+    pub reasons: Vec<String>,
+    /// Every reason with its times.
+    pub events: Vec<RigCheckEvent>,
+    /// When the rig check first said ok (its baseline done and nothing raised).
+    pub ok_from_s: Option<f64>,
+    /// Measured over calibrated noise at the end (0 until measured).
+    pub level_noise_ratio: f64,
+    pub flow_noise_ratio: f64,
+}
+
+/// A fault the diagnosis isolated.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct IsolatedFaultReport {
+    /// tank_leak, pump, level_sensor or flow_sensor.
+    pub fault: String,
+    pub t_s: f64,
+    /// After the onset of the first ground-truth fault of the matching kind (None: there is
+    /// none, a wrong isolation).
+    pub delay_s: Option<f64>,
 }
 
 /// A detection: a stage flag or state that rose at or after the onset.
@@ -105,6 +149,8 @@ pub struct Summary {
     pub latency: LatencyReport,
     /// The diag node's own counters (from its last DiagCounters frame).
     pub diag_counters: BTreeMap<String, u64>,
+    pub rig_check: RigCheckReport,
+    pub isolated_faults: Vec<IsolatedFaultReport>,
 }
 
 const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
@@ -194,6 +240,10 @@ pub struct Scorer {
     last_estimate: Option<DiagEstimate>,
     last_truth: Option<TruthLeak>,
     diag_counters: Option<msg::DiagCounters>,
+    last_trust: Option<DiagTrust>,
+    rig_ok_ns: Option<u64>,
+    rig_events: Vec<RigCheckEvent>,
+    isolated: Vec<IsolatedFaultReport>,
     // Control.
     last_level_ns: Option<u64>,
     band_since_ns: Option<u64>,
@@ -239,6 +289,10 @@ impl Scorer {
             last_estimate: None,
             last_truth: None,
             diag_counters: None,
+            last_trust: None,
+            rig_ok_ns: None,
+            rig_events: vec![],
+            isolated: vec![],
             last_level_ns: None,
             band_since_ns: None,
             settled_ns: None,
@@ -375,6 +429,10 @@ impl Scorer {
                 Ok(c) => self.diag_counters = Some(c),
                 Err(_) => self.undecodable += 1,
             },
+            DiagTrust::ID => match DiagTrust::decode(f) {
+                Ok(t) => self.on_trust(t_ns, t),
+                Err(_) => self.undecodable += 1,
+            },
             TruthLeak::ID => match TruthLeak::decode(f) {
                 Ok(t) => self.last_truth = Some(t),
                 Err(_) => self.undecodable += 1,
@@ -386,6 +444,48 @@ impl Scorer {
                 }
             }
         }
+    }
+
+    fn on_trust(&mut self, t_ns: u64, t: DiagTrust) {
+        let t_s = t_ns as f64 * 1e-9;
+        if self.rig_ok_ns.is_none() && value_label("DiagTrust", "RigCheck", t.rig_check) == "ok" {
+            self.rig_ok_ns = Some(t_ns);
+        }
+        let prev = self.last_trust;
+        for (name, now, was) in trust_flags(&t, prev.as_ref()) {
+            if now && !was {
+                self.rig_events.push(RigCheckEvent {
+                    reason: name.into(),
+                    from_s: t_s,
+                    until_s: None,
+                });
+            } else if !now
+                && was
+                && let Some(e) = self
+                    .rig_events
+                    .iter_mut()
+                    .rev()
+                    .find(|e| e.reason == name && e.until_s.is_none())
+            {
+                e.until_s = Some(t_s);
+            }
+        }
+        for (name, kind, now, was) in fault_flags(&t, prev.as_ref()) {
+            if now && !was {
+                let delay_s = self
+                    .faults
+                    .iter()
+                    .filter(|f| kind.contains(&f.kind.as_str()) && f.onset_s <= t_s)
+                    .map(|f| t_s - f.onset_s)
+                    .fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.min(d))));
+                self.isolated.push(IsolatedFaultReport {
+                    fault: name.into(),
+                    t_s,
+                    delay_s,
+                });
+            }
+        }
+        self.last_trust = Some(t);
     }
 
     /// The summary.
@@ -460,8 +560,79 @@ impl Scorer {
                 max_ms: lat.max_ns as f64 * 1e-6 / self.speed,
             },
             diag_counters,
+            rig_check: RigCheckReport {
+                state: self
+                    .last_trust
+                    .map(|t| value_label("DiagTrust", "RigCheck", t.rig_check))
+                    .unwrap_or_default(),
+                reasons: self
+                    .last_trust
+                    .map(|t| {
+                        trust_flags(&t, None)
+                            .into_iter()
+                            .filter(|(_, on, _)| *on)
+                            .map(|(n, _, _)| n.to_string())
+                            .collect()
+                    })
+                    .unwrap_or_default(),
+                events: self.rig_events.clone(),
+                ok_from_s: self.rig_ok_ns.map(|t| t as f64 * 1e-9),
+                level_noise_ratio: self.last_trust.map(|t| t.level_noise_ratio).unwrap_or(0.0),
+                flow_noise_ratio: self.last_trust.map(|t| t.flow_noise_ratio).unwrap_or(0.0),
+            },
+            isolated_faults: self.isolated.clone(),
         }
     }
+}
+
+/// The rig check's reason flags of a DiagTrust frame: (reason, set now, set before).
+fn trust_flags(t: &DiagTrust, prev: Option<&DiagTrust>) -> [(&'static str, bool, bool); 6] {
+    let f = |t: &DiagTrust| {
+        [
+            t.rig_period_mismatch,
+            t.rig_config_mismatch,
+            t.rig_model_mismatch,
+            t.rig_level_noise,
+            t.rig_flow_noise,
+            t.rig_out_of_range,
+        ]
+    };
+    let now = f(t);
+    let was = prev.map(f).unwrap_or([0; 6]);
+    let names = [
+        "period_mismatch",
+        "config_mismatch",
+        "model_mismatch",
+        "level_noise",
+        "flow_noise",
+        "out_of_range",
+    ];
+    std::array::from_fn(|i| (names[i], now[i] != 0, was[i] != 0))
+}
+
+/// The fault flags of a DiagTrust frame: (fault, the ground-truth kinds it stands for, set
+/// now, set before).
+fn fault_flags(
+    t: &DiagTrust,
+    prev: Option<&DiagTrust>,
+) -> [(&'static str, &'static [&'static str], bool, bool); 4] {
+    let f = |t: &DiagTrust| {
+        [
+            t.fault_tank_leak,
+            t.fault_pump,
+            t.fault_level_sensor,
+            t.fault_flow_sensor,
+        ]
+    };
+    let now = f(t);
+    let was = prev.map(f).unwrap_or([0; 4]);
+    const KINDS: [(&str, &[&str]); 4] = [
+        ("tank_leak", &["leak"]),
+        ("pump", &["pump"]),
+        ("level_sensor", &["level_gain", "level_bias"]),
+        ("flow_sensor", &["flow_bias"]),
+    ];
+    std::array::from_fn(|i| (KINDS[i].0, KINDS[i].1, now[i] != 0, was[i] != 0))
 }
 
 /// The label of `code` in the value table of `message.signal` of tank.dbc.

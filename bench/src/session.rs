@@ -78,6 +78,7 @@ pub fn truth_faults(s: &Scenario) -> Vec<TruthFault> {
             onset_s: f.at_s,
             magnitude: f.magnitude(),
             ramp_s: f.ramp_s,
+            until_s: f.until_s,
         })
         .collect()
 }

@@ -9,7 +9,7 @@
 //!   coefficients and pump (eqs. 1, 3, 4), with their standard errors (`[uncertainty]`);
 //! - the sensor noise (R of eq. 11) with its standard error;
 //! - theta0 of the flow model (eq. 21; orders chosen by the AIC and the pole locations, the
-//!   AIC table of the candidates) and of the stage-4 RLS;
+//!   AIC table of the candidates), which stage 4's RLS compares the pump with;
 //! - the fit report (`[fit]`: the declared tank area against the one the data give, the
 //!   leak-in-the-data check, how well the leak-free model explains the data) and the verdict;
 //! - the decision settings of the stages (`[thresholds]`, `[degrees]`).
@@ -107,8 +107,8 @@ pub struct Uncertainty {
     pub c_do_cm2: f64,
     /// Correlation of the C_db and C_do errors.
     pub c_db_c_do_corr: f64,
-    /// Relative standard error of the pump's delivered flow at the operating point (theta0
-    /// of stage 4).
+    /// Relative standard error of the flow model's steady flow at the operating command (the
+    /// pump's delivered flow stage 4 compares with; single tank: at 50 %).
     pub pump_flow_rel: f64,
     /// The leak-free inflow at the calibration setpoint, Q0 (cm^3/s), and its standard error.
     pub operating_inflow_cm3s: f64,
@@ -156,16 +156,6 @@ impl ArxModel {
         let sb: f64 = self.b.iter().sum();
         sb / (1.0 - sa)
     }
-}
-
-/// theta0 of the stage-4 RLS flow model (eq. 21, first order with an offset, as in the
-/// paper): `[a, b, c]` and the input delay in samples.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RlsTheta0 {
-    /// qi(k) = a qi(k-1) + b u(k-1-d) + c, with b and c fitted in output-error form.
-    pub flow_theta0: Vec<f64>,
-    pub flow_delay: usize,
 }
 
 /// One row of the AIC table (the best delay of each candidate order, and the selected model).
@@ -291,8 +281,6 @@ pub struct Calibration {
     pub noise: NoiseLevels,
     /// theta0 of the flow model, eq. (21): u -> Qi.
     pub flow_model: ArxModel,
-    /// theta0 of the stage-4 RLS model.
-    pub rls: RlsTheta0,
     pub thresholds: Thresholds,
     pub degrees: DegreeBounds,
     pub fit: FitReport,
@@ -442,10 +430,6 @@ impl Calibration {
                 c: 0.0,
                 sigma2: 0.09,
                 poles: vec![[(-0.2f64).exp(), 0.0], [(-0.5f64).exp(), 0.0]],
-            },
-            rls: RlsTheta0 {
-                flow_theta0: vec![0.867, 0.133, 0.0],
-                flow_delay: 10,
             },
             thresholds: default_thresholds(0.1),
             degrees: DegreeBounds {

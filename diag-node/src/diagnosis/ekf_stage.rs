@@ -4,7 +4,10 @@
 //! in cm^3/s with 95 % intervals.
 //!
 //! ## The intervals carry the calibration's uncertainty
-//! The filter's own covariance assumes the link valve's C_db is exact. It is known to its
+//! The published intervals are the filter's for a leak that stays constant (its actual error
+//! covariance with its own gains, without the random walk that lets it follow a change: see
+//! [`crate::estimation::ekf`]); the flag's lower bound uses the filter's own, wider, interval.
+//! The filter's covariances assume the link valve's C_db is exact. It is known to its
 //! standard error `SE(C_db)`: the leak-free link flow at level H1 is then off by
 //! `SE(C_db) sqrt(2g(H1 - H2))`, and the leak flow (the water tank 1 loses beyond it) by as
 //! much. That term is added in quadrature to the filter's: the published 95 % half-width is
@@ -145,13 +148,18 @@ impl EkfStage {
         let root = (2.0 * self.params.g_cm_s2 * h1).sqrt();
         // The calibration's share of the uncertainty (module docs).
         let flow_cal_se = self.cal.link_flow_se_cm3s(h1);
-        let flow_ci95 = (est.flow_ci95_cm3s.powi(2) + (Z95 * flow_cal_se).powi(2)).sqrt();
-        let area_ci95 = if root > 0.0 {
-            (est.area_ci95_cm2.powi(2) + (Z95 * flow_cal_se / root).powi(2)).sqrt()
-        } else {
-            est.area_ci95_cm2
+        let with_cal = |ci_flow: f64, ci_area: f64| {
+            let f = (ci_flow.powi(2) + (Z95 * flow_cal_se).powi(2)).sqrt();
+            let a = if root > 0.0 {
+                (ci_area.powi(2) + (Z95 * flow_cal_se / root).powi(2)).sqrt()
+            } else {
+                ci_area
+            };
+            (f, a)
         };
-        let lower = est.area_cm2 - area_ci95;
+        let (_, area_ci95_filter) = with_cal(est.flow_ci95_cm3s, est.area_ci95_cm2);
+        let (flow_ci95, area_ci95) = with_cal(est.flow_ci95_steady_cm3s, est.area_ci95_steady_cm2);
+        let lower = est.area_cm2 - area_ci95_filter;
         // The interval means something once the filter has forgotten its initial covariance.
         if lower > self.area_min_cm2 && self.samples > self.warmup {
             self.run += 1;

@@ -26,9 +26,11 @@
 //! - otherwise a significant positive `q` is a **tank leak**; a negative one (water from
 //!   nowhere) is the level sensor on a single tank, unknown on two.
 //!
-//! A class must hold for the stage-2 window plus 10 s before it is latched, so a transient
-//! inside one window cannot latch a wrong class. A level step (stage 1) marks the following
-//! window as the sensor's.
+//! A class must have been seen for the stage-2 window plus 10 s before it is latched, so a
+//! transient inside one window cannot latch a wrong class: its evidence score grows by the
+//! time between windows while the class is seen and falls twice as fast while it is not (an
+//! on/off loop hides the pump's fingerprint whenever the pump is off, without clearing it). A
+//! level step (stage 1) marks the following window as the sensor's.
 //!
 //! ## States and transitions
 //! - `Normal` -> `PossibleLeak`: stage 1 (limits) or stage 2 (slope check) raises its flag.
@@ -220,7 +222,9 @@ pub struct Fusion {
     faults: u8,
     first_other: IsolatedFault,
     degree: LeakDegree,
-    since: [f64; 4],
+    /// Evidence scores of the candidate classes, s (see the module docs).
+    score: [f64; 4],
+    last_eval_s: f64,
     detected_at_s: f64,
     last_evidence_s: f64,
     possible_clear_s: f64,
@@ -232,7 +236,7 @@ pub struct Fusion {
     out: FusionOutput,
 }
 
-// Candidate timers: indices into `Fusion::since`.
+// Candidate classes: indices into `Fusion::score`.
 const C_LEAK: usize = 0;
 const C_PUMP: usize = 1;
 const C_LEVEL: usize = 2;
@@ -249,7 +253,8 @@ impl Fusion {
             faults: 0,
             first_other: IsolatedFault::None,
             degree: LeakDegree::None,
-            since: [f64::NAN; 4],
+            score: [0.0; 4],
+            last_eval_s: f64::NAN,
             detected_at_s: f64::NAN,
             last_evidence_s: f64::NEG_INFINITY,
             possible_clear_s: 60.0,
@@ -309,8 +314,9 @@ impl Fusion {
         }
         let flow_off = kf.flow_alarm || rls.alarm;
         let flow_known = self.faults & fault_set::FLOW_SENSOR != 0;
-        let rf = rls.flow_residual_cm3s;
-        let sf = rls.flow_residual_sigma_cm3s;
+        // The flow channel over the same window as the mass balances.
+        let rf = rls.flow_residual_window_cm3s;
+        let sf = rls.flow_residual_window_sigma_cm3s;
         let mut sigma_leak = sq;
         if flow_known {
             // An isolated flow-sensor offset is removed from the balance.
@@ -392,21 +398,27 @@ impl Fusion {
             let step = t_s - self.last_level_step_s < self.step_blanking_s;
             let c = self.classify(slope, kf, rls, step);
             self.last = c;
-            let track = |since: &mut f64, on: bool| {
-                if !on {
-                    *since = f64::NAN;
-                } else if since.is_nan() {
-                    *since = t_s;
-                }
+            let dt = if self.last_eval_s.is_nan() {
+                0.0
+            } else {
+                (t_s - self.last_eval_s).clamp(0.0, 10.0)
+            };
+            self.last_eval_s = t_s;
+            let track = |score: &mut f64, on: bool| {
+                *score = if on {
+                    *score + dt
+                } else {
+                    (*score - 2.0 * dt).max(0.0)
+                };
             };
             for (slot, bit) in [
                 (C_PUMP, fault_set::PUMP),
                 (C_LEVEL, fault_set::LEVEL_SENSOR),
                 (C_FLOW, fault_set::FLOW_SENSOR),
             ] {
-                track(&mut self.since[slot], c.faults & bit != 0);
+                track(&mut self.score[slot], c.faults & bit != 0);
             }
-            track(&mut self.since[C_LEAK], c.leak);
+            track(&mut self.score[C_LEAK], c.leak);
             if c.leak && self.leak_level == 0 {
                 self.leak_level = 1;
             }
@@ -439,7 +451,7 @@ impl Fusion {
         }
         // A flow-sensor offset, once isolated, is removed from stage 5's input.
         self.inflow_offset = if self.faults & fault_set::FLOW_SENSOR != 0 {
-            rls.flow_residual_cm3s
+            rls.flow_residual_window_cm3s
         } else {
             0.0
         };
@@ -474,8 +486,8 @@ impl Fusion {
         self.out
     }
 
-    fn held_for(&self, slot: usize, t_s: f64, d: f64) -> bool {
-        !self.since[slot].is_nan() && t_s - self.since[slot] >= d
+    fn held_for(&self, slot: usize, d: f64) -> bool {
+        self.score[slot] >= d
     }
 
     /// Latch what has held long enough (module docs).
@@ -486,7 +498,7 @@ impl Fusion {
             (C_LEVEL, fault_set::LEVEL_SENSOR, IsolatedFault::LevelSensor),
             (C_FLOW, fault_set::FLOW_SENSOR, IsolatedFault::FlowSensor),
         ] {
-            if self.faults & bit == 0 && self.held_for(slot, t_s, persist) {
+            if self.faults & bit == 0 && self.held_for(slot, persist) {
                 self.faults |= bit;
                 if self.first_other == IsolatedFault::None {
                     self.first_other = code;
@@ -494,12 +506,12 @@ impl Fusion {
             }
         }
         let sensor_fault = self.faults & (fault_set::LEVEL_SENSOR | fault_set::FLOW_SENSOR) != 0;
-        let leak_now = !self.since[C_LEAK].is_nan();
+        let leak_now = self.last.leak;
         if self.leak_level < 2 && leak_now {
             let confirmed = flags.kalman_lrt
                 || flags.cusum
                 || ekf.alarm
-                || (sensor_fault && self.held_for(C_LEAK, t_s, persist));
+                || (sensor_fault && self.held_for(C_LEAK, persist));
             if confirmed {
                 self.leak_level = 2;
                 self.detected_at_s = t_s;
@@ -512,7 +524,7 @@ impl Fusion {
             } else {
                 ekf.alarm
             };
-            if self.held_for(C_LEAK, t_s, persist) && sized {
+            if self.held_for(C_LEAK, persist) && sized {
                 self.leak_level = 3;
                 self.faults |= fault_set::TANK_LEAK;
             }
@@ -557,6 +569,8 @@ mod tests {
             alarm: e.flow_alarm,
             flow_residual_cm3s: e.rf,
             flow_residual_sigma_cm3s: 0.05,
+            flow_residual_window_cm3s: e.rf,
+            flow_residual_window_sigma_cm3s: 0.05,
             ..RlsOutput::default()
         };
         let ekf = EkfOutput {

@@ -165,7 +165,6 @@ struct ModelStages {
     kalman: kalman_stage::KalmanStage,
     rls: rls_stage::RlsStage,
     ekf: ekf_stage::EkfStage,
-    flow_sim: noise::FlowModelSim,
 }
 
 /// The whole pipeline.
@@ -201,13 +200,11 @@ impl Diagnosis {
         let stages = if refused {
             None
         } else {
-            let m = &cal.flow_model;
             Some(ModelStages {
                 slope: slope::SlopeCheck::new(cal, period_s, ctrl.setpoint_cm),
                 kalman: kalman_stage::KalmanStage::new(cal, ctrl, period_s)?,
                 rls: rls_stage::RlsStage::new(cal, period_s)?,
                 ekf: ekf_stage::EkfStage::new(cal, period_s)?,
-                flow_sim: noise::FlowModelSim::new(&m.a, &m.b, m.c, m.d),
             })
         };
         let same_setpoint = (ctrl.setpoint_cm - cal.setpoint_cm).abs() < 1e-6;
@@ -288,13 +285,9 @@ impl Diagnosis {
                 };
                 return &self.report;
             }
-            Some(st) => {
-                st.rls.observe_input(s.u_pct);
-                st.flow_sim.step(s.u_pct)
-            }
+            Some(st) => st.rls.observe_input(s.u_pct),
         };
-        self.rig
-            .observe_noise(s.h1_cm, s.h2_cm, s.qi_cm3s.map(|q| q - q_model));
+        self.rig.observe_noise(s.h1_cm, s.h2_cm, s.qi_cm3s, q_model);
         self.follow_noise();
         let armed = self.arm.update(s);
         let Some(st) = self.stages.as_mut().filter(|_| armed) else {

@@ -3,19 +3,28 @@
 //!
 //! The noise of a signal is taken from its second differences: for white noise of standard
 //! deviation s on a smooth signal, `y(k) - 2 y(k-1) + y(k-2)` has standard deviation
-//! `sqrt(6) s`. Per block of [`BLOCK`] samples the standard deviation is estimated robustly,
-//! `1.4826 MAD / sqrt(6)` (the pump's switching and a level step are single outliers the
-//! median ignores), and the blocks are combined:
+//! `sqrt(6) s`. Per block of [`BLOCK`] samples the standard deviation is estimated robustly:
+//! the [`TRIM`] smallest and largest second differences of the block are dropped (the pump's
+//! switching and a level step are single outliers) and the standard deviation of the rest is
+//! divided by that of a normal variable trimmed the same way, then by `sqrt(6)`. (A median
+//! absolute deviation would be as robust, but on a quantised sensor it moves in steps of
+//! half a quantum and missed its own standard error; the trimmed standard deviation is
+//! continuous in the data.) The blocks are combined:
 //! - the calibration takes the mean of all blocks and its standard error from their spread
 //!   ([`NoiseEstimator::mean`], [`NoiseEstimator::standard_error`]);
 //! - the running check takes the median of the last [`RECENT`] blocks
 //!   ([`NoiseEstimator::recent`]).
 //!
 //! The level is smooth at the sample scale (tank time constants of tens of seconds), so its
-//! second differences are noise. The measured inflow is not: the pump answers the command
-//! within a fraction of a second. The flow noise is therefore measured on the residual of the
-//! calibrated flow model simulated from the command (`Qi - Qi_model(u)`), which removes the
-//! pump's own response under any controller.
+//! second differences are noise, except while the pump's flow changes (the level's curvature
+//! is then `T dQ/A1` per sample). The measured inflow is not smooth: the pump answers the
+//! command within a fraction of a second. The flow noise is therefore measured on the
+//! residual of the calibrated flow model simulated from the command (`Qi - Qi_model(u)`),
+//! which removes the pump's own response under any controller. [`NoiseMeter`] does both the
+//! same way for the calibration and the rig check, and leaves out the second differences
+//! where the model's own motion is not negligible (more than a quarter of the noise: the
+//! level's curvature from the modelled flow, or the modelled flow's curvature, where a small
+//! error of the pump model would show as noise).
 //!
 //! Memory is fixed: one block of samples and [`RECENT`] block values.
 
@@ -24,8 +33,8 @@ pub const BLOCK: usize = 256;
 /// Blocks of the running estimate.
 pub const RECENT: usize = 8;
 
-/// 1 / Phi^-1(3/4): the MAD of a normal variable times this is its standard deviation.
-const MAD_TO_SIGMA: f64 = 1.482_602_218_505_602;
+/// Second differences dropped at each end of a block (2.3 %).
+pub const TRIM: usize = 6;
 
 /// Streaming robust noise estimate of one signal.
 #[derive(Clone, Debug)]
@@ -70,11 +79,16 @@ impl NoiseEstimator {
 
     /// Add one sample (non-finite values break the history).
     pub fn push(&mut self, y: f64) {
+        self.push_masked(y, true);
+    }
+
+    /// Add one sample; its second difference counts only when `use_difference`.
+    pub fn push_masked(&mut self, y: f64, use_difference: bool) {
         if !y.is_finite() {
             self.break_history();
             return;
         }
-        if self.have >= 2 {
+        if self.have >= 2 && use_difference {
             let d2 = y - 2.0 * self.prev[1] + self.prev[0];
             self.buf.push(d2);
             if self.buf.len() == BLOCK {
@@ -86,13 +100,13 @@ impl NoiseEstimator {
     }
 
     fn close_block(&mut self) {
-        let med = median_in_place(&mut self.buf);
-        for v in self.buf.iter_mut() {
-            *v = (*v - med).abs();
-        }
-        let mad = median_in_place(&mut self.buf);
+        self.buf.sort_unstable_by(f64::total_cmp);
+        let kept = &self.buf[TRIM..self.buf.len() - TRIM];
+        let n = kept.len() as f64;
+        let mean = kept.iter().sum::<f64>() / n;
+        let var = kept.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
         self.buf.clear();
-        let s = MAD_TO_SIGMA * mad / 6f64.sqrt();
+        let s = (var / trimmed_normal_variance()).sqrt() / 6f64.sqrt();
         self.recent[self.recent_head] = s;
         self.recent_head = (self.recent_head + 1) % RECENT;
         self.recent_n = (self.recent_n + 1).min(RECENT);
@@ -136,11 +150,135 @@ impl NoiseEstimator {
         v[..n].copy_from_slice(&self.recent[..n]);
         median_in_place(&mut v[..n])
     }
+}
 
-    /// True once [`RECENT`] blocks have been seen (the running estimate is settled).
-    pub fn recent_full(&self) -> bool {
-        self.recent_n == RECENT
+/// Samples of the model's output the masks look at (two either side of the difference).
+const MASK_SPAN: usize = 6;
+
+/// The noise of a rig's sensors, measured the same way in the calibration and in the rig
+/// check (module docs): H1 and H2 pooled, and the flow model's residual.
+#[derive(Clone, Debug)]
+pub struct NoiseMeter {
+    level1: NoiseEstimator,
+    level2: NoiseEstimator,
+    flow: NoiseEstimator,
+    /// The model's last outputs, oldest first.
+    q_model: [f64; MASK_SPAN],
+    have: usize,
+    /// Largest model flow change per sample (cm^3/s) whose level curvature is negligible.
+    level_dq_max: f64,
+    /// Largest model flow curvature (cm^3/s per sample^2) that is negligible.
+    flow_d2_max: f64,
+    single_tank: bool,
+}
+
+impl NoiseMeter {
+    /// For a rig with tank 1's area `area1_cm2` sampled every `period_s`, whose noise is
+    /// about `level_sigma_cm` and `flow_sigma_cm3s` (the negligible model motion is a quarter
+    /// of it).
+    pub fn new(
+        level_sigma_cm: f64,
+        flow_sigma_cm3s: f64,
+        area1_cm2: f64,
+        period_s: f64,
+        single_tank: bool,
+    ) -> Self {
+        NoiseMeter {
+            level1: NoiseEstimator::new(),
+            level2: NoiseEstimator::new(),
+            flow: NoiseEstimator::new(),
+            q_model: [0.0; MASK_SPAN],
+            have: 0,
+            level_dq_max: 0.25 * level_sigma_cm * area1_cm2 / period_s,
+            flow_d2_max: 0.25 * flow_sigma_cm3s,
+            single_tank,
+        }
     }
+
+    /// One sample: the levels, the measured inflow (None: missing) and the flow model's
+    /// output for this sample.
+    pub fn push(&mut self, h1_cm: f64, h2_cm: Option<f64>, qi_cm3s: Option<f64>, q_model: f64) {
+        self.q_model.rotate_left(1);
+        self.q_model[MASK_SPAN - 1] = q_model;
+        self.have = (self.have + 1).min(MASK_SPAN);
+        let (level_ok, flow_ok) = if self.have < MASK_SPAN {
+            (false, false)
+        } else {
+            // A model a sample early or late still masks its own motion: the level's test
+            // looks at every flow change of the span, the flow's at every curvature.
+            let q = &self.q_model;
+            (
+                q.windows(2)
+                    .all(|w| (w[1] - w[0]).abs() <= self.level_dq_max),
+                q.windows(3)
+                    .all(|w| (w[2] - 2.0 * w[1] + w[0]).abs() <= self.flow_d2_max),
+            )
+        };
+        self.level1.push_masked(h1_cm, level_ok);
+        match h2_cm {
+            Some(h) if !self.single_tank => self.level2.push_masked(h, level_ok),
+            _ => self.level2.break_history(),
+        }
+        match qi_cm3s {
+            Some(q) => self.flow.push_masked(q - q_model, flow_ok),
+            None => self.flow.break_history(),
+        }
+    }
+
+    /// A break in the data.
+    pub fn break_history(&mut self) {
+        self.level1.break_history();
+        self.level2.break_history();
+        self.flow.break_history();
+        self.have = 0;
+    }
+
+    fn pooled(&self, l1: f64, l2: f64) -> f64 {
+        if self.single_tank || self.level2.blocks() == 0 {
+            l1
+        } else {
+            ((l1 * l1 + l2 * l2) / 2.0).sqrt()
+        }
+    }
+
+    /// Level noise over everything seen: (mean, standard error), cm.
+    pub fn level(&self) -> (f64, f64) {
+        let (m1, s1) = (self.level1.mean(), self.level1.standard_error());
+        if self.single_tank || self.level2.blocks() < 2 {
+            return (m1, s1);
+        }
+        let (m2, s2) = (self.level2.mean(), self.level2.standard_error());
+        (self.pooled(m1, m2), 0.5 * s1.hypot(s2))
+    }
+
+    /// Flow noise over everything seen: (mean, standard error), cm^3/s.
+    pub fn flow(&self) -> (f64, f64) {
+        (self.flow.mean(), self.flow.standard_error())
+    }
+
+    /// The recent noise levels once `min_blocks` blocks are measured: (level cm, flow
+    /// cm^3/s).
+    pub fn recent(&self, min_blocks: u64) -> (Option<f64>, Option<f64>) {
+        let level = (self.level1.blocks() >= min_blocks).then(|| {
+            let l2 = if self.level2.blocks() >= min_blocks {
+                self.level2.recent()
+            } else {
+                self.level1.recent()
+            };
+            self.pooled(self.level1.recent(), l2)
+        });
+        let flow = (self.flow.blocks() >= min_blocks).then(|| self.flow.recent());
+        (level, flow)
+    }
+}
+
+/// The variance of a standard normal variable with [`TRIM`] of [`BLOCK`] values dropped at
+/// each end: `1 - 2 c phi(c) / (1 - 2 alpha)`, `c = Phi^-1(1 - alpha)`, `alpha = TRIM / BLOCK`.
+fn trimmed_normal_variance() -> f64 {
+    let alpha = TRIM as f64 / BLOCK as f64;
+    let c = crate::estimation::detect::inverse_normal_cdf(1.0 - alpha);
+    let phi = (-0.5 * c * c).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    1.0 - 2.0 * c * phi / (1.0 - 2.0 * alpha)
 }
 
 /// Median of a slice, reordering it (mean of the middle two for an even length).

@@ -11,7 +11,8 @@
 //! - **config_mismatch**: the node's tank configuration (two-tank / single-tank) is not the
 //!   calibration's, or a signal the calibrated configuration needs is not bound (Qi always; H2
 //!   on two tanks). Refused the same way.
-//! - **out_of_range**: the setpoint lies outside the level range the calibration covered.
+//! - **out_of_range**: the setpoint lies outside the level range the calibration covered (two
+//!   tanks: the discharge coefficients were measured there; the single tank's model has none).
 //!
 //! ## While running ([`RigCheck::update`], once per stage-2 window evaluation)
 //! - **model_mismatch** (baseline): over the first `baseline_s` after stage 2 has a full
@@ -29,7 +30,7 @@
 //!   leak's, not the range's). Follows the present, with the same widening as hysteresis.
 
 use super::Calibration;
-use super::noise::NoiseEstimator;
+use super::noise::NoiseMeter;
 use super::slope::SlopeOutput;
 
 /// The rig check's state (DBC `DiagTrust.RigCheck`).
@@ -111,9 +112,7 @@ pub struct RigCheck {
     sum_eps1: f64,
     sum_eps2: f64,
     single_tank: bool,
-    level: NoiseEstimator,
-    level2: NoiseEstimator,
-    flow: NoiseEstimator,
+    noise: NoiseMeter,
     out: RigCheckOutput,
     sticky: u8,
 }
@@ -140,7 +139,9 @@ impl RigCheck {
         let range = cal.data.h1_range_cm;
         let margin = (0.1 * cal.setpoint_cm).max(2.0);
         let mut reasons = sticky;
-        if node.setpoint_cm < range[0] - margin || node.setpoint_cm > range[1] + margin {
+        if !cal.rig.single_tank
+            && (node.setpoint_cm < range[0] - margin || node.setpoint_cm > range[1] + margin)
+        {
             reasons |= reason::OUT_OF_RANGE;
         }
         let refused_now = sticky & (reason::PERIOD | reason::CONFIG) != 0;
@@ -160,9 +161,13 @@ impl RigCheck {
             sum_eps1: 0.0,
             sum_eps2: 0.0,
             single_tank: cal.rig.single_tank,
-            level: NoiseEstimator::new(),
-            level2: NoiseEstimator::new(),
-            flow: NoiseEstimator::new(),
+            noise: NoiseMeter::new(
+                cal.noise.level_sigma_cm,
+                cal.noise.flow_sigma_cm3s,
+                cal.rig.area1_cm2,
+                cal.period_s,
+                cal.rig.single_tank,
+            ),
             out: RigCheckOutput {
                 state: if refused_now {
                     RigCheckState::Refused
@@ -184,41 +189,27 @@ impl RigCheck {
         &self.out
     }
 
-    /// Every sample: the noise estimators (H1, H2 and the flow model's residual).
-    pub fn observe_noise(&mut self, h1_cm: f64, h2_cm: Option<f64>, flow_residual: Option<f64>) {
-        self.level.push(h1_cm);
-        match h2_cm {
-            Some(h) if !self.single_tank => self.level2.push(h),
-            _ => self.level2.break_history(),
-        }
-        match flow_residual {
-            Some(r) => self.flow.push(r),
-            None => self.flow.break_history(),
-        }
+    /// Every sample: the noise meter (H1, H2, and Qi against the flow model's output).
+    pub fn observe_noise(
+        &mut self,
+        h1_cm: f64,
+        h2_cm: Option<f64>,
+        qi_cm3s: Option<f64>,
+        q_model: f64,
+    ) {
+        self.noise.push(h1_cm, h2_cm, qi_cm3s, q_model);
     }
 
     /// The running noise levels once [`super::noise::RECENT`] blocks are measured (the rig
     /// check's flags): (level cm, flow cm^3/s).
     pub fn measured_noise(&self) -> (Option<f64>, Option<f64>) {
-        self.measured_noise_early(super::noise::RECENT as u64)
+        self.noise.recent(super::noise::RECENT as u64)
     }
 
     /// The running noise levels once `min_blocks` blocks are measured (the thresholds follow
     /// them earlier than the flags do).
     pub fn measured_noise_early(&self, min_blocks: u64) -> (Option<f64>, Option<f64>) {
-        let ready = |e: &NoiseEstimator| e.blocks() >= min_blocks;
-        let level = if ready(&self.level) {
-            let l1 = self.level.recent();
-            Some(if ready(&self.level2) {
-                ((l1 * l1 + self.level2.recent().powi(2)) / 2.0).sqrt()
-            } else {
-                l1
-            })
-        } else {
-            None
-        };
-        let flow = ready(&self.flow).then(|| self.flow.recent());
-        (level, flow)
+        self.noise.recent(min_blocks)
     }
 
     /// One stage-2 window evaluation (armed). `evidence`: a stage currently reports a fault
@@ -247,8 +238,9 @@ impl RigCheck {
         let mut fr = self.out.flow_noise_ratio;
         noise_flag(reason::LEVEL_NOISE, level, self.cal_level, &mut lr);
         noise_flag(reason::FLOW_NOISE, flow, self.cal_flow, &mut fr);
-        // Operating range, when the mass balance shows nothing.
-        if slope.valid {
+        // Operating range, when the mass balance shows nothing (the single tank has no
+        // level-dependent coefficient: its model holds at any level).
+        if !self.single_tank && slope.valid {
             let h = slope.h1_mean_cm;
             let outside = h < self.range[0] - self.margin || h > self.range[1] + self.margin;
             let well_inside =
@@ -257,7 +249,7 @@ impl RigCheck {
             if !evidence && (outside || (was && !well_inside)) {
                 reasons |= reason::OUT_OF_RANGE;
             }
-        } else {
+        } else if !self.single_tank {
             reasons |= prev & reason::OUT_OF_RANGE;
         }
         // Baseline: the mass balances must be zero when the diagnosis starts.
@@ -414,7 +406,7 @@ mod tests {
             let h = 30.0 + 3.0 * cal.noise.level_sigma_cm * gauss();
             let h2 = 15.0 + 3.0 * cal.noise.level_sigma_cm * gauss();
             let f = cal.noise.flow_sigma_cm3s * gauss();
-            rc.observe_noise(h, Some(h2), Some(f));
+            rc.observe_noise(h, Some(h2), Some(f), 0.0);
         }
         let out = rc.update(&window(0.0, 0.0, 30.0), false);
         assert!(out.reasons & reason::LEVEL_NOISE != 0, "{out:?}");
@@ -424,7 +416,7 @@ mod tests {
         for _ in 0..blocks {
             let h = 30.0 + cal.noise.level_sigma_cm * gauss();
             let h2 = 15.0 + cal.noise.level_sigma_cm * gauss();
-            rc.observe_noise(h, Some(h2), Some(cal.noise.flow_sigma_cm3s * gauss()));
+            rc.observe_noise(h, Some(h2), Some(cal.noise.flow_sigma_cm3s * gauss()), 0.0);
         }
         let out = rc.update(&window(0.0, 0.0, 30.0), false);
         assert!(out.reasons & reason::LEVEL_NOISE == 0, "{out:?}");

@@ -3,22 +3,28 @@
 //! theta0 is the diagnostic picture of the pump and the flow sensor (Section V).
 //!
 //! ## Flow model (eq. 21): the pump's fingerprint
-//! `qi(k) = a_q qi(k-1) + b_q u(k-1-d) + c_q`. Regressing on the *measured* qi(k-1) biases the
-//! estimate in closed loop: at a steady setpoint Qi varies by less than its sensor noise, and
-//! a noisy regressor attenuates a_q (errors in variables), which moves the DC gain. So the
-//! pole a_q stays at its calibrated value and the RLS estimates `theta = [b_q, c_q]` on the
-//! noise-free filtered input `x(k) = a_q x(k-1) + u(k-1-d)`: `qi(k) = b_q x(k) + c_q`. The
-//! flow the pump delivers at the present operating point, `b_q x + c_q`, against theta0's is
-//! the pump's health: a degraded pump or a flow-sensor fault moves it, a tank leak does not
-//! (the pump does not know about the tank). Along the steady operating point b_q and c_q drift
-//! along a line while that combination stays pinned (the excitation problem); the decision
-//! uses only the pinned combination, with its standard deviation from P, so poor excitation
-//! cannot raise a false alarm. The flag `rls` rises when the delivered flow differs from
-//! theta0's by more than `rls_gain_change` (relative) and 4 sigma, for 10 s.
+//! The calibration's flow model (eq. 21, the orders and delay the AIC chose) simulated from the
+//! command, noise-free, is what a healthy pump delivers: `q_m(k)`. The RLS estimates
+//! `theta = [g, c]` in `qi(k) = g q_m(k) + c` (eqs. 22-25, regressor `[q_m(k), 1]`), whose
+//! theta0 is `[1, 0]` by construction: `theta_hat - theta0` is the pump's (or the flow
+//! sensor's) departure from its calibration. Regressing on the model's noise-free output, not
+//! the measured `qi(k-1)`, keeps the estimate free of the errors-in-variables bias a noisy
+//! regressor brings in closed loop, and the calibrated model carries the pump's dynamics and
+//! delay exactly as identified (a first-order theta0 fitted on an on/off run extrapolates
+//! badly to a small command). The flow the pump delivers at the present operating point,
+//! `g q_m + c`, against `q_m` is the pump's health: a degraded pump or a flow-sensor fault
+//! moves it, a tank leak does not (the pump does not know about the tank). At a steady
+//! setpoint g and c drift along a line while that combination stays pinned (the excitation
+//! problem); the decision uses only the pinned combination, with its standard deviation from
+//! P, so poor excitation cannot raise a false alarm. The flag `rls` rises when the delivered
+//! flow differs from the model's by more than `rls_gain_change` (relative) and 4 sigma for
+//! 10 s, and falls after 10 s within them; samples with the pump nearly idle (an on/off loop's
+//! off phase, the single tank at rest) say nothing about its gain and leave the flag as it is.
 //!
-//! The flag's threshold carries the calibration's uncertainty: theta0's delivered flow is
-//! known to `uncertainty.pump_flow_rel` (relative standard error), so the change must also
-//! exceed `calibration_k` times that.
+//! The flag's threshold carries the calibration's uncertainty: the model's delivered flow is
+//! known to `uncertainty.pump_flow_rel` (relative standard error at the operating point), so
+//! the change must also exceed `calibration_k` times that, in cm^3/s at the calibration's
+//! operating flow (an absolute floor: at a small command a small offset is a large ratio).
 //!
 //! ## Why no height model here
 //! Eq. (20)'s height model `h1(k) = a h1(k-1) + b u(k-d) + c` is not identified at a steady
@@ -30,6 +36,7 @@
 //! The estimator is Bierman UD factorised with a trace bound (P stays symmetric positive
 //! definite; see [`crate::estimation::rls`]).
 
+use super::noise::FlowModelSim;
 use super::{Calibration, DiagnosisError, Sample};
 use crate::estimation::rls::Rls;
 
@@ -38,15 +45,19 @@ use crate::estimation::rls::Rls;
 pub struct RlsOutput {
     pub alarm: bool,
     pub armed: bool,
-    /// Flow the pump delivers at the present operating point over theta0's.
+    /// Flow the pump delivers at the present operating point over the calibrated model's.
     pub pump_gain_ratio: f64,
     /// Its standard deviation (estimation and calibration).
     pub pump_gain_sigma: f64,
-    /// Measured inflow minus theta0's flow at the present operating point, cm^3/s: the flow
-    /// channel's residual (a pump delivering less, or a flow sensor reading high).
+    /// Measured inflow minus the calibrated model's at the present operating point, cm^3/s:
+    /// the flow channel's residual (a pump delivering less, or a flow sensor reading high).
     pub flow_residual_cm3s: f64,
     /// Its standard deviation, cm^3/s.
     pub flow_residual_sigma_cm3s: f64,
+    /// The same over the stage-2 window (the model's flow averaged over the window, where
+    /// the fusion compares it with the mass balances: an on/off pump switches inside it).
+    pub flow_residual_window_cm3s: f64,
+    pub flow_residual_window_sigma_cm3s: f64,
 }
 
 impl Default for RlsOutput {
@@ -58,6 +69,8 @@ impl Default for RlsOutput {
             pump_gain_sigma: 0.0,
             flow_residual_cm3s: 0.0,
             flow_residual_sigma_cm3s: 0.0,
+            flow_residual_window_cm3s: 0.0,
+            flow_residual_window_sigma_cm3s: 0.0,
         }
     }
 }
@@ -65,18 +78,21 @@ impl Default for RlsOutput {
 /// Stage 4.
 pub struct RlsStage {
     flow: Rls<2>,
-    a_q: f64,
-    flow_theta0: [f64; 2],
-    d_flow: usize,
-    u_hist: Vec<f64>,
-    head: usize,
-    x_filt: f64,
+    sim: FlowModelSim,
+    q_model: f64,
+    /// The model's flow over the last stage-2 window (ring) and its sum.
+    q_window: Vec<f64>,
+    q_head: usize,
+    q_sum: f64,
     gain_change: f64,
     cal_rel: f64,
+    cal_abs: f64,
     cal_k: f64,
     warmup: u32,
     since_arm: u32,
     off_since: u32,
+    on_since: u32,
+    alarm: bool,
     persist: u32,
     lambda: f64,
     err_var: f64,
@@ -85,47 +101,33 @@ pub struct RlsStage {
 }
 
 impl RlsStage {
-    /// Build the estimator from theta0 of the calibration.
+    /// Build the estimator on the calibration's flow model.
     pub fn new(cal: &Calibration, period_s: f64) -> Result<Self, DiagnosisError> {
         let t = &cal.thresholds;
-        let f0 = &cal.rls.flow_theta0;
-        if f0.len() != 3 || f0.iter().any(|x| !x.is_finite()) {
-            return Err(DiagnosisError::Design {
-                stage: "4 (RLS)",
-                reason: format!("rls.flow_theta0 needs 3 finite values [a, b, c], got {f0:?}"),
-            });
-        }
-        if f0[0].abs() >= 1.0 {
-            return Err(DiagnosisError::Design {
-                stage: "4 (RLS)",
-                reason: format!(
-                    "rls.flow_theta0 pole a = {} must be inside the unit circle",
-                    f0[0]
-                ),
-            });
-        }
         let err = |e: crate::estimation::rls::RlsError| DiagnosisError::Design {
             stage: "4 (RLS)",
             reason: e.to_string(),
         };
-        let flow_theta0 = [f0[1], f0[2]];
+        let m = &cal.flow_model;
         let flow =
-            Rls::new(flow_theta0, [1e-4, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
-        let d_flow = cal.rls.flow_delay;
+            Rls::new([1.0, 0.0], [1e-4, 1e-2], t.rls_lambda, t.rls_trace_max).map_err(err)?;
+        let q_op = cal.reference_inflow_cm3s(cal.setpoint_cm);
         Ok(RlsStage {
             flow,
-            a_q: f0[0],
-            flow_theta0,
-            d_flow,
-            u_hist: vec![0.0; d_flow + 2],
-            head: 0,
-            x_filt: 0.0,
+            sim: FlowModelSim::new(&m.a, &m.b, m.c, m.d),
+            q_model: 0.0,
+            q_window: vec![f64::NAN; ((t.slope_window_s / period_s).round() as usize).max(8)],
+            q_head: 0,
+            q_sum: 0.0,
             gain_change: t.rls_gain_change,
             cal_rel: cal.uncertainty.pump_flow_rel,
+            cal_abs: cal.uncertainty.pump_flow_rel * q_op,
             cal_k: t.calibration_k,
             warmup: (120.0 / period_s) as u32,
             since_arm: 0,
             off_since: 0,
+            on_since: 0,
+            alarm: false,
             persist: (10.0 / period_s) as u32,
             lambda: t.rls_lambda,
             err_var: cal.noise.flow_sigma_cm3s.powi(2),
@@ -134,20 +136,32 @@ impl RlsStage {
         })
     }
 
-    /// u(k - lag) from the input history (lag 0 = the newest).
-    fn u_lag(&self, lag: usize) -> f64 {
-        let n = self.u_hist.len();
-        self.u_hist[(self.head + n - 1 - lag.min(n - 1)) % n]
+    /// Every sample, armed or not: the flow model's output for the command just sent (its
+    /// delay line is then right from the first armed sample). Returns it.
+    pub fn observe_input(&mut self, u_pct: f64) -> f64 {
+        self.q_model = self.sim.step(u_pct);
+        let old = std::mem::replace(&mut self.q_window[self.q_head], self.q_model);
+        self.q_head = (self.q_head + 1) % self.q_window.len();
+        if old.is_nan() {
+            self.q_sum += self.q_model;
+        } else {
+            self.q_sum += self.q_model - old;
+        }
+        // Re-sum once per window against rounding drift.
+        if self.q_head == 0 {
+            self.q_sum = self.q_window.iter().filter(|v| !v.is_nan()).sum();
+        }
+        self.q_model
     }
 
-    /// Every sample, armed or not: the input history and the filtered input, so the delayed
-    /// regressors are right from the first armed sample.
-    pub fn observe_input(&mut self, u_pct: f64) {
-        let n = self.u_hist.len();
-        self.u_hist[self.head] = u_pct;
-        self.head = (self.head + 1) % n;
-        // u(k-1-d) is lag d+1 once u(k) is in the history.
-        self.x_filt = self.a_q * self.x_filt + self.u_lag(self.d_flow + 1);
+    /// The model's mean flow over the window.
+    fn q_window_mean(&self) -> f64 {
+        let n = self.q_window.iter().filter(|v| !v.is_nan()).count();
+        if n == 0 {
+            self.q_model
+        } else {
+            self.q_sum / n as f64
+        }
     }
 
     /// One sample (called once the diagnosis is armed, after [`RlsStage::observe_input`]).
@@ -155,8 +169,8 @@ impl RlsStage {
         let Some(qi) = s.qi_cm3s else {
             return self.out;
         };
-        let x = self.x_filt;
-        let e = self.flow.update(&[x, 1.0], qi);
+        let q_ref = self.q_model;
+        let e = self.flow.update(&[q_ref, 1.0], qi);
         if e.is_finite() {
             // Prediction-error variance with the estimator's memory.
             self.err_var = self.lambda * self.err_var + (1.0 - self.lambda) * e * e;
@@ -164,12 +178,12 @@ impl RlsStage {
         self.since_arm = self.since_arm.saturating_add(1);
         let th = self.flow.theta();
         let p = self.flow.covariance();
-        let q_now = th[0] * x + th[1];
-        let q_ref = self.flow_theta0[0] * x + self.flow_theta0[1];
-        // Standard deviation of b x + c: sigma_e^2 [x 1] P [x 1]', and theta0's own.
-        let var_q = self.err_var * (x * x * p[(0, 0)] + 2.0 * x * p[(0, 1)] + p[(1, 1)]);
+        let q_now = th[0] * q_ref + th[1];
+        // Standard deviation of g q + c: sigma_e^2 [q 1] P [q 1]', and the model's own.
+        let var_q =
+            self.err_var * (q_ref * q_ref * p[(0, 0)] + 2.0 * q_ref * p[(0, 1)] + p[(1, 1)]);
         let sigma_q = var_q.max(0.0).sqrt();
-        let sigma_cal = self.cal_rel * q_ref.abs();
+        let sigma_cal = (self.cal_rel * q_ref.abs()).max(self.cal_abs);
         let ratio = if q_ref.abs() > 1e-6 {
             q_now / q_ref
         } else {
@@ -180,25 +194,39 @@ impl RlsStage {
         } else {
             0.0
         };
-        // With the pump nearly idle (single tank at rest) the flow says nothing about its gain.
-        let dev = (ratio - 1.0).abs();
-        let off_now = self.since_arm > self.warmup
-            && ratio.is_finite()
-            && q_ref.abs() > self.q_min
-            && dev > self.gain_change + self.cal_k * self.cal_rel
-            && dev > 4.0 * (sigma_q / q_ref.abs()) + self.cal_k * self.cal_rel;
-        if off_now {
-            self.off_since += 1;
-        } else {
-            self.off_since = 0;
+        // With the pump nearly idle the flow says nothing about its gain: no change either way.
+        let informative =
+            self.since_arm > self.warmup && ratio.is_finite() && q_ref.abs() > self.q_min;
+        if informative {
+            let dev = (q_now - q_ref).abs();
+            let allowed = self.cal_k * sigma_cal;
+            let off_now =
+                dev > self.gain_change * q_ref.abs() + allowed && dev > 4.0 * sigma_q + allowed;
+            if off_now {
+                self.off_since += 1;
+                self.on_since = 0;
+            } else {
+                self.on_since += 1;
+                self.off_since = 0;
+            }
+            if self.off_since >= self.persist {
+                self.alarm = true;
+            } else if self.on_since >= self.persist {
+                self.alarm = false;
+            }
         }
+        let qw = self.q_window_mean();
+        let var_w = self.err_var * (qw * qw * p[(0, 0)] + 2.0 * qw * p[(0, 1)] + p[(1, 1)]);
+        let sigma_cal_w = (self.cal_rel * qw.abs()).max(self.cal_abs);
         self.out = RlsOutput {
-            alarm: self.off_since >= self.persist,
+            alarm: self.alarm,
             armed: true,
             pump_gain_ratio: ratio,
             pump_gain_sigma: sigma_ratio,
             flow_residual_cm3s: q_now - q_ref,
             flow_residual_sigma_cm3s: sigma_q.hypot(sigma_cal),
+            flow_residual_window_cm3s: (th[0] - 1.0) * qw + th[1],
+            flow_residual_window_sigma_cm3s: var_w.max(0.0).sqrt().hypot(sigma_cal_w),
         };
         self.out
     }

@@ -7,7 +7,10 @@
 //! c]` (c only when the constant is fitted).
 //!
 //! Fitting: batch least squares through the normal equations, columns equilibrated, solved by
-//! SVD with a rank check. For a grid of candidates all fits use the same samples
+//! SVD (with a bounded number of iterations: nalgebra's SVD can loop on degenerate input)
+//! with a rank check. The normal equations of every candidate come from one set of lagged
+//! second moments ([`ArxMoments`]) accumulated sample by sample, so the memory does not grow
+//! with the record. For a grid of candidates all fits use the same samples
 //! `k ∈ [k_start, N)`, `k_start = max(na_max, d_max + nb_max - 1)`, so their criteria compare.
 //!
 //! Criterion (the variant used): `AIC = N ln(σ²) + 2 p`, with N the number of fitted samples,
@@ -201,6 +204,42 @@ impl ArxMoments {
     /// Samples accumulated (those with a full history).
     pub fn samples(&self) -> usize {
         self.n
+    }
+
+    /// The sums accumulated since the last call, as moments of their own (same layout and
+    /// centring, no history), leaving this accumulator's sums at zero and its history intact:
+    /// contiguous chunks of one record, whose moments add up to the record's
+    /// ([`ArxMoments::add`]), e.g. for a jackknife over chunks.
+    pub fn take_sums(&mut self) -> ArxMoments {
+        let mut chunk = ArxMoments {
+            y_hist: vec![0.0; self.y_hist.len()],
+            u_hist: vec![0.0; self.u_hist.len()],
+            filled: 0,
+            z: vec![0.0; self.dim],
+            m: vec![0.0; self.dim * self.dim],
+            n: 0,
+            ..self.clone()
+        };
+        std::mem::swap(&mut chunk.m, &mut self.m);
+        std::mem::swap(&mut chunk.n, &mut self.n);
+        chunk
+    }
+
+    /// Add (`sign` = 1) or remove (`sign` = -1) the sums of `other` (same layout and centring:
+    /// chunks of one accumulator, [`ArxMoments::take_sums`]).
+    pub fn add(&mut self, other: &ArxMoments, sign: f64) {
+        debug_assert_eq!(self.dim, other.dim);
+        for (a, b) in self.m.iter_mut().zip(&other.m) {
+            *a += sign * b;
+        }
+        self.n = if sign >= 0.0 {
+            self.n + other.n
+        } else {
+            self.n.saturating_sub(other.n)
+        };
+        if self.origin.is_none() {
+            self.origin = other.origin;
+        }
     }
 
     /// A break in the data (a gap, a restart): no regressor reaches across it.

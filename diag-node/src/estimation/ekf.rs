@@ -15,13 +15,24 @@
 //! exact derivative of that RK4 map, computed analytically by the chain rule through the four
 //! stages (`F = I + T/6 (J1 + 2 J2 + 2 J3 + J4)` with `J_i` the stage Jacobians composed with
 //! the stage sensitivities). The square root is replaced below `ROOT_LINEAR_BELOW_CM` by its
-//! chord through the origin so the Jacobian stays finite at empty tanks / equal levels.
+//! chord through the origin so the Jacobian stays finite at empty tanks / equal levels. The
+//! inflow over a sample interval is the trapezoid of its two measured ends (the prediction to a
+//! sample runs when that sample arrives, before its update).
 //!
 //! Measurements `y = [H1, H2]` with noise σ_h each. Update in Joseph form; then projection of
 //! the estimate onto the constraints `C_dl >= 0`, `H1, H2 >= 0` (clamping the estimate, P
 //! unchanged). Output per step: area and leak flow `Q_l = C_dl sqrt(2 g H1)` (eq. 2) with 95 %
 //! half-widths `1.96 σ` (delta method for the flow), and the normalized innovation
 //! `sqrt(e^T S^-1 e)`.
+//!
+//! Two covariances are carried. The filter's own `P` assumes the leak wanders (the random
+//! walk that lets it follow a change): for a leak that stays put its real error is smaller,
+//! and an interval from `P` would cover a steady leak far more often than 95 %. The second,
+//! `P_c`, is the actual error covariance of this very filter (the same gains) when the leak is
+//! constant: propagated with the same `F` and `K`, with the process noise but not the walk
+//! (`P_c = F P_c F^T + Q_c`, `P_c = (I - K H) P_c (I - K H)^T + K R K^T`). The `*_steady`
+//! intervals come from it: they hold once the estimate has caught up with a change (the
+//! filter's memory, about a minute), and are what a steady leak's estimate is worth.
 
 use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 use thiserror::Error;
@@ -150,6 +161,9 @@ pub struct LeakEstimate {
     pub flow_cm3s: f64,
     /// 95 % half-width of the leak flow (delta method), cm³/s.
     pub flow_ci95_cm3s: f64,
+    /// The same two half-widths for a leak that stays constant (from `P_c`, module docs).
+    pub area_ci95_steady_cm2: f64,
+    pub flow_ci95_steady_cm3s: f64,
     /// Normalized innovation `sqrt(e^T S^-1 e)` of this sample's levels.
     pub innovation_norm: f64,
     /// Filtered H1, cm.
@@ -179,9 +193,13 @@ pub struct LeakEkf {
     two_g: f64,
     x: Vector3<f64>,
     cov: Matrix3<f64>,
+    /// The error covariance for a constant leak (module docs).
+    cov_const: Matrix3<f64>,
     q: Matrix3<f64>,
     r: Matrix2<f64>,
     last: LeakEstimate,
+    /// The previous sample's measured inflow (the start of the next interval's trapezoid).
+    qi_prev: Option<f64>,
 }
 
 impl LeakEkf {
@@ -218,9 +236,11 @@ impl LeakEkf {
             two_g,
             x: Vector3::new(h1_cm, h2_cm, 0.0),
             cov,
+            cov_const: cov,
             q,
             r: Matrix2::from_diagonal(&Vector2::new(var_h, var_h)),
             last: LeakEstimate::default(),
+            qi_prev: None,
         };
         ekf.last = ekf.estimate(0.0);
         Ok(ekf)
@@ -317,26 +337,44 @@ impl LeakEkf {
         // Delta method: ∇Q_l = [C_dl d sqrt(2gH1)/dH1, 0, sqrt(2gH1)].
         let grad = Vector3::new(c * ds1, 0.0, s1);
         let var_q = (grad.transpose() * self.cov * grad)[(0, 0)].max(0.0);
+        let var_c_steady = self.cov_const[(2, 2)].max(0.0);
+        let var_q_steady = (grad.transpose() * self.cov_const * grad)[(0, 0)].max(0.0);
         LeakEstimate {
             area_cm2: c,
             area_ci95_cm2: Z95 * var_c.sqrt(),
             flow_cm3s: c * s1,
             flow_ci95_cm3s: Z95 * var_q.sqrt(),
+            area_ci95_steady_cm2: Z95 * var_c_steady.sqrt(),
+            flow_ci95_steady_cm3s: Z95 * var_q_steady.sqrt(),
             innovation_norm,
             h1_cm: self.x[0],
             h2_cm: self.x[1],
         }
     }
 
-    /// One sample: measurement update with the levels `h1_cm`, `h2_cm` against the prediction,
-    /// projection onto `C_dl, H1, H2 >= 0`, then the RK4 prediction to the next sample with
-    /// the measured inflow `qi_cm3s`. Non-finite inputs leave the filter unchanged and return
-    /// the previous estimate.
+    /// One sample: the RK4 prediction over the interval that just ended, with the inflow
+    /// averaged over it (the trapezoid of the previous and this sample's measured inflow: a
+    /// pump that switches inside the interval is integrated to O(T^3), where holding the
+    /// interval's first sample would leave an error of (T/2) times each switch's flow step in
+    /// tank 1, correlated with the switching), then the measurement update with the levels
+    /// `h1_cm`, `h2_cm` and the projection onto `C_dl, H1, H2 >= 0`. The first sample only
+    /// updates. Non-finite inputs leave the filter unchanged and return the previous estimate.
     #[inline]
     pub fn step(&mut self, qi_cm3s: f64, h1_cm: f64, h2_cm: f64) -> LeakEstimate {
         if !(qi_cm3s.is_finite() && h1_cm.is_finite() && h2_cm.is_finite()) {
             return self.last;
         }
+        if let Some(q_prev) = self.qi_prev {
+            let (x_next, f) = self.rk4(&self.x, 0.5 * (q_prev + qi_cm3s));
+            self.x = x_next;
+            let cov = f * self.cov * f.transpose() + self.q;
+            self.cov = (cov + cov.transpose()) * 0.5;
+            let mut q_c = self.q;
+            q_c[(2, 2)] = 0.0;
+            let cc = f * self.cov_const * f.transpose() + q_c;
+            self.cov_const = (cc + cc.transpose()) * 0.5;
+        }
+        self.qi_prev = Some(qi_cm3s);
         // Measurement update, y = [H1, H2] = H x.
         let e = Vector2::new(h1_cm - self.x[0], h2_cm - self.x[1]);
         let s = self.cov.fixed_view::<2, 2>(0, 0) + self.r;
@@ -355,6 +393,9 @@ impl LeakEkf {
         }
         let cov: Matrix3<f64> = ikh * self.cov * ikh.transpose() + k * self.r * k.transpose();
         self.cov = (cov + cov.transpose()) * 0.5;
+        let krk = k * self.r * k.transpose();
+        let cc: Matrix3<f64> = ikh * self.cov_const * ikh.transpose() + krk;
+        self.cov_const = (cc + cc.transpose()) * 0.5;
         // Projection onto the constraints.
         for i in 0..3 {
             if self.x[i] < 0.0 {
@@ -363,20 +404,15 @@ impl LeakEkf {
         }
         let nis = (e.transpose() * s_inv * e)[(0, 0)];
         self.last = self.estimate(nis.max(0.0).sqrt());
-        // Prediction with the measured inflow.
-        let (x_next, f) = self.rk4(&self.x, qi_cm3s);
-        self.x = x_next;
-        let cov = f * self.cov * f.transpose() + self.q;
-        self.cov = (cov + cov.transpose()) * 0.5;
         self.last
     }
 
-    /// State estimate `[H1, H2, C_dl]` (predicted for the next sample).
+    /// State estimate `[H1, H2, C_dl]` (after the latest sample's update).
     pub fn state(&self) -> Vector3<f64> {
         self.x
     }
 
-    /// State covariance (predicted for the next sample).
+    /// State covariance (after the latest sample's update).
     pub fn covariance(&self) -> Matrix3<f64> {
         self.cov
     }
