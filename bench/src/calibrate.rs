@@ -58,7 +58,9 @@ use diag_node::diagnosis::calibration::{
     NoiseLevels, RigKnowledge, Uncertainty, Verdict, default_thresholds,
 };
 use diag_node::diagnosis::noise::{FlowModelSim, NoiseEstimator, NoiseMeter};
-use diag_node::diagnosis::{Sample, kalman_stage::KalmanStage, slope::SlopeCheck};
+use diag_node::diagnosis::{
+    Sample, kalman_stage::KalmanStage, rls_stage::RlsStage, slope::SlopeCheck,
+};
 use diag_node::estimation::arx::{self, ArxMoments, ArxOrder};
 use tankbench_dbc::TimedFrame;
 use tankbench_dbc::msg::{PlantInflow, PlantLevels, PumpCmd};
@@ -1089,6 +1091,7 @@ pub fn identify(
             eps1_sigma_cm3s: 0.0,
             eps1_sigma_predicted_cm3s: 0.0,
             flow_model_residual_cm3s: 0.0,
+            flow_window_sigma_cm3s: 0.0,
             kalman_residual_lrv: 1.0,
         },
         verdict: Verdict {
@@ -1148,6 +1151,7 @@ pub fn identify(
     cal.fit.kalman_residual_lrv = p3.lrv(best);
     let (eps_sd, eps_pred) = p3.eps1_spread();
     cal.fit.eps1_sigma_cm3s = eps_sd;
+    cal.fit.flow_window_sigma_cm3s = p3.flow_window_spread();
     cal.fit.eps1_sigma_predicted_cm3s = eps_pred;
     if eps_sd > 2.0 * eps_pred {
         notes.push(format!(
@@ -1415,6 +1419,8 @@ struct Pass3 {
     settle_from: f64,
     candidates: Vec<QCandidate>,
     slope: SlopeCheck,
+    rls: RlsStage,
+    flow_windows: Vec<f64>,
     window: usize,
     eps: Vec<f64>,
     eps_pred: f64,
@@ -1451,7 +1457,11 @@ impl Pass3 {
         }
         let slope = SlopeCheck::new(cal, cal.period_s, cal.setpoint_cm);
         let eps_pred = slope.output().sigma_cm3s;
+        let rls = RlsStage::new(cal, cal.period_s)
+            .map_err(|e| anyhow::anyhow!("stage 4 on the calibration: {e}"))?;
         Ok(Pass3 {
+            rls,
+            flow_windows: Vec::new(),
             single: cal.rig.single_tank,
             settle_from: reached + SETTLE_S,
             candidates,
@@ -1464,6 +1474,8 @@ impl Pass3 {
     }
 
     fn sample(&mut self, s: &CalSample) {
+        // Stage 4's model sees every command (its delay line), the rest the settled data.
+        self.rls.observe_input(s.u_pct);
         if s.t_s < self.settle_from {
             return;
         }
@@ -1490,10 +1502,28 @@ impl Pass3 {
                 c.z_n = 0;
             }
         }
+        let r = self.rls.update(&sample);
         let w = self.slope.update(&sample);
         if w.fresh && w.valid && self.eps.len() < 1 << 16 {
             self.eps.push(w.eps1_cm3s);
+            self.flow_windows.push(r.flow_residual_window_cm3s);
         }
+    }
+
+    /// The measured standard deviation of stage 4's window residual.
+    fn flow_window_spread(&self) -> f64 {
+        let n = self.flow_windows.len() as f64;
+        if self.flow_windows.len() < 10 {
+            return 0.0;
+        }
+        let m = self.flow_windows.iter().sum::<f64>() / n;
+        (self
+            .flow_windows
+            .iter()
+            .map(|x| (x - m).powi(2))
+            .sum::<f64>()
+            / (n - 1.0))
+            .sqrt()
     }
 
     /// The maximum-likelihood candidate.
@@ -1606,8 +1636,11 @@ pub fn report(c: &Calibration) -> String {
     );
     let _ = writeln!(
         s,
-        "  fit: stage 2 excess spread {:.3} cm^3/s (noise predicts {:.3}); flow model residual {:.3} cm^3/s",
-        c.fit.eps1_sigma_cm3s, c.fit.eps1_sigma_predicted_cm3s, c.fit.flow_model_residual_cm3s
+        "  fit: stage 2 excess spread {:.3} cm^3/s (noise predicts {:.3}); flow model residual {:.3} cm^3/s, over a window {:.3}",
+        c.fit.eps1_sigma_cm3s,
+        c.fit.eps1_sigma_predicted_cm3s,
+        c.fit.flow_model_residual_cm3s,
+        c.fit.flow_window_sigma_cm3s
     );
     let _ = writeln!(s, "  verdict: {}", c.verdict.status);
     for n in &c.verdict.notes {

@@ -197,6 +197,9 @@ pub struct FitReport {
     pub eps1_sigma_predicted_cm3s: f64,
     /// Residual of the selected flow model simulated from u, cm^3/s (1 sigma).
     pub flow_model_residual_cm3s: f64,
+    /// Measured spread of that residual averaged over stage-2 windows, cm^3/s (stage 4's
+    /// window residual never claims less).
+    pub flow_window_sigma_cm3s: f64,
     /// Long-run variance of stage 3's normalised level residual (1 for white residuals): the
     /// LRT and CUSUM thresholds scale with its square root.
     pub kalman_residual_lrv: f64,
@@ -446,6 +449,7 @@ impl Calibration {
                 eps1_sigma_cm3s: 0.04,
                 eps1_sigma_predicted_cm3s: 0.04,
                 flow_model_residual_cm3s: 0.3,
+                flow_window_sigma_cm3s: 0.02,
                 kalman_residual_lrv: 1.0,
             },
             verdict: Verdict {
@@ -543,6 +547,10 @@ impl Calibration {
             ("uncertainty.level_sigma_cm", u.level_sigma_cm),
             ("uncertainty.flow_sigma_cm3s", u.flow_sigma_cm3s),
             ("fit.eps1_sigma_cm3s", self.fit.eps1_sigma_cm3s),
+            (
+                "fit.flow_window_sigma_cm3s",
+                self.fit.flow_window_sigma_cm3s,
+            ),
         ] {
             non_neg(f, v)?;
         }

@@ -4,9 +4,11 @@
 //! ## What the stages give the fusion (per stage-2 window, once per second)
 //! - `eps1`: the water tank 1 loses beyond its leak-free outflow (stage 2, eq. 3);
 //! - `eps12`: the same through both tanks, which does not use H1's value (eqs. 3 + 4);
-//! - `r_f`: the measured inflow minus the pump model's flow at the present command (stage 4);
-//! - the flow-channel alarm (stage 3's Qi residual or stage 4's flag), the level-step flag
-//!   (stage 1), and the confirmations of stage 3 (LRT, CUSUM) and stage 5 (EKF).
+//! - `r_f`: the measured inflow minus the calibrated pump model's flow, over the same window
+//!   (stage 4); the flow channel is off when it is significant (`slope_sigma` sigmas) or stage
+//!   4 flags the pump's gain;
+//! - the level-step flag (stage 1), and the confirmations of stage 3 (LRT, CUSUM) and stage 5
+//!   (EKF).
 //!
 //! ## Isolation (fingerprints; several at once)
 //! Each fault moves these in its own way: a **tank leak** makes `eps1 = eps12 = q` (water
@@ -70,7 +72,6 @@ use serde::Serialize;
 use super::StageFlags;
 use super::calibration::Calibration;
 use super::ekf_stage::EkfOutput;
-use super::kalman_stage::KalmanOutput;
 use super::limits::LimitOutput;
 use super::rls_stage::RlsOutput;
 use super::slope::SlopeOutput;
@@ -283,7 +284,6 @@ impl Fusion {
     pub fn classify(
         &self,
         slope: &SlopeOutput,
-        kf: &KalmanOutput,
         rls: &RlsOutput,
         level_step: bool,
     ) -> Classification {
@@ -312,11 +312,12 @@ impl Fusion {
         if tank2_off || level_step {
             c.faults |= fault_set::LEVEL_SENSOR;
         }
-        let flow_off = kf.flow_alarm || rls.alarm;
-        let flow_known = self.faults & fault_set::FLOW_SENSOR != 0;
-        // The flow channel over the same window as the mass balances.
+        // The flow channel over the same window as the mass balances: off when its residual
+        // is significant there, or stage 4 flags the pump's gain.
         let rf = rls.flow_residual_window_cm3s;
         let sf = rls.flow_residual_window_sigma_cm3s;
+        let flow_off = rls.alarm || (rls.armed && rf.abs() > k * sf);
+        let flow_known = self.faults & fault_set::FLOW_SENSOR != 0;
         let mut sigma_leak = sq;
         if flow_known {
             // An isolated flow-sensor offset is removed from the balance.
@@ -372,7 +373,6 @@ impl Fusion {
         flags: &StageFlags,
         limit: &LimitOutput,
         slope: &SlopeOutput,
-        kf: &KalmanOutput,
         rls: &RlsOutput,
         ekf: &EkfOutput,
         suspend: bool,
@@ -396,7 +396,7 @@ impl Fusion {
         }
         if slope.valid && slope.fresh {
             let step = t_s - self.last_level_step_s < self.step_blanking_s;
-            let c = self.classify(slope, kf, rls, step);
+            let c = self.classify(slope, rls, step);
             self.last = c;
             let dt = if self.last_eval_s.is_nan() {
                 0.0
@@ -535,6 +535,7 @@ impl Fusion {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::diagnosis::kalman_stage::KalmanOutput;
 
     struct Ev {
         eps1: f64,
@@ -567,6 +568,7 @@ mod tests {
         };
         let rls = RlsOutput {
             alarm: e.flow_alarm,
+            armed: true,
             flow_residual_cm3s: e.rf,
             flow_residual_sigma_cm3s: 0.05,
             flow_residual_window_cm3s: e.rf,
@@ -606,17 +608,7 @@ mod tests {
             let fl = flags_of(&s, &k, &r, &x);
             let end = t + dur;
             while t < end {
-                out.push(f.update(
-                    t,
-                    &fl,
-                    &LimitOutput::default(),
-                    &s,
-                    &k,
-                    &r,
-                    &x,
-                    false,
-                    false,
-                ));
+                out.push(f.update(t, &fl, &LimitOutput::default(), &s, &r, &x, false, false));
                 t += 1.0;
             }
         }
@@ -797,21 +789,19 @@ mod tests {
     fn possible_leak_clears_after_a_quiet_minute_but_detection_latches() {
         let cal = Calibration::nominal();
         let mut f = Fusion::new(&cal);
-        let (s, k, r, e) = outputs(&quiet());
+        let (s, _, r, e) = outputs(&quiet());
         let lim = LimitOutput::default();
         let flags = StageFlags {
             slope: true,
             ..Default::default()
         };
         assert_eq!(
-            f.update(0.0, &flags, &lim, &s, &k, &r, &e, false, false)
-                .state,
+            f.update(0.0, &flags, &lim, &s, &r, &e, false, false).state,
             DiagState::PossibleLeak
         );
         let quiet = StageFlags::default();
         assert_eq!(
-            f.update(61.0, &quiet, &lim, &s, &k, &r, &e, false, false)
-                .state,
+            f.update(61.0, &quiet, &lim, &s, &r, &e, false, false).state,
             DiagState::Normal
         );
         let out = run(&[
@@ -849,7 +839,6 @@ mod tests {
                 &fl,
                 &LimitOutput::default(),
                 &s,
-                &k,
                 &r,
                 &e,
                 true,

@@ -194,13 +194,11 @@ impl KalmanStage {
             .map(|z| z[1].abs() * level_scale)
             .unwrap_or(0.0);
         let s_q = filter.innovation_covariance()[(0, 0)].sqrt();
-        // The flow channel is judged against the pump model at the operating point; the model
-        // is known to its standard error, and a deviation smaller than the change stage 4
-        // calls a pump fault (`rls_gain_change`) is no fault: both widen the test. The
-        // single tank idles at the setpoint, so its reference flow is the nominal inflow.
+        // The flow channel is judged against the pump model at the operating point, which is
+        // known to its standard error (relative, at the calibration's operating flow; the
+        // single tank idles at the setpoint, so its reference flow is the nominal inflow).
         let q_ref = q0.abs().max(cal.reference_inflow_cm3s(h1_0));
-        let bias_q =
-            (t.rls_gain_change + t.calibration_k * cal.uncertainty.pump_flow_rel) * q_ref / s_q;
+        let bias_q = t.calibration_k * cal.uncertainty.pump_flow_rel * q_ref / s_q;
         let z0 = crate::estimation::detect::inverse_normal_cdf(1.0 - t.lrt_pfa / 2.0);
         let sqrt_n = (t.lrt_window as f64).sqrt();
         let lrt = LrtDetector::with_threshold(t.lrt_window, z0 + bias_h * sqrt_n, 1)

@@ -329,7 +329,6 @@ impl Diagnosis {
             &flags,
             &limit,
             &slope,
-            &kf,
             &rls,
             &ekf,
             rig.suspend_decisions,

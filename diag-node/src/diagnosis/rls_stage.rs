@@ -54,8 +54,9 @@ pub struct RlsOutput {
     pub flow_residual_cm3s: f64,
     /// Its standard deviation, cm^3/s.
     pub flow_residual_sigma_cm3s: f64,
-    /// The same over the stage-2 window (the model's flow averaged over the window, where
-    /// the fusion compares it with the mass balances: an on/off pump switches inside it).
+    /// Measured minus modelled inflow averaged over the stage-2 window, where the fusion
+    /// compares it with the mass balances (same interval, no estimator lag), and its standard
+    /// deviation (noise and the model's standard error).
     pub flow_residual_window_cm3s: f64,
     pub flow_residual_window_sigma_cm3s: f64,
 }
@@ -80,10 +81,12 @@ pub struct RlsStage {
     flow: Rls<2>,
     sim: FlowModelSim,
     q_model: f64,
-    /// The model's flow over the last stage-2 window (ring) and its sum.
-    q_window: Vec<f64>,
-    q_head: usize,
-    q_sum: f64,
+    /// The model's flow and the measured inflow's residual over the last stage-2 window.
+    q_window: WindowMean,
+    r_window: WindowMean,
+    /// The spread of the window residual measured on the calibration data (floor of its
+    /// standard deviation).
+    r_floor: f64,
     gain_change: f64,
     cal_rel: f64,
     cal_abs: f64,
@@ -116,9 +119,9 @@ impl RlsStage {
             flow,
             sim: FlowModelSim::new(&m.a, &m.b, m.c, m.d),
             q_model: 0.0,
-            q_window: vec![f64::NAN; ((t.slope_window_s / period_s).round() as usize).max(8)],
-            q_head: 0,
-            q_sum: 0.0,
+            q_window: WindowMean::new(((t.slope_window_s / period_s).round() as usize).max(8)),
+            r_window: WindowMean::new(((t.slope_window_s / period_s).round() as usize).max(8)),
+            r_floor: cal.fit.flow_window_sigma_cm3s,
             gain_change: t.rls_gain_change,
             cal_rel: cal.uncertainty.pump_flow_rel,
             cal_abs: cal.uncertainty.pump_flow_rel * q_op,
@@ -140,36 +143,18 @@ impl RlsStage {
     /// delay line is then right from the first armed sample). Returns it.
     pub fn observe_input(&mut self, u_pct: f64) -> f64 {
         self.q_model = self.sim.step(u_pct);
-        let old = std::mem::replace(&mut self.q_window[self.q_head], self.q_model);
-        self.q_head = (self.q_head + 1) % self.q_window.len();
-        if old.is_nan() {
-            self.q_sum += self.q_model;
-        } else {
-            self.q_sum += self.q_model - old;
-        }
-        // Re-sum once per window against rounding drift.
-        if self.q_head == 0 {
-            self.q_sum = self.q_window.iter().filter(|v| !v.is_nan()).sum();
-        }
+        self.q_window.push(self.q_model);
         self.q_model
-    }
-
-    /// The model's mean flow over the window.
-    fn q_window_mean(&self) -> f64 {
-        let n = self.q_window.iter().filter(|v| !v.is_nan()).count();
-        if n == 0 {
-            self.q_model
-        } else {
-            self.q_sum / n as f64
-        }
     }
 
     /// One sample (called once the diagnosis is armed, after [`RlsStage::observe_input`]).
     pub fn update(&mut self, s: &Sample) -> RlsOutput {
         let Some(qi) = s.qi_cm3s else {
+            self.r_window.push(f64::NAN);
             return self.out;
         };
         let q_ref = self.q_model;
+        self.r_window.push(qi - q_ref);
         let e = self.flow.update(&[q_ref, 1.0], qi);
         if e.is_finite() {
             // Prediction-error variance with the estimator's memory.
@@ -215,8 +200,15 @@ impl RlsStage {
                 self.alarm = false;
             }
         }
-        let qw = self.q_window_mean();
-        let var_w = self.err_var * (qw * qw * p[(0, 0)] + 2.0 * qw * p[(0, 1)] + p[(1, 1)]);
+        // The window residual: measured minus modelled inflow averaged over the stage-2
+        // window, with the noise's standard deviation (never below the spread measured on the
+        // calibration data) and the model's.
+        let qw = self.q_window.mean().unwrap_or(q_ref);
+        let (rw, nw) = (
+            self.r_window.mean().unwrap_or(0.0),
+            self.r_window.count().max(1) as f64,
+        );
+        let sigma_noise_w = (self.err_var.sqrt() / nw.sqrt()).max(self.r_floor);
         let sigma_cal_w = (self.cal_rel * qw.abs()).max(self.cal_abs);
         self.out = RlsOutput {
             alarm: self.alarm,
@@ -225,9 +217,54 @@ impl RlsStage {
             pump_gain_sigma: sigma_ratio,
             flow_residual_cm3s: q_now - q_ref,
             flow_residual_sigma_cm3s: sigma_q.hypot(sigma_cal),
-            flow_residual_window_cm3s: (th[0] - 1.0) * qw + th[1],
-            flow_residual_window_sigma_cm3s: var_w.max(0.0).sqrt().hypot(sigma_cal_w),
+            flow_residual_window_cm3s: rw,
+            flow_residual_window_sigma_cm3s: sigma_noise_w.hypot(sigma_cal_w),
         };
         self.out
+    }
+}
+
+/// A mean over the last `n` values (NaN: missing), in fixed memory.
+#[derive(Clone, Debug)]
+struct WindowMean {
+    ring: Vec<f64>,
+    head: usize,
+    sum: f64,
+    count: usize,
+}
+
+impl WindowMean {
+    fn new(n: usize) -> Self {
+        WindowMean {
+            ring: vec![f64::NAN; n],
+            head: 0,
+            sum: 0.0,
+            count: 0,
+        }
+    }
+
+    fn push(&mut self, v: f64) {
+        let old = std::mem::replace(&mut self.ring[self.head], v);
+        self.head = (self.head + 1) % self.ring.len();
+        if !old.is_nan() {
+            self.sum -= old;
+            self.count -= 1;
+        }
+        if !v.is_nan() {
+            self.sum += v;
+            self.count += 1;
+        }
+        // Re-sum once per window against rounding drift.
+        if self.head == 0 {
+            self.sum = self.ring.iter().filter(|x| !x.is_nan()).sum();
+        }
+    }
+
+    fn count(&self) -> usize {
+        self.count
+    }
+
+    fn mean(&self) -> Option<f64> {
+        (self.count > 0).then(|| self.sum / self.count as f64)
     }
 }
