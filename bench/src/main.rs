@@ -146,6 +146,9 @@ enum Cmd {
         /// With --rigs: leak-free simulated hours per rig.
         #[arg(long, default_value_t = 4.0)]
         rig_hours: f64,
+        /// With --rigs: the seed the rigs are drawn from (the same seed, the same rigs).
+        #[arg(long, default_value_t = tankbench::rig_campaign::RIG_CAMPAIGN_SEED)]
+        rig_seed: u64,
     },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
     /// recording, without recording, and the plant + controller alone; and peak memory.
@@ -305,6 +308,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             out,
             rigs: Some(rigs),
             rig_hours,
+            rig_seed,
             threads,
             ..
         } => {
@@ -312,9 +316,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 &tankbench::rig_campaign::RigCampaignOptions {
                     out_dir: out,
                     rigs,
-                    leak_free_hours: rig_hours,
+                    plan: tankbench::rig_campaign::RigPlan::with_hours(rig_hours),
                     threads,
-                    campaign_seed: tankbench::rig_campaign::RIG_CAMPAIGN_SEED,
+                    campaign_seed: rig_seed,
                     progress: true,
                 },
             )?;

@@ -121,7 +121,8 @@ pub struct RigSpec {
 }
 
 impl RigSpec {
-    fn single_tank(&self) -> bool {
+    /// The rig is the single-tank configuration.
+    pub fn single_tank(&self) -> bool {
         matches!(self.plant.config, TankConfig::SingleTank)
     }
 }
@@ -307,15 +308,44 @@ pub struct RigResult {
 pub struct RigCampaignOptions {
     pub out_dir: PathBuf,
     pub rigs: usize,
-    /// Leak-free hours per rig.
-    pub leak_free_hours: f64,
+    /// What each rig runs.
+    pub plan: RigPlan,
     pub threads: usize,
     pub campaign_seed: u64,
     pub progress: bool,
 }
 
-/// The default campaign seed.
-pub const RIG_CAMPAIGN_SEED: u64 = 0x7269_6773_2026;
+/// What each rig of a campaign runs ([`RigPlan::default`] is the campaign of the task; tests
+/// use smaller plans).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigPlan {
+    /// Leak-free hours per rig (in runs of at most 2 h).
+    pub leak_free_hours: f64,
+    /// Leak sizes, % of the operating inflow.
+    pub leak_pcts: Vec<f64>,
+    /// Each leak also as a [`RAMP_S`] ramp.
+    pub ramps: bool,
+    /// The leak during a pump fault.
+    pub pump_then_leak: bool,
+}
+
+impl RigPlan {
+    /// The campaign of the task with `leak_free_hours` per rig.
+    pub fn with_hours(leak_free_hours: f64) -> Self {
+        RigPlan {
+            leak_free_hours,
+            leak_pcts: LEAK_PCTS.to_vec(),
+            ramps: true,
+            pump_then_leak: true,
+        }
+    }
+}
+
+/// The default campaign seed: the rigs the report in README comes from. They were not looked
+/// at while the diagnosis was developed; that was done on [`RIG_TUNING_SEED`].
+pub const RIG_CAMPAIGN_SEED: u64 = 0x5eed_0007;
+/// The seed of the rigs (0-23) the diagnosis was developed on: kept apart from the report.
+pub const RIG_TUNING_SEED: u64 = 0x7269_6773_2026;
 
 fn scenario_for(
     spec: &RigSpec,
@@ -367,7 +397,8 @@ fn write_scenario(dir: &Path, s: &Scenario, calibration: Option<&str>) -> anyhow
 }
 
 /// Calibrate and run one rig; its files go to `dir`.
-pub fn run_rig(spec: &RigSpec, leak_free_hours: f64, dir: &Path) -> anyhow::Result<RigResult> {
+pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result<RigResult> {
+    let leak_free_hours = rig_plan.leak_free_hours;
     let base = format!("rig{:03}", spec.index);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let cal_scenario = scenario_for(
@@ -414,8 +445,11 @@ pub fn run_rig(spec: &RigSpec, leak_free_hours: f64, dir: &Path) -> anyhow::Resu
         left -= d;
         i += 1;
     }
-    for (k, &pct) in LEAK_PCTS.iter().enumerate() {
+    for (k, &pct) in rig_plan.leak_pcts.iter().enumerate() {
         for ramp in [false, true] {
+            if ramp && !rig_plan.ramps {
+                continue;
+            }
             plan.push((
                 RigRunKind::Leak { pct, ramp },
                 100 + 2 * k as u64 + ramp as u64,
@@ -423,7 +457,9 @@ pub fn run_rig(spec: &RigSpec, leak_free_hours: f64, dir: &Path) -> anyhow::Resu
             ));
         }
     }
-    plan.push((RigRunKind::PumpThenLeak, 200, 0.0));
+    if rig_plan.pump_then_leak {
+        plan.push((RigRunKind::PumpThenLeak, 200, 0.0));
+    }
     // The leak-free runs first: the first of them tells when the rig check's baseline is done
     // (the leaks open after it, or the rig check would rightly call them a mismatch).
     let (free, faulty): (Vec<_>, Vec<_>) =
@@ -508,12 +544,22 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
     if opts.rigs == 0 {
         return Err(InputError::Other("campaign: --rigs must be >= 1".into()).into());
     }
-    if !(opts.leak_free_hours.is_finite() && (0.0..=1e4).contains(&opts.leak_free_hours)) {
+    let h = opts.plan.leak_free_hours;
+    if !(h.is_finite() && (0.0..=1e4).contains(&h)) {
         return Err(InputError::Other(format!(
-            "campaign: leak-free hours per rig must be in [0, 1e4], got {}",
-            opts.leak_free_hours
+            "campaign: leak-free hours per rig must be in [0, 1e4], got {h}"
         ))
         .into());
+    }
+    if let Some(p) = opts
+        .plan
+        .leak_pcts
+        .iter()
+        .find(|p| !(p.is_finite() && **p > 0.0))
+    {
+        return Err(
+            InputError::Other(format!("campaign: leak sizes must be > 0 %, got {p}")).into(),
+        );
     }
     std::fs::create_dir_all(&opts.out_dir)
         .with_context(|| format!("creating {}", opts.out_dir.display()))?;
@@ -541,7 +587,7 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
             .map(|i| {
                 let spec = draw_rig(opts.campaign_seed, i);
                 let dir = opts.out_dir.join(format!("rig{i:03}"));
-                let r = run_rig(&spec, opts.leak_free_hours, &dir);
+                let r = run_rig(&spec, &opts.plan, &dir);
                 bar.inc(1);
                 r
             })
@@ -736,7 +782,7 @@ fn markdown(opts: &RigCampaignOptions, rigs: &[RigResult], wall_s: f64, threads:
          tuned from that calibration (SIMC); then {} leak-free hours, leaks of {:?} % of the operating inflow as steps and as \
          {RAMP_S} s ramps ({AFTER_ONSET_S} s from onset to the end), and a {PUMP_THEN_LEAK_PCT} % leak opening \
          {PUMP_THEN_LEAK_AFTER_S} s into a pump fault (gain {PUMP_FAULT_GAIN}).",
-        opts.leak_free_hours, LEAK_PCTS
+        opts.plan.leak_free_hours, opts.plan.leak_pcts
     );
     let _ = writeln!(
         md,
@@ -865,8 +911,11 @@ fn markdown(opts: &RigCampaignOptions, rigs: &[RigResult], wall_s: f64, threads:
 
     // Per size and shape.
     md.push_str("## Leaks by size and shape\n\n| leak | runs | reached leak_detected; delay at size | delay from onset | area within 10 % | 95 % interval covers |\n|---|---|---|---|---|---|\n");
-    for &pct in &LEAK_PCTS {
+    for &pct in &opts.plan.leak_pcts {
         for ramp in [false, true] {
+            if ramp && !opts.plan.ramps {
+                continue;
+            }
             let runs = leak_runs(rigs, |r| r.kind == RigRunKind::Leak { pct, ramp });
             let _ = writeln!(
                 md,

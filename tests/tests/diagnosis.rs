@@ -154,9 +154,19 @@ fn calibration_from_a_scenario_and_from_its_recording_agree_and_recover_the_rig(
             .iter()
             .filter(|r| r.selected)
             .count()
-            == 2,
-        "one selected order per model"
+            == 1,
+        "one selected order of the flow model"
     );
+    // Every identified quantity comes with its standard error, and the true rig is inside
+    // the intervals.
+    let u = &from_scenario.uncertainty;
+    assert!(u.c_db_cm2 > 0.0 && (rig.c_db_cm2 - 0.25).abs() < 4.0 * u.c_db_cm2 + 1e-4);
+    assert!(u.c_do_cm2 > 0.0 && (rig.c_do_cm2 - 0.25).abs() < 4.0 * u.c_do_cm2 + 1e-4);
+    assert!(u.level_sigma_cm > 0.0 && u.flow_sigma_cm3s > 0.0 && u.pump_flow_rel > 0.0);
+    assert_eq!(from_scenario.verdict.status, "ok");
+    assert_eq!(from_scenario.data.tank_config, "two-tank");
+    assert_eq!(from_scenario.data.controller, "onoff");
+    assert!((from_scenario.data.period_measured_s - 0.1).abs() < 1e-6);
     // The bundled calibration is this one (written by a release build: equal to rounding).
     let bundled = Calibration::bundled();
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(b.abs()).max(1e-9);

@@ -343,6 +343,11 @@ impl Fusion {
         c.leak_cm3s = q;
         c.leak_sigma_cm3s = sigma_leak;
         c.leak_bias_se_cm3s = bq;
+        if level_step {
+            // Water cannot leave a tank in a jump: a level step inside the window is the
+            // sensor's, and the window's balances (both use H1's change) say nothing of a leak.
+            return c;
+        }
         let thr_leak = k * sigma_leak + ck * bq;
         if q > thr_leak && !c.unexplained {
             c.leak = true;
@@ -847,6 +852,56 @@ mod tests {
         }
         assert_eq!(out.state, DiagState::RigMismatch);
         assert_eq!(out.faults, 0);
+    }
+
+    #[test]
+    fn a_level_step_is_the_sensor_not_a_leak_even_while_both_balances_see_it() {
+        let cal = Calibration::nominal();
+        let mut f = Fusion::new(&cal);
+        let step = LimitOutput {
+            alarm: true,
+            violations: crate::diagnosis::limits::V_H1_STEP,
+        };
+        // The step inside the window: both balances read it as water lost.
+        let (s, k, r, e) = outputs(&Ev {
+            eps1: 6.0,
+            eps12: 6.0,
+            ..quiet()
+        });
+        let fl = flags_of(&s, &k, &r, &e);
+        let mut states = vec![];
+        for i in 0..20 {
+            let lim = if i == 0 { step } else { LimitOutput::default() };
+            states.push(f.update(i as f64, &fl, &lim, &s, &r, &e, false, false));
+        }
+        // Past the window: tank 2 sees nothing, tank 1's balance is off (H1 reads low).
+        let (s, k, r, e) = outputs(&Ev {
+            eps1: -3.0,
+            eps12: 0.0,
+            ..quiet()
+        });
+        let fl = flags_of(&s, &k, &r, &e);
+        for i in 20..90 {
+            states.push(f.update(
+                i as f64,
+                &fl,
+                &LimitOutput::default(),
+                &s,
+                &r,
+                &e,
+                false,
+                false,
+            ));
+        }
+        assert!(
+            states.iter().all(|o| o.faults & fault_set::TANK_LEAK == 0
+                && o.state != DiagState::LeakDetected),
+            "{:?}",
+            states.iter().map(|o| o.state).collect::<Vec<_>>()
+        );
+        let last = states.last().unwrap();
+        assert_eq!(last.faults, fault_set::LEVEL_SENSOR);
+        assert_eq!(last.state, DiagState::OtherFault);
     }
 
     #[test]

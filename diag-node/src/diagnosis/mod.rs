@@ -176,6 +176,7 @@ pub struct Diagnosis {
     rig: rig_check::RigCheck,
     fusion: fusion::Fusion,
     noise_in_use: (f64, f64),
+    noise_blocks_seen: u64,
     report: DiagReport,
 }
 
@@ -238,6 +239,7 @@ impl Diagnosis {
             rig,
             fusion: fusion::Fusion::new(cal),
             noise_in_use: (cal.noise.level_sigma_cm, cal.noise.flow_sigma_cm3s),
+            noise_blocks_seen: 0,
             report,
         })
     }
@@ -250,6 +252,12 @@ impl Diagnosis {
     /// Follow the measured noise where it is above the calibrated (every threshold then uses
     /// it; the calibrated one stays the floor).
     fn follow_noise(&mut self) {
+        // The running estimate only moves when a block closes.
+        let blocks = self.rig.noise_blocks();
+        if blocks == self.noise_blocks_seen {
+            return;
+        }
+        self.noise_blocks_seen = blocks;
         let (level, flow) = self.rig.measured_noise_early(NOISE_BLOCKS_FOR_THRESHOLDS);
         let level = level.unwrap_or(0.0).max(self.cal.noise.level_sigma_cm);
         let flow = flow.unwrap_or(0.0).max(self.cal.noise.flow_sigma_cm3s);

@@ -45,6 +45,8 @@ pub struct NoiseEstimator {
     recent: [f64; RECENT],
     recent_n: usize,
     recent_head: usize,
+    /// The median of the recent blocks, computed when a block closes.
+    recent_median: f64,
     blocks: u64,
     sum: f64,
     sum2: f64,
@@ -66,6 +68,7 @@ impl NoiseEstimator {
             recent: [f64::NAN; RECENT],
             recent_n: 0,
             recent_head: 0,
+            recent_median: f64::NAN,
             blocks: 0,
             sum: 0.0,
             sum2: 0.0,
@@ -110,6 +113,10 @@ impl NoiseEstimator {
         self.recent[self.recent_head] = s;
         self.recent_head = (self.recent_head + 1) % RECENT;
         self.recent_n = (self.recent_n + 1).min(RECENT);
+        let mut v = [0.0; RECENT];
+        let n = self.recent_n;
+        v[..n].copy_from_slice(&self.recent[..n]);
+        self.recent_median = median_in_place(&mut v[..n]);
         self.blocks += 1;
         self.sum += s;
         self.sum2 += s * s;
@@ -142,13 +149,7 @@ impl NoiseEstimator {
 
     /// Median of the last [`RECENT`] blocks (NaN before the first block).
     pub fn recent(&self) -> f64 {
-        if self.recent_n == 0 {
-            return f64::NAN;
-        }
-        let mut v = [0.0; RECENT];
-        let n = self.recent_n;
-        v[..n].copy_from_slice(&self.recent[..n]);
-        median_in_place(&mut v[..n])
+        self.recent_median
     }
 }
 
@@ -239,6 +240,11 @@ impl NoiseMeter {
         } else {
             ((l1 * l1 + l2 * l2) / 2.0).sqrt()
         }
+    }
+
+    /// Blocks closed so far, over the three signals.
+    pub fn blocks(&self) -> u64 {
+        self.level1.blocks() + self.level2.blocks() + self.flow.blocks()
     }
 
     /// Level noise over everything seen: (mean, standard error), cm.

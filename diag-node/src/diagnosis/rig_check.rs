@@ -200,6 +200,11 @@ impl RigCheck {
         self.noise.push(h1_cm, h2_cm, qi_cm3s, q_model);
     }
 
+    /// Blocks the noise meter has closed (the running estimate changes only then).
+    pub fn noise_blocks(&self) -> u64 {
+        self.noise.blocks()
+    }
+
     /// The running noise levels once [`super::noise::RECENT`] blocks are measured (the rig
     /// check's flags): (level cm, flow cm^3/s).
     pub fn measured_noise(&self) -> (Option<f64>, Option<f64>) {

@@ -316,6 +316,21 @@ impl ArxMoments {
     /// Least-squares fit of one candidate from the moments, with the parameter covariance
     /// `sigma^2 G^-1` (`sigma^2 = RSS / (N - p)`).
     pub fn fit(&self, o: ArxOrder, constant: bool) -> Result<ArxModel, ArxError> {
+        self.fit_compensated(o, constant, 0.0)
+    }
+
+    /// [`ArxMoments::fit`] for an output measured with white noise of variance
+    /// `output_noise_var`: the noise in the lagged outputs biases plain least squares (errors
+    /// in the regressors pull the poles towards the origin and move the steady gain). Its
+    /// share of the normal equations, `N var` on the output-lag diagonal (and in `sum y^2`),
+    /// is known and removed: bias-compensated least squares (Stoica and Soderstrom). 0 gives
+    /// plain least squares.
+    pub fn fit_compensated(
+        &self,
+        o: ArxOrder,
+        constant: bool,
+        output_noise_var: f64,
+    ) -> Result<ArxModel, ArxError> {
         if o.nb == 0 {
             return Err(ArxError::InvalidOrder("nb must be >= 1".into()));
         }
@@ -350,9 +365,16 @@ impl ArxMoments {
                 self.raw(i, j)
             }
         };
-        let g = DMatrix::from_fn(p, p, |r, c| mom(idx[r], idx[c]));
+        let mut g = DMatrix::from_fn(p, p, |r, c| mom(idx[r], idx[c]));
         let h = DVector::from_fn(p, |r, _| mom(idx[r], 0));
-        let yy = mom(0, 0);
+        let mut yy = mom(0, 0);
+        if output_noise_var > 0.0 {
+            let nv = self.n as f64 * output_noise_var;
+            for r in 0..o.na {
+                g[(r, r)] -= nv;
+            }
+            yy -= nv;
+        }
         let singular = |condition: f64| ArxError::Singular {
             na: o.na,
             nb: o.nb,
