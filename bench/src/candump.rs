@@ -580,22 +580,22 @@ pub fn export_candump(
     }
 }
 
-/// Read a candump `-L` log: frames with their timestamps (ns since the epoch) and interface.
-/// Malformed lines and CAN FD frames are errors naming `file:line`.
-pub fn read_candump(path: &Path) -> anyhow::Result<Vec<(TimedFrame, String)>> {
-    let mut reader = CandumpReader::open(path)?;
-    let mut out = Vec::new();
-    while let Some(item) = reader.next() {
-        let r = item?;
-        out.push((r.frame, reader.interfaces()[r.interface].clone()));
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// Read a candump `-L` log: frames with their timestamps (ns since the epoch) and interface.
+    /// Malformed lines and CAN FD frames are errors naming `file:line`.
+    fn read_candump(path: &Path) -> anyhow::Result<Vec<(TimedFrame, String)>> {
+        let mut reader = CandumpReader::open(path)?;
+        let mut out = Vec::new();
+        while let Some(item) = reader.next() {
+            let r = item?;
+            out.push((r.frame, reader.interfaces()[r.interface].clone()));
+        }
+        Ok(out)
+    }
 
     fn tmp_path(tag: &str) -> PathBuf {
         use std::sync::atomic::{AtomicU32, Ordering};
@@ -924,69 +924,6 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("no/such/dir"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    /// Cross-check with can-utils: our export goes through `log2asc` (which must parse every
-    /// line, or the frame is missing from the ASC file) and back through `asc2log`, whose
-    /// output our reader must parse to the same frames with the same time deltas. Error frames
-    /// are left out: ASC keeps no error class. Set TANKBENCH_NO_CANUTILS=1 to skip.
-    #[test]
-    fn export_round_trips_through_can_utils_log2asc_and_asc2log() {
-        if std::env::var("TANKBENCH_NO_CANUTILS").as_deref() == Ok("1") {
-            eprintln!("TANKBENCH_NO_CANUTILS=1: skipping the can-utils cross-check");
-            return;
-        }
-        for tool in ["log2asc", "asc2log"] {
-            let found = std::process::Command::new(tool).arg("-h").output();
-            assert!(
-                found.is_ok(),
-                "`{tool}` not found: install can-utils (apt-get install can-utils) or set TANKBENCH_NO_CANUTILS=1"
-            );
-        }
-        let dir = tmp_path("canutils");
-        std::fs::create_dir_all(&dir).unwrap();
-        let frames: Vec<TimedFrame> = sample_frames(300, 1_436_509_052_249_713_000)
-            .into_iter()
-            .filter(|tf| !tf.frame.error)
-            .collect();
-        let mcap = dir.join("s.mcap");
-        write_mcap(&mcap, &frames, "vcan0");
-        let log = dir.join("s.log");
-        export_candump(&mcap, Some(&log), None).unwrap();
-        let asc = dir.join("s.asc");
-        let back = dir.join("back.log");
-        let st = std::process::Command::new("log2asc")
-            .args([
-                "-I",
-                log.to_str().unwrap(),
-                "-O",
-                asc.to_str().unwrap(),
-                "vcan0",
-            ])
-            .status()
-            .unwrap();
-        assert!(st.success(), "log2asc failed: {st}");
-        let st = std::process::Command::new("asc2log")
-            .args(["-I", asc.to_str().unwrap(), "-O", back.to_str().unwrap()])
-            .stderr(std::process::Stdio::null())
-            .status()
-            .unwrap();
-        assert!(st.success(), "asc2log failed: {st}");
-        let got = read_candump(&back).unwrap();
-        assert_eq!(
-            got.len(),
-            frames.len(),
-            "log2asc/asc2log dropped frames of our export"
-        );
-        for (i, ((g, _), w)) in got.iter().zip(&frames).enumerate() {
-            assert_eq!(g.frame, w.frame, "frame {i}");
-            assert_eq!(
-                g.t_ns - got[0].0.t_ns,
-                w.t_ns - frames[0].t_ns,
-                "time delta of frame {i}"
-            );
-        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -17,3 +17,5 @@ pub mod replay;
 pub mod scenario;
 pub mod score;
 pub mod session;
+#[cfg(any(test, feature = "test-support"))]
+pub mod testing;

@@ -13,6 +13,9 @@ use anyhow::{Context, bail};
 use base64::Engine as _;
 use tankbench_dbc::CanFrame;
 
+pub mod python;
+pub use python::{PythonEnv, python};
+
 /// The workspace root (the parent of this crate's manifest directory).
 pub fn workspace_dir() -> PathBuf {
     let manifest = std::env::var_os("CARGO_MANIFEST_DIR")
@@ -29,16 +32,6 @@ pub fn ws_path(rel: &str) -> PathBuf {
 /// True inside the vcan environment (`tests/vcan/run` sets `TANKBENCH_VCAN=1`).
 pub fn vcan_enabled() -> bool {
     std::env::var("TANKBENCH_VCAN").is_ok_and(|v| v == "1")
-}
-
-/// Prints the skip notice and returns true when vcan0 is not available; a vcan test starts
-/// with `if skip_without_vcan("name") { return; }`.
-pub fn skip_without_vcan(test: &str) -> bool {
-    if vcan_enabled() {
-        return false;
-    }
-    println!("{test}: skipped: needs vcan0 (TANKBENCH_VCAN=1)");
-    true
 }
 
 /// Directory of the workspace binaries: `TANKBENCH_BIN_DIR`, else `<target>/debug` with
@@ -451,32 +444,6 @@ pub fn decode_signals(frame: &CanFrame) -> Option<BTreeMap<String, f64>> {
 /// resolution keeps (values compared with a relative+absolute tolerance of 1e-9).
 pub fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()))
-}
-
-/// Checks that python3 can import `modules`; the error names the missing ones and how to
-/// install them.
-pub fn python_has(modules: &[&str]) -> Result<(), String> {
-    let mut missing = Vec::new();
-    for m in modules {
-        let ok = Command::new("python3")
-            .args(["-c", &format!("import {m}")])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .map(|s| s.success())
-            .unwrap_or(false);
-        if !ok {
-            missing.push(*m);
-        }
-    }
-    if missing.is_empty() {
-        Ok(())
-    } else {
-        Err(format!(
-            "python3 lacks the package(s) {missing:?}: pip install mcap cantools python-can (CI installs them)"
-        ))
-    }
 }
 
 /// Sends signal number `sig` to a process this test started (with the `kill` utility: no

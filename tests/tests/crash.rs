@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use tankbench::recording::{RecordError, read_frames_streaming};
 use tankbench_tests::{
-    TempDir, command, python_has, run_timeout, spawn_captured, write_scenario, ws_path,
+    TempDir, command, python, run_timeout, spawn_captured, write_scenario, ws_path,
 };
 
 #[test]
@@ -122,10 +122,7 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
     }
 
     // Python mcap's non-seeking StreamReader reads the same number of /can/raw frames.
-    if let Err(e) = python_has(&["mcap"]) {
-        panic!("{e}");
-    }
-    let mut py = std::process::Command::new("python3");
+    let mut py = python().command();
     py.arg(ws_path("tests/py/check_recording.py"))
         .arg("stream")
         .arg(&mcap);

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tankbench_dbc::msg::TruthLeak;
 use tankbench_tests::{
-    McapMessage, TempDir, bench_run, close, decode_signals, frames_total, python_has, raw_frames,
+    McapMessage, TempDir, bench_run, close, decode_signals, frames_total, python, raw_frames,
     read_mcap, read_summary, run_timeout, ws_path,
 };
 
@@ -188,15 +188,12 @@ fn session_mcap_holds_exactly_the_frames_that_crossed_the_bus() {
 
 #[test]
 fn python_tools_open_the_recording() {
-    if let Err(e) = python_has(&["mcap", "cantools"]) {
-        panic!("{e}");
-    }
     let tmp = TempDir::new("python");
     let out = tmp.join("out");
     bench_run(&ws_path("scenarios/pid.toml"), &out, &[], RUN_TIMEOUT)
         .assert_success("bench run pid");
     let mcap_path = out.join("session.mcap");
-    let mut c = std::process::Command::new("python3");
+    let mut c = python().command();
     c.arg(ws_path("tests/py/check_recording.py"))
         .arg("full")
         .arg(&mcap_path)

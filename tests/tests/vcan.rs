@@ -1,6 +1,7 @@
 //! End-to-end tests on a real SocketCAN bus (vcan0), with the nodes as separate processes and
-//! the can-utils / python-can tools beside them. Each test returns early with "skipped: needs
-//! vcan0 (TANKBENCH_VCAN=1)" unless `TANKBENCH_VCAN=1` (set by `tests/vcan/run` in the guest).
+//! the can-utils / python-can tools beside them. Without the `vcan` feature every test is
+//! ignored (`cargo test` lists it as ignored, never as passed); `tests/vcan/run-tests` builds them
+//! with `--features vcan` and runs them where vcan0 exists (a qemu guest on these machines).
 //!
 //! The tests share vcan0, so they run one at a time (a process-wide lock). The pace is
 //! `TANKBENCH_VCAN_SPEED` times real time (default 5; the guest is TCG-emulated and at 10 the
@@ -16,7 +17,7 @@ use tankbench_dbc::CanFrame;
 use tankbench_dbc::msg::{DiagStatus, PlantHeartbeat, PumpCmd, TruthState};
 use tankbench_tests::{
     Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap, read_summary,
-    signal, skip_without_vcan, spawn_captured, write_scenario, ws_path,
+    signal, spawn_captured, write_scenario, ws_path,
 };
 
 const IFACE: &str = "vcan0";
@@ -143,10 +144,11 @@ fn run_on_vcan(scenario: &Path, out: &Path, duration_s: f64) -> tankbench_tests:
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_each_controller_holds_the_setpoint() {
-    if skip_without_vcan("vcan_each_controller_holds_the_setpoint") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-ctrl");
     let mut failures = Vec::new();
@@ -194,10 +196,11 @@ fn vcan_each_controller_holds_the_setpoint() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_leak_injected_mid_run_is_detected_and_sized() {
-    if skip_without_vcan("vcan_leak_injected_mid_run_is_detected_and_sized") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-leak");
     let sc = write_scenario(
@@ -251,10 +254,11 @@ fn raw_id_data(frames: &[(u64, CanFrame)]) -> Vec<(u32, Vec<u8>)> {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_candump_sees_the_same_frames_as_the_recording() {
-    if skip_without_vcan("vcan_candump_sees_the_same_frames_as_the_recording") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-candump");
     let dump_path = tmp.join("candump.log");
@@ -349,10 +353,11 @@ fn vcan_candump_sees_the_same_frames_as_the_recording() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_garbage_frames_are_counted_and_the_loop_holds() {
-    if skip_without_vcan("vcan_garbage_frames_are_counted_and_the_loop_holds") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-garbage");
     let sc = write_scenario(&tmp, "pi.toml", &scenario_text("garbage", "pi", 150, ""));
@@ -429,13 +434,11 @@ fn vcan_garbage_frames_are_counted_and_the_loop_holds() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench() {
-    if skip_without_vcan("vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench") {
-        return;
-    }
-    if let Err(e) = tankbench_tests::python_has(&["can", "cantools"]) {
-        panic!("{e}");
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-python");
     let rec_path = tmp.join("rec.mcap");
@@ -444,7 +447,7 @@ fn vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench() {
     let ready = tmp.join("ready");
     let log = tmp.join("python-log.json");
     let py_speed = 2.0;
-    let mut py = Command::new("python3");
+    let mut py = tankbench_tests::python().command();
     py.arg(ws_path("tests/py/vcan_plant.py"))
         .arg(IFACE)
         .arg(py_speed.to_string())
@@ -545,10 +548,11 @@ fn recording_frames(path: &Path) -> Vec<(u64, CanFrame)> {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_killed_emulator_makes_the_diag_node_report_silence_and_stop_the_pump() {
-    if skip_without_vcan("vcan_killed_emulator_makes_the_diag_node_report_silence") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-kill-plant");
     let rec_path = tmp.join("rec.mcap");
@@ -602,10 +606,11 @@ fn vcan_killed_emulator_makes_the_diag_node_report_silence_and_stop_the_pump() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_killed_diag_node_trips_the_emulator_watchdog_into_safe_state() {
-    if skip_without_vcan("vcan_killed_diag_node_trips_the_emulator_watchdog") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-kill-diag");
     let rec_path = tmp.join("rec.mcap");
@@ -672,10 +677,11 @@ fn vcan_killed_diag_node_trips_the_emulator_watchdog_into_safe_state() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
-    if skip_without_vcan("vcan_sigint_bench_record_leaves_a_complete_mcap") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-record");
     let rec_path = tmp.join("rec.mcap");

@@ -5,65 +5,14 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use base64::Engine as _;
-use tankbench_dbc::msg::{self, MESSAGES};
+use tankbench_dbc::msg;
 use tankbench_dbc::{CanFrame, TimedFrame};
 
 use super::*;
+use crate::testing::synthetic_bus as frames;
 
 fn tmp_path(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("tankbench-rec-{}-{name}.mcap", std::process::id()))
-}
-
-/// splitmix64: deterministic test data without a rand dependency.
-struct Mix(u64);
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-}
-
-/// A bus-like mix: every DBC message with random payloads, plus unknown IDs, wrong DLCs,
-/// RTR, error and extended frames; t_ns strictly increasing.
-fn frames(n: usize, seed: u64) -> Vec<TimedFrame> {
-    let mut rng = Mix(seed);
-    let mut t_ns = 1_000_000u64;
-    (0..n)
-        .map(|i| {
-            t_ns += 1 + rng.next() % 20_000_000;
-            let data = rng.next().to_le_bytes();
-            let pick = rng.next() % 100;
-            let frame = if pick < 85 {
-                let m = &MESSAGES[i % MESSAGES.len()];
-                let mut f = CanFrame::new(m.id, &data[..usize::from(m.dlc)]);
-                f.extended = m.extended;
-                f
-            } else if pick < 89 {
-                CanFrame::new(0x123, &data[..(rng.next() % 9) as usize]) // unknown id
-            } else if pick < 93 {
-                let m = &MESSAGES[(rng.next() as usize) % MESSAGES.len()];
-                let dlc = (usize::from(m.dlc) + 1 + (rng.next() % 7) as usize) % 9;
-                CanFrame::new(m.id, &data[..dlc]) // wrong dlc (never the DBC one)
-            } else if pick < 95 {
-                let m = &MESSAGES[0];
-                CanFrame {
-                    rtr: true,
-                    ..CanFrame::new(m.id, &[])
-                }
-            } else if pick < 97 {
-                CanFrame {
-                    error: true,
-                    ..CanFrame::new(0x4, &data)
-                }
-            } else {
-                CanFrame::try_new(0x18DA_F110, true, &data[..8]).unwrap()
-            };
-            TimedFrame { t_ns, frame }
-        })
-        .collect()
 }
 
 fn options(chunk_size: usize) -> RecorderOptions {
@@ -265,61 +214,6 @@ fn session_reader_returns_frames_metadata_attachment_and_statistics() {
         tankbench_dbc::TANK_DBC.as_bytes()
     );
     assert_eq!(stats.file_bytes, std::fs::metadata(&path).unwrap().len());
-    let _ = std::fs::remove_file(&path);
-}
-
-#[test]
-fn python_mcap_reader_counts_the_same_messages() {
-    let input = frames(8_000, 3);
-    let (path, stats) = record_file("python", &input, 64 * 1024);
-    let script = r#"
-import sys, json
-try:
-    from mcap.reader import make_reader
-except ImportError:
-    print("MISSING_MCAP"); sys.exit(3)
-counts = {}
-with open(sys.argv[1], "rb") as f:
-    r = make_reader(f, validate_crcs=True)
-    for schema, channel, message in r.iter_messages():
-        assert message.log_time == message.publish_time
-        json.loads(message.data)
-        counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    s = r.get_summary()
-    stat = {s.channels[k].topic: v for k, v in s.statistics.channel_message_counts.items()}
-    atts = [a.name for a in r.iter_attachments()]
-    metas = sorted(m.name for m in r.iter_metadata())
-print(json.dumps({"counts": counts, "stats": stat, "attachments": atts, "metadata": metas}))
-"#;
-    let out = std::process::Command::new("python3")
-        .arg("-c")
-        .arg(script)
-        .arg(&path)
-        .output()
-        .expect("python3 is needed for this test: install python3, then `pip install mcap`");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        !stdout.contains("MISSING_MCAP"),
-        "python's mcap package is missing: run `pip install mcap`"
-    );
-    assert!(
-        out.status.success(),
-        "python mcap reader failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
-    assert_eq!(v["counts"][RAW_TOPIC].as_u64().unwrap(), stats.raw_frames);
-    for m in &stats.per_message {
-        let topic = format!("/can/{}", m.name);
-        assert_eq!(v["counts"][&topic].as_u64().unwrap(), m.count, "{topic}");
-        assert_eq!(v["stats"][&topic].as_u64().unwrap(), m.count, "{topic}");
-    }
-    assert_eq!(
-        v["counts"].as_object().unwrap().len(),
-        stats.per_message.len() + 1
-    );
-    assert_eq!(v["attachments"], serde_json::json!(["tank.dbc"]));
-    assert_eq!(v["metadata"], serde_json::json!(["scenario", "tankbench"]));
     let _ = std::fs::remove_file(&path);
 }
 
