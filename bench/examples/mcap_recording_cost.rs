@@ -170,7 +170,11 @@ fn ours(
     background: bool,
     extra: &mut (f64, f64),
 ) -> (f64, u64, u64) {
-    let mut o = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
+    let mut o = RecorderOptions::for_rig(
+        &tankbench_rig::RigProfile::bundled(),
+        RecordingMode::Lockstep,
+        "lockstep",
+    );
     o.zstd_level = level;
     o.chunk_size = chunk;
     o.background_compression = background;

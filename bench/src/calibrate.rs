@@ -2,8 +2,8 @@
 //! lockstep, or a recording) and write the calibration the diag node loads.
 //!
 //! Steps, all from the frames that crossed the bus (so a real rig's recording works the same):
-//! 1. samples: H1, H2 (PlantLevels), Qi (PlantInflow, same sequence number) and the pump
-//!    command sent in reaction (PumpCmd);
+//! 1. samples: H1, H2, Qi and the pump command sent in reaction, read through the rig's roles
+//!    (on the bundled bus PlantLevels, PlantInflow with the same sequence number, PumpCmd);
 //! 2. R (eq. 11): the sensor noise from the second differences of each signal (robust: the
 //!    median absolute deviation, so the pump's switching does not inflate it);
 //! 3. the discharge coefficients C_db and C_do by least squares on the mass balances of tank 1
@@ -22,7 +22,7 @@ use diag_node::control::ControllerConfig;
 use diag_node::diagnosis::calibration::{AicEntry, ArxModel, Calibration, RlsTheta0};
 use diag_node::estimation::arx;
 use tankbench_dbc::TimedFrame;
-use tankbench_dbc::msg::{PlantInflow, PlantLevels, PumpCmd};
+use tankbench_dbc::roles::ResolvedRoles;
 
 /// Aligned samples of a run.
 #[derive(Clone, Debug, Default)]
@@ -37,44 +37,79 @@ pub struct CalData {
 }
 
 impl CalData {
-    /// Assemble samples from frames in bus order: a PlantLevels frame opens a sample, the
-    /// PlantInflow with the same sequence number and the next PumpCmd complete it. Incomplete
-    /// samples are dropped (never patched with stale values); a gap restarts nothing here,
-    /// since the fits below use only complete consecutive samples.
-    pub fn from_frames(frames: impl IntoIterator<Item = TimedFrame>, period_s: f64) -> CalData {
+    /// Assemble samples from frames in bus order, through the rig's roles: the frame carrying
+    /// H1 opens a sample (with H2 and the level counter if they share its message), the inflow
+    /// of the same sample completes it (same counter when both counters are bound, else within
+    /// half a period), and the next pump command closes it. Incomplete samples are dropped
+    /// (never patched with stale values); a rig without H2 gives NaN for H2.
+    pub fn from_frames(
+        frames: impl IntoIterator<Item = TimedFrame>,
+        roles: &ResolvedRoles,
+        period_s: f64,
+    ) -> CalData {
         let mut d = CalData {
             period_s,
             ..Default::default()
         };
-        let mut open: Option<(f64, PlantLevels, Option<f64>)> = None;
+        let half_ns = (period_s * 0.5e9) as u64;
+        let mut open: Option<OpenSample> = None;
+        // Times relative to the first sample: recordings carry epoch timestamps.
+        let mut t0_ns: Option<u64> = None;
         for tf in frames {
             let f = &tf.frame;
-            if f.extended || f.rtr || f.error {
+            if f.rtr || f.error {
                 continue;
             }
-            match f.id {
-                PlantLevels::ID => {
-                    if let Ok(l) = PlantLevels::decode(f) {
-                        open = Some((tf.t_ns as f64 * 1e-9, l, None));
-                    }
+            if let Some(Ok(h1)) = roles.h1_cm.read(f) {
+                let h2 = match roles.h2_cm.as_ref().and_then(|b| b.read(f)) {
+                    Some(Ok(v)) => v,
+                    _ => f64::NAN,
+                };
+                let seq = roles
+                    .level_seq
+                    .as_ref()
+                    .and_then(|b| b.read(f))
+                    .and_then(Result::ok);
+                let qi = roles
+                    .qi_cm3s
+                    .as_ref()
+                    .and_then(|b| b.read(f))
+                    .and_then(Result::ok);
+                open = Some((tf.t_ns, h1, h2, seq, qi));
+            } else if let (Some(Some(Ok(qi))), Some(o)) =
+                (roles.qi_cm3s.as_ref().map(|b| b.read(f)), open.as_mut())
+            {
+                let seq = roles
+                    .flow_seq
+                    .as_ref()
+                    .and_then(|b| b.read(f))
+                    .and_then(Result::ok);
+                let same = match (o.3, seq) {
+                    (Some(a), Some(b)) => a == b,
+                    _ => tf.t_ns.abs_diff(o.0) <= half_ns,
+                };
+                if same {
+                    o.4 = Some(qi);
                 }
-                PlantInflow::ID => {
-                    if let (Ok(q), Some((_, l, qi))) = (PlantInflow::decode(f), open.as_mut())
-                        && q.flow_seq == l.level_seq
-                    {
-                        *qi = Some(q.qi_cm3s);
-                    }
+                if roles
+                    .h2_cm
+                    .as_ref()
+                    .is_some_and(|b| b.in_message(f.id, f.extended))
+                    && let Some(Some(Ok(h2))) = roles.h2_cm.as_ref().map(|b| b.read(f))
+                {
+                    o.2 = h2;
                 }
-                PumpCmd::ID => {
-                    if let (Ok(c), Some((t, l, Some(qi)))) = (PumpCmd::decode(f), open.take()) {
-                        d.t_s.push(t);
-                        d.h1_cm.push(l.h1_cm);
-                        d.h2_cm.push(l.h2_cm);
-                        d.qi_cm3s.push(qi);
-                        d.u_pct.push(c.pump_cmd_pct);
-                    }
-                }
-                _ => {}
+            }
+            if roles.is_command(f)
+                && let Some(Ok(u)) = roles.pump_cmd_pct.read(f)
+                && let Some((t_ns, h1, h2, _, Some(qi))) = open.take()
+            {
+                let t0 = *t0_ns.get_or_insert(t_ns);
+                d.t_s.push(t_ns.saturating_sub(t0) as f64 * 1e-9);
+                d.h1_cm.push(h1);
+                d.h2_cm.push(h2);
+                d.qi_cm3s.push(qi);
+                d.u_pct.push(u);
             }
         }
         d
@@ -107,6 +142,9 @@ impl CalData {
         }
     }
 }
+
+/// A sample being assembled: (t_ns, H1, H2, level counter, Qi).
+type OpenSample = (u64, f64, f64, Option<f64>, Option<f64>);
 
 /// Robust noise standard deviation from second differences: for white noise of variance
 /// s^2 on a smooth signal, the second difference has variance 6 s^2; the MAD (x 1.4826) of
@@ -475,93 +513,77 @@ fn kalman_q_by_likelihood(cal: &Calibration, d: &CalData) -> anyhow::Result<f64>
     Ok(best.1)
 }
 
-/// Calibrate from a scenario file (run lockstep, leak-free) or a recording.
+/// Calibrate from a scenario file (run lockstep, leak-free, the diag node closing the loop
+/// without a diagnosis) or a recording (its own rig, scenario and metadata unless overridden).
 pub fn calibrate_from_path(
     input: &Path,
-    scenario_for_recording: Option<&Path>,
+    o: &crate::recorded::RecordedOverrides,
 ) -> anyhow::Result<CalibrationResult> {
+    use crate::session::InputError;
     let is_mcap = input.extension().is_some_and(|e| e == "mcap");
     if is_mcap {
         let reader = crate::recording::read_session(input)
             .with_context(|| format!("reading {}", input.display()))?;
-        // The scenario recorded in the file (or given) says what the rig is.
-        let scenario_text = match scenario_for_recording {
-            Some(p) => Some(
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            ),
-            None => reader
-                .metadata_record("scenario")
-                .and_then(|m| m.get("toml").cloned()),
-        };
-        let scenario = scenario_text
-            .as_deref()
-            .map(|t| crate::scenario::Scenario::parse(t, scenario_for_recording.unwrap_or(input)))
-            .transpose()?;
-        if let Some(s) = &scenario
-            && !s.faults.is_empty()
-        {
+        let setup = crate::recorded::setup_of(&reader, o, crate::recorded::Diagnosis::Off)
+            .map_err(InputError::from)?
+            .ok_or_else(|| {
+                InputError::Other(format!(
+                    "{}: the recording carries no scenario; pass --scenario with the rig's controller (and --rig for its bus)",
+                    input.display()
+                ))
+            })?;
+        let s = &setup.scenario;
+        if !s.faults.is_empty() {
             bail!(
                 "{}: the recorded scenario has [[fault]] entries; calibration needs a leak-free run",
                 input.display()
             );
         }
-        let (period_s, setpoint, rig) = match &scenario {
-            Some(s) => (
-                s.sensors.period_ms as f64 / 1000.0,
-                s.controller.setpoint_cm,
-                s.plant.clone(),
-            ),
-            None => bail!(
-                "{}: the recording carries no scenario; pass --scenario with the rig's [plant] and [controller] tables",
-                input.display()
-            ),
-        };
         let mut frames = Vec::new();
         for f in reader.frames() {
             frames.push(f.with_context(|| format!("reading frames of {}", input.display()))?);
         }
-        let data = CalData::from_frames(frames, period_s);
-        identify(&data, &input.display().to_string(), setpoint, &rig)
-    } else {
-        let ls =
-            crate::scenario::Scenario::load(input).map_err(crate::session::InputError::from)?;
-        let s = &ls.scenario;
-        if !s.faults.is_empty() {
-            return Err(crate::session::InputError::Other(format!(
-                "{}: the scenario has [[fault]] entries; calibration needs a leak-free run",
-                input.display()
-            ))
-            .into());
-        }
-        let mut lockstep = crate::lockstep::Lockstep::new(s, Calibration::bundled())?;
-        let mut sink = Collect(Vec::new());
-        lockstep
-            .run(&mut sink)
-            .map_err(|e: std::convert::Infallible| anyhow::anyhow!("{e}"))?;
-        let data = CalData::from_frames(sink.0, s.sensors.period_ms as f64 / 1000.0);
+        let period_s = f64::from(s.sensors.period_ms) / 1000.0;
+        let data = CalData::from_frames(frames, &setup.rig().resolved, period_s);
         identify(
             &data,
             &input.display().to_string(),
             s.controller.setpoint_cm,
             &s.plant,
         )
-    }
-}
-
-struct Collect(Vec<TimedFrame>);
-
-impl crate::lockstep::FrameSink for Collect {
-    type Error = std::convert::Infallible;
-    fn on_frame(
-        &mut self,
-        t_ns: u64,
-        frame: &tankbench_dbc::CanFrame,
-        _: crate::lockstep::Sender,
-    ) -> Result<(), Self::Error> {
-        self.0.push(TimedFrame {
-            t_ns,
-            frame: *frame,
-        });
-        Ok(())
+    } else {
+        let overrides = tankbench_rig::Overrides {
+            rig: o.rig.clone(),
+            calibration: None,
+        };
+        let setup =
+            tankbench_rig::Setup::load_control_only(input, &overrides).map_err(InputError::from)?;
+        let s = &setup.scenario;
+        if !s.faults.is_empty() {
+            return Err(InputError::Other(format!(
+                "{}: the scenario has [[fault]] entries; calibration needs a leak-free run",
+                input.display()
+            ))
+            .into());
+        }
+        let mut frames = Vec::new();
+        crate::session::run_session_with(
+            &setup,
+            &crate::session::SessionOptions::default(),
+            &mut |t_ns, frame| {
+                frames.push(TimedFrame {
+                    t_ns,
+                    frame: *frame,
+                })
+            },
+        )?;
+        let period_s = f64::from(s.sensors.period_ms) / 1000.0;
+        let data = CalData::from_frames(frames, &setup.rig().resolved, period_s);
+        identify(
+            &data,
+            &input.display().to_string(),
+            s.controller.setpoint_cm,
+            &s.plant,
+        )
     }
 }

@@ -36,14 +36,11 @@ use diag_node::control::{ControllerConfig, ControllerKind};
 use diag_node::diagnosis::Calibration;
 use plant_emulator::faults::{FaultKind, FaultSpec};
 use plant_emulator::model::{Plant, PlantParams};
-use plant_emulator::node::EmulatorConfig;
-use plant_emulator::sensors::SensorParams;
 use rayon::prelude::*;
+use tankbench_rig::{RigProfile, Scenario, Setup};
 
-use crate::lockstep::Lockstep;
-use crate::scenario::{DiagnosisSettings, NodeSettings, Scenario};
 use crate::score::Summary;
-use crate::session::{self, InputError, RecordAndScore};
+use crate::session::{self, InputError};
 
 /// Campaign settings.
 #[derive(Clone, Debug)]
@@ -404,49 +401,39 @@ pub fn plan_runs(
 }
 
 impl RunSpec {
-    /// The scenario of this run, validated like a scenario file (serialised to TOML and parsed
-    /// back, so the run is exactly what `bench run` would do with that file).
-    pub fn scenario(&self, setpoint_cm: f64) -> Result<Scenario, InputError> {
-        let faults = match (self.kind, self.onset_s) {
-            (RunKind::Fault(k), Some(at_s)) => vec![FaultSpec::new(k, at_s, self.magnitude)],
-            _ => vec![],
-        };
-        let s = Scenario {
-            name: self.name.clone(),
-            duration_s: self.duration_s,
-            seed: self.seed,
-            plant: PlantParams::default(),
-            sensors: SensorParams::default(),
-            controller: ControllerConfig::new(self.controller, setpoint_cm),
-            emulator: EmulatorConfig::default(),
-            node: NodeSettings::default(),
-            diagnosis: DiagnosisSettings::default(),
-            faults,
-        };
-        let text = toml::to_string(&s).map_err(|e| {
-            InputError::Other(format!("{}: serialising the scenario: {e}", self.name))
-        })?;
-        Ok(Scenario::parse(
-            &text,
-            Path::new(&format!("{}.toml", self.name)),
-        )?)
+    /// The setup of this run on `rig` (its plant, sensors and timers), validated like a
+    /// scenario file.
+    pub fn setup(
+        &self,
+        rig: &RigProfile,
+        setpoint_cm: f64,
+        cal: &Calibration,
+    ) -> Result<Setup, InputError> {
+        let mut s = Scenario::on_rig(
+            &self.name,
+            self.duration_s,
+            ControllerConfig::new(self.controller, setpoint_cm),
+            rig,
+        );
+        s.seed = self.seed;
+        if let (RunKind::Fault(k), Some(at_s)) = (self.kind, self.onset_s) {
+            s.faults = vec![FaultSpec::new(k, at_s, self.magnitude)];
+        }
+        Ok(Setup::from_parts(s, rig.clone(), cal.clone())?)
     }
 }
 
 /// Run one campaign run lockstep, scored, not recorded.
-pub fn run_one(spec: &RunSpec, setpoint_cm: f64, cal: &Calibration) -> anyhow::Result<Summary> {
-    let scenario = spec.scenario(setpoint_cm)?;
-    let mut lockstep = Lockstep::new(&scenario, cal.clone())
-        .with_context(|| format!("building run {}", spec.name))?;
-    let mut scorer = session::scorer_for(&scenario, "lockstep");
-    let mut sink = RecordAndScore {
-        recorder: None,
-        scorer: &mut scorer,
-    };
-    lockstep
-        .run(&mut sink)
+pub fn run_one(
+    spec: &RunSpec,
+    rig: &RigProfile,
+    setpoint_cm: f64,
+    cal: &Calibration,
+) -> anyhow::Result<Summary> {
+    let setup = spec.setup(rig, setpoint_cm, cal)?;
+    let out = session::run_session(&setup, &session::SessionOptions::default())
         .with_context(|| format!("running {}", spec.name))?;
-    Ok(scorer.finish(scenario.duration_s))
+    Ok(out.summary)
 }
 
 /// Run the campaign of `plan`, write OUT/campaign.md, OUT/campaign.csv and OUT/runs.jsonl.
@@ -454,7 +441,15 @@ pub fn run_campaign_with(
     opts: &CampaignOptions,
     plan: &CampaignPlan,
 ) -> anyhow::Result<CampaignReport> {
-    let cal = session::load_calibration(opts.calibration.as_deref(), None)?;
+    let cal = match &opts.calibration {
+        Some(p) => {
+            tankbench_rig::setup::load_calibration(p)
+                .map_err(InputError::from)?
+                .0
+        }
+        None => Calibration::bundled(),
+    };
+    let rig = RigProfile::bundled();
     let specs = plan_runs(plan, opts.seeds, opts.leak_free_hours)?;
     std::fs::create_dir_all(&opts.out_dir)
         .with_context(|| format!("creating {}", opts.out_dir.display()))?;
@@ -481,7 +476,7 @@ pub fn run_campaign_with(
         specs
             .par_iter()
             .map(|spec| {
-                let s = run_one(spec, plan.setpoint_cm, &cal);
+                let s = run_one(spec, &rig, plan.setpoint_cm, &cal);
                 bar.inc(1);
                 s
             })
@@ -759,9 +754,9 @@ fn csv_table(runs: &[RunResult], cal: &Calibration) -> String {
             },
             (e.isolated_fault == r.spec.kind.expected_isolation()).to_string(),
             opt_num(s.control.settled_at_s),
-            s.control.max_abs_error_cm.to_string(),
-            s.control.mean_abs_error_cm.to_string(),
-            s.control.iae_cm_s.to_string(),
+            opt_num(s.control.max_abs_error_cm),
+            opt_num(s.control.mean_abs_error_cm),
+            opt_num(s.control.iae_cm_s),
         ]);
         for (i, f) in row.iter().enumerate() {
             if i > 0 {
@@ -1424,15 +1419,10 @@ fn markdown(
     // Control.
     md.push_str("## Control in leak-free runs (after settling; medians over runs)\n\n");
     header(&mut md, "metric", names);
-    let ctrl = |f: fn(&Summary) -> f64| -> Vec<Vec<f64>> {
+    let ctrl = |f: fn(&Summary) -> Option<f64>| -> Vec<Vec<f64>> {
         cols.leak_free
             .iter()
-            .map(|l| {
-                l.iter()
-                    .filter(|r| r.summary.control.settled_at_s.is_some())
-                    .map(|r| f(&r.summary))
-                    .collect()
-            })
+            .map(|l| l.iter().filter_map(|r| f(&r.summary)).collect())
             .collect()
     };
     row(
@@ -1462,7 +1452,7 @@ fn markdown(
     row(
         &mut md,
         "settled at (s)",
-        ctrl(|s| s.control.settled_at_s.unwrap_or(f64::NAN))
+        ctrl(|s| s.control.settled_at_s)
             .iter()
             .map(|v| fmt_opt(median(v), 1, ""))
             .collect::<Vec<_>>(),
@@ -1642,8 +1632,11 @@ mod tests {
     #[test]
     fn run_scenarios_validate_and_carry_the_fault() {
         let runs = plan_runs(&CampaignPlan::default(), 1, 2.0).unwrap();
+        let rig = RigProfile::bundled();
+        let cal = Calibration::bundled();
         for r in &runs {
-            let s = r.scenario(30.0).unwrap();
+            let setup = r.setup(&rig, 30.0, &cal).unwrap();
+            let s = &setup.scenario;
             assert_eq!(s.seed, r.seed);
             assert_eq!(s.duration_s, r.duration_s);
             match r.kind {

@@ -849,9 +849,15 @@ mod tests {
     /// A small finished lockstep-shaped recording with the given frames.
     fn write_mcap(path: &Path, frames: &[TimedFrame], iface: &str) {
         use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
-        let mut rec =
-            SessionRecorder::create(path, RecorderOptions::new(RecordingMode::SocketCan, iface))
-                .unwrap();
+        let mut rec = SessionRecorder::create(
+            path,
+            RecorderOptions::for_rig(
+                &tankbench_rig::RigProfile::bundled(),
+                RecordingMode::SocketCan,
+                iface,
+            ),
+        )
+        .unwrap();
         for tf in frames {
             rec.record(tf.t_ns, &tf.frame).unwrap();
         }

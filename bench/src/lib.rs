@@ -1,10 +1,14 @@
 //! # tankbench: the bench library behind the `bench` binary
 //!
-//! - [`scenario`]: scenario files (TOML).
-//! - [`lockstep`]: plant emulator and diag node in one process over the in-memory bus.
+//! Scenarios, rig profiles and the nodes' setup come from `tankbench-rig`; the SocketCAN
+//! transport from `tankbench-can`.
+//!
+//! - [`lockstep`]: plant emulator and diag node in one process over an in-memory bus.
+//! - [`session`]: the session harness: a scored, optionally recorded lockstep run.
 //! - [`recording`]: the MCAP writer and reader.
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
-//! - [`session`]: a recorded, scored lockstep session.
+//! - [`live`]: SocketCAN sessions (the nodes as processes) and `bench record`.
+//! - [`calibrate`], [`replay`], [`candump`], [`campaign`], [`perf`]: the other commands.
 
 pub mod calibrate;
 pub mod campaign;
@@ -12,9 +16,9 @@ pub mod candump;
 pub mod live;
 pub mod lockstep;
 pub mod perf;
+pub mod recorded;
 pub mod recording;
 pub mod replay;
-pub mod scenario;
 pub mod score;
 pub mod session;
 #[cfg(any(test, feature = "test-support"))]

@@ -10,11 +10,13 @@ use std::process::Stdio;
 use std::time::Duration;
 
 use anyhow::{Context, bail};
-use tankbench_dbc::transport::{CanBus, TransportError};
+use tankbench_can::shell::{NodeStats, read_stats};
+use tankbench_can::transport::{CanBus, TransportError};
+use tankbench_rig::setup::CalibrationSource;
+use tankbench_rig::{RigProfile, Setup};
 
-use crate::recording::{RecordError, RecorderOptions, RecordingMode, SessionRecorder};
-use crate::scenario::LoadedScenario;
-use crate::score::{Scorer, Summary};
+use crate::recording::{RecordError, RecordingMode, SessionRecorder};
+use crate::score::{ScoredBus, Scorer, Summary};
 
 /// Where the node binaries are: `TANKBENCH_BIN_DIR`, else next to this executable.
 pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
@@ -29,10 +31,9 @@ pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
     let p = dir.join(name);
     if !p.exists() {
         bail!(
-            "{} not found (looked in {}): build it with `cargo build --release -p {}` or set TANKBENCH_BIN_DIR",
+            "{} not found (looked in {}): build it with `cargo build --release -p tankbench-can` or set TANKBENCH_BIN_DIR",
             name,
-            dir.display(),
-            name
+            dir.display()
         );
     }
     Ok(p)
@@ -73,9 +74,12 @@ impl BenchClock {
     }
 }
 
+/// How often a live recording closes its chunk, so that a crash loses at most this much.
+const CHUNK_FLUSH: Duration = Duration::from_secs(1);
+
 /// Record `bus` until `done` resolves or a signal arrives. Every frame goes to the recorder
-/// (kernel timestamp) and the scorer (bench time). A bus error stops the recording with that
-/// error (the caller finalizes).
+/// (kernel timestamp) and the scorer (bench time); the open chunk is written every
+/// [`CHUNK_FLUSH`]. A bus error stops the recording with that error (the caller finalizes).
 pub async fn record_bus(
     bus: &CanBus,
     recorder: &mut SessionRecorder,
@@ -86,12 +90,15 @@ pub async fn record_bus(
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .map_err(|e| LiveError::Signal(e.to_string()))?;
     tokio::pin!(done);
+    let mut flush = tokio::time::interval(CHUNK_FLUSH);
+    flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tokio::select! {
             biased;
             _ = tokio::signal::ctrl_c() => return Ok(RecordStop::Signal),
             _ = sigterm.recv() => return Ok(RecordStop::Signal),
             _ = &mut done => return Ok(RecordStop::Done),
+            _ = flush.tick() => recorder.flush_chunk()?,
             r = bus.recv() => {
                 let tf = r?;
                 recorder.record(tf.t_ns, &tf.frame)?;
@@ -113,28 +120,25 @@ pub enum LiveError {
 }
 
 /// `bench record`: record a live bus until Ctrl-C/SIGTERM (or `duration_s`), then finalize.
+/// Every message of the rig's bus (its profile's DBC and the tank.dbc messages it lets on)
+/// gets its decoded channel; the profile is recorded so the file replays and calibrates on
+/// its own.
 pub fn record(
     iface: &str,
     out: &Path,
-    dbc: Option<&Path>,
+    rig: &RigProfile,
     duration_s: Option<f64>,
 ) -> anyhow::Result<crate::recording::RecordStats> {
-    let mut opts = RecorderOptions::new(RecordingMode::SocketCan, iface);
-    if let Some(p) = dbc {
-        opts.dbc_text =
-            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        opts.dbc_name = p
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "rig.dbc".into());
-    }
+    let mut opts = crate::recording::RecorderOptions::for_rig(rig, RecordingMode::SocketCan, iface);
+    opts.metadata = vec![("rig".to_string(), crate::session::rig_metadata(rig))];
+    let bus = ScoredBus::of(rig);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let bus = CanBus::open(iface, &[])?;
+        let can = CanBus::open(iface)?;
         let mut recorder = SessionRecorder::create(out, opts)?;
-        let mut scorer = Scorer::new("record", "socketcan", vec![], 0.0, false);
+        let mut scorer = Scorer::new("record", "socketcan", bus, 0, vec![], 0.0, false);
         let done = async {
             match duration_s {
                 Some(d) => tokio::time::sleep(Duration::from_secs_f64(d)).await,
@@ -142,7 +146,7 @@ pub fn record(
             }
         };
         let r = record_bus(
-            &bus,
+            &can,
             &mut recorder,
             &mut scorer,
             BenchClock::start(1.0),
@@ -162,83 +166,70 @@ pub fn record(
     })
 }
 
-/// Counters a node wrote with `--stats-out`.
-fn read_node_stats(path: &Path) -> Option<serde_json::Value> {
-    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
-}
-
-fn add_counts(scorer: &mut Scorer, stats: &serde_json::Value, key: &str, sent: bool) {
-    if let Some(map) = stats.get(key).and_then(|v| v.as_object()) {
-        for (k, v) in map {
-            let (ext, id) = match k.strip_prefix('x') {
-                Some(rest) => (true, rest),
-                None => (false, k.as_str()),
-            };
-            if let (Ok(id), Some(n)) = (id.parse::<u32>(), v.as_u64()) {
-                if sent {
-                    scorer.add_sent(id, ext, n);
-                } else {
-                    scorer.add_received(id, ext, n);
-                }
+/// Adds the frames a node sent and received (its `--stats-out` file) to the scorer's counts.
+fn add_node_counts(scorer: &mut Scorer, path: &Path) {
+    match read_stats::<serde::de::IgnoredAny>(path) {
+        Ok(NodeStats { drive, .. }) => {
+            for (k, n) in drive.tx_by_id {
+                scorer.add_sent(k.id, k.extended, n);
+            }
+            for (k, n) in drive.rx_by_id {
+                scorer.add_received(k.id, k.extended, n);
             }
         }
+        Err(e) => tracing::warn!("no node counts: {e}"),
     }
 }
 
 /// `bench run --iface`: the plant emulator and the diag node as separate processes on
 /// `iface`, the bench recording the bus.
+///
+/// Both nodes load the same scenario file with the same rig profile and calibration as the
+/// bench (the one typed path, [`tankbench_rig::Setup`]), so the three agree by construction.
 pub fn run_socketcan(
-    ls: &LoadedScenario,
+    setup: &Setup,
     iface: &str,
     speed: f64,
     out_dir: &Path,
-    calibration: Option<&Path>,
 ) -> anyhow::Result<Summary> {
-    let s = &ls.scenario;
-    if !(speed.is_finite() && speed > 0.0) {
-        bail!("--speed must be > 0, got {speed}");
-    }
+    let s = &setup.scenario;
     let plant_bin = node_binary("plant-emulator")?;
     let diag_bin = node_binary("diag-node")?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
-    // The diag node's configuration for this scenario, as a file.
-    let mut node_cfg = s.node_config();
-    if let Some(c) = calibration {
-        node_cfg.calibration = Some(c.to_path_buf());
-    } else if let Some(c) = &node_cfg.calibration
-        && c.is_relative()
-    {
-        node_cfg.calibration = Some(ls.path.parent().unwrap_or(Path::new(".")).join(c));
+    // What the nodes are told: the scenario file, and the rig and calibration it resolved to.
+    let mut setup_args: Vec<std::ffi::OsString> =
+        vec!["--scenario".into(), setup.source.path.clone().into()];
+    if setup.rig().source.path != Path::new(tankbench_rig::profile::BUNDLED_PROFILE_PATH) {
+        setup_args.push("--rig".into());
+        setup_args.push(setup.rig().source.path.clone().into());
     }
-    let cfg_path = out_dir.join("diag-node.toml");
-    std::fs::write(
-        &cfg_path,
-        toml::to_string_pretty(&node_cfg).context("serialising the diag node config")?,
-    )
-    .with_context(|| format!("writing {}", cfg_path.display()))?;
+    let mut diag_args = setup_args.clone();
+    if let CalibrationSource::File(f) = &setup.diag.calibration_source {
+        diag_args.push("--calibration".into());
+        diag_args.push(f.path.clone().into());
+    }
     let plant_stats = out_dir.join("plant-stats.json");
     let diag_stats = out_dir.join("diag-stats.json");
     let _ = std::fs::remove_file(&plant_stats);
     let _ = std::fs::remove_file(&diag_stats);
     let mcap_path = out_dir.join("session.mcap");
-    let mut opts = RecorderOptions::new(RecordingMode::SocketCan, iface);
-    let cal = crate::session::load_calibration(calibration, Some(ls))?;
-    opts.metadata = crate::session::session_metadata(ls, &cal, Some(speed));
-    let mut scorer = crate::session::scorer_for(s, "socketcan").with_speed(speed);
+    let mut opts =
+        crate::recording::RecorderOptions::for_rig(setup.rig(), RecordingMode::SocketCan, iface);
+    opts.metadata = crate::session::session_metadata(setup, Some(speed));
+    let mut scorer = crate::session::scorer_for(setup, "socketcan", 0).with_speed(speed);
 
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let summary = rt.block_on(async {
-        let bus = CanBus::open(iface, &[])?;
+        let bus = CanBus::open(iface)?;
         let mut recorder = SessionRecorder::create(&mcap_path, opts)?;
         let speed_s = format!("{speed}");
         let clock = BenchClock::start(speed);
         let mut plant = tokio::process::Command::new(&plant_bin)
             .args(["--iface", iface, "--speed", &speed_s, "--stats-out"])
             .arg(&plant_stats)
-            .arg("--scenario")
-            .arg(&ls.path)
+            .args(&setup_args)
             .stdin(Stdio::null())
             .kill_on_drop(true)
             .spawn()
@@ -246,8 +237,7 @@ pub fn run_socketcan(
         let mut diag = tokio::process::Command::new(&diag_bin)
             .args(["--iface", iface, "--speed", &speed_s, "--stats-out"])
             .arg(&diag_stats)
-            .arg("--config")
-            .arg(&cfg_path)
+            .args(&diag_args)
             .stdin(Stdio::null())
             .kill_on_drop(true)
             .spawn()
@@ -285,14 +275,12 @@ pub fn run_socketcan(
                 mcap_path.display()
             )
         })?;
-        for (path, _node) in [(&plant_stats, "plant-emulator"), (&diag_stats, "diag-node")] {
-            if let Some(v) = read_node_stats(path) {
-                add_counts(&mut scorer, &v, "tx_by_id", true);
-                add_counts(&mut scorer, &v, "rx_by_id", false);
-            }
+        for path in [&plant_stats, &diag_stats] {
+            add_node_counts(&mut scorer, path);
         }
         let mut summary = scorer.finish(s.duration_s);
         summary.undecodable_frames = summary.undecodable_frames.max(stats.undecodable());
+        summary.warnings = setup.warnings.clone();
         anyhow::Ok(summary)
     })?;
     crate::session::write_summary(&out_dir.join("summary.json"), &summary)?;

@@ -9,12 +9,9 @@
 //! frames, same bytes.
 
 use diag_node::DiagNode;
-use diag_node::diagnosis::Calibration;
 use plant_emulator::node::EmulatorNode;
-use tankbench_dbc::generic::Database;
 use tankbench_dbc::{CanFrame, Node};
-
-use crate::scenario::Scenario;
+use tankbench_rig::Setup;
 
 /// Who sent a frame on the in-memory bus.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -50,34 +47,31 @@ pub enum LockstepError {
 }
 
 impl Lockstep {
-    /// Build both nodes for a scenario, with the given calibration for the diag node.
-    pub fn new(s: &Scenario, cal: Calibration) -> Result<Self, LockstepError> {
-        let emulator = EmulatorNode::new(
-            s.plant.clone(),
-            s.sensors.clone(),
-            s.fault_schedule(),
-            s.emulator.clone(),
-            s.seed,
-            0,
-        )?;
-        let diag = DiagNode::new(s.node_config(), Database::bundled(), cal, 0)?;
+    /// Build both nodes of a setup. Time on this bus is the setup's UTC time base plus the
+    /// simulated time (ns since the epoch), as a live capture's is.
+    pub fn new(setup: &Setup) -> Result<Self, LockstepError> {
         Ok(Lockstep {
-            emulator,
-            diag,
+            emulator: setup.emulator_node()?,
+            diag: setup.diag_node()?,
             bus: std::collections::VecDeque::with_capacity(16),
             tx: Vec::with_capacity(16),
-            end_ns: (s.duration_s * 1e9).round() as u64,
-            now_ns: 0,
+            end_ns: setup.end_ns(),
+            now_ns: setup.scenario.start_utc_ns,
         })
     }
 
-    /// Simulated time reached, ns.
+    /// Time reached on the bus's clock, ns since the epoch.
     pub fn now_ns(&self) -> u64 {
         self.now_ns
     }
 
-    /// Run until `until_ns` (capped at the scenario's end). Returns false once the end is
-    /// reached.
+    /// The end of the run on the bus's clock, ns.
+    pub fn end_ns(&self) -> u64 {
+        self.end_ns
+    }
+
+    /// Run until `until_ns` on the bus's clock (capped at the scenario's end). Returns false
+    /// once the end is reached.
     pub fn run_until<S: FrameSink>(
         &mut self,
         until_ns: u64,

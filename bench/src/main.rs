@@ -5,14 +5,16 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use tankbench::scenario::Scenario;
-use tankbench::session::{self, InputError, LockstepOptions};
+use tankbench::recorded::RecordedOverrides;
+use tankbench::session::{self, InputError};
+use tankbench_rig::{Overrides, RigProfile, Setup};
 
 /// tankbench: a hardware-in-the-loop bench for leak diagnosis on a two-tank rig over CAN.
 ///
-/// The plant emulator and the diagnosis node exchange CAN frames described by dbc/tank.dbc;
-/// every frame is recorded to MCAP (open it in Foxglove, or with the `mcap` Python package)
-/// and the run is scored against the emulator's ground truth in summary.json.
+/// The plant emulator and the diagnosis node exchange CAN frames described by the rig's DBC
+/// (the bundled dbc/tank.dbc, or a rig profile's own: --rig); every frame is recorded to MCAP
+/// (open it in Foxglove, or with the `mcap` Python package) and the run is scored against the
+/// emulator's ground truth in summary.json.
 ///
 /// Exit codes: 0 success, 1 runtime failure (bus, file system), 2 bad input (scenario,
 /// calibration, configuration, arguments).
@@ -42,11 +44,15 @@ enum Cmd {
         /// [diagnosis] calibration, else the bundled calibration of the default rig.
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Rig profile (TOML: the rig's DBC, the roles of its signals, its plant); default:
+        /// the scenario's `rig`, else the bundled rigs/tank.toml. Both nodes speak this bus.
+        #[arg(long)]
+        rig: Option<PathBuf>,
         /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
         #[arg(long)]
         iface: Option<String>,
         /// With --iface: run this many times faster than real time.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
     },
     /// Record a live bus (a real rig, or vcan0) to MCAP until Ctrl-C or SIGTERM, then finalize.
@@ -57,12 +63,12 @@ enum Cmd {
         /// Output file.
         #[arg(long)]
         out: PathBuf,
-        /// The rig's DBC, attached to the recording (default: the bundled tank.dbc). Decoded
-        /// channels are written for the messages of the bundled tank.dbc.
+        /// Rig profile of the bus (its DBC: every message gets a decoded channel, attached
+        /// with the profile to the file). Default: the bundled rigs/tank.toml (tank.dbc).
         #[arg(long)]
-        dbc: Option<PathBuf>,
+        rig: Option<PathBuf>,
         /// Stop after this many seconds.
-        #[arg(long)]
+        #[arg(long, value_parser = tankbench_can::shell::parse_duration_s)]
         duration_s: Option<f64>,
     },
     /// Identify the leak-free rig (theta0, AIC table and poles, Q, R, discharge coefficients)
@@ -74,9 +80,12 @@ enum Cmd {
         /// Output calibration file.
         #[arg(long)]
         out: PathBuf,
-        /// For a recording without a scenario in its metadata: the scenario describing the rig.
+        /// For a recording without a scenario in its metadata: the scenario that was run.
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// Rig profile (default: the scenario's, or the one a recording carries).
+        #[arg(long)]
+        rig: Option<PathBuf>,
     },
     /// Run the diagnosis offline over a recording (MCAP, or a candump -L log with --candump),
     /// with the same code as the live diag node. For a lockstep session it reproduces the
@@ -93,6 +102,9 @@ enum Cmd {
         /// Scenario describing the run (default: the one recorded in the MCAP metadata).
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// Rig profile of the recording's bus (default: the one the recording carries).
+        #[arg(long)]
+        rig: Option<PathBuf>,
         /// Write the replay's summary.json here.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -164,7 +176,7 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             let input = e.chain().any(|c| {
                 c.is::<InputError>()
-                    || c.is::<tankbench::scenario::ScenarioError>()
+                    || c.is::<tankbench_rig::InputError>()
                     || c.is::<diag_node::diagnosis::CalibrationError>()
                     || c.is::<diag_node::config::ConfigError>()
             });
@@ -195,29 +207,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             out,
             calibration,
+            rig,
             iface,
             speed,
         } => {
-            let ls = Scenario::load(&scenario).map_err(InputError::from)?;
+            let setup = Setup::load(&scenario, &Overrides { rig, calibration })
+                .map_err(InputError::from)?;
+            for w in &setup.warnings {
+                eprintln!("warning: {}: {w}", scenario.display());
+            }
             let summary = match iface {
-                None => {
-                    let cal = session::load_calibration(calibration.as_deref(), Some(&ls))?;
-                    session::run_lockstep_session(
-                        &ls,
-                        LockstepOptions {
-                            out_dir: &out,
-                            calibration: cal,
-                            progress: true,
-                        },
-                    )
-                    .with_context(|| format!("running {}", scenario.display()))?
-                }
-                Some(iface) => {
-                    // Check the calibration here so a bad file is a clear input error.
-                    session::load_calibration(calibration.as_deref(), Some(&ls))?;
-                    tankbench::live::run_socketcan(&ls, &iface, speed, &out, calibration.as_deref())
-                        .with_context(|| format!("running {} on {iface}", scenario.display()))?
-                }
+                None => session::run_lockstep_session(&setup, &out)
+                    .with_context(|| format!("running {}", scenario.display()))?,
+                Some(iface) => tankbench::live::run_socketcan(&setup, &iface, speed, &out)
+                    .with_context(|| format!("running {} on {iface}", scenario.display()))?,
             };
             print_summary(&summary, &out);
             Ok(ExitCode::SUCCESS)
@@ -225,10 +228,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Cmd::Record {
             iface,
             out,
-            dbc,
+            rig,
             duration_s,
         } => {
-            let stats = tankbench::live::record(&iface, &out, dbc.as_deref(), duration_s)?;
+            let rig = match rig {
+                Some(p) => RigProfile::load(&p).map_err(InputError::from)?,
+                None => RigProfile::bundled(),
+            };
+            let stats = tankbench::live::record(&iface, &out, &rig, duration_s)?;
             println!(
                 "{}: {} frames recorded ({} undecodable)",
                 out.display(),
@@ -241,8 +248,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             input,
             out,
             scenario,
+            rig,
         } => {
-            let r = tankbench::calibrate::calibrate_from_path(&input, scenario.as_deref())?;
+            let o = RecordedOverrides {
+                scenario,
+                rig,
+                calibration: None,
+            };
+            let r = tankbench::calibrate::calibrate_from_path(&input, &o)?;
             let text = format!(
                 "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples after settling.\n{}",
                 input.display(),
@@ -276,12 +289,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             candump,
             calibration,
             scenario,
+            rig,
             out,
         } => tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
             input,
             candump,
             calibration,
             scenario,
+            rig,
             out,
         }),
         Cmd::Export {

@@ -20,10 +20,9 @@ use plant_emulator::model::{Plant, PlantParams};
 use plant_emulator::sensors::{SensorParams, Sensors};
 use serde::Serialize;
 
-use crate::lockstep::Lockstep;
-use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
-use crate::scenario::Scenario;
-use crate::session::RecordAndScore;
+use tankbench_rig::{Setup, SourceFile};
+
+use crate::session::{RecordTo, SessionOptions, run_session};
 
 /// The perf cases.
 pub const CASES: [&str; 4] = ["record", "record-bg", "no-record", "plant-controller"];
@@ -42,8 +41,9 @@ pub struct PerfResult {
     pub mcap_bytes: u64,
 }
 
-/// The scenario of the benchmark: PID (the most expensive controller), a leak at half time.
-pub fn perf_scenario(hours: f64) -> Scenario {
+/// The scenario of the benchmark on the bundled rig: PID (the most expensive controller), a
+/// leak at half time.
+pub fn perf_setup(hours: f64) -> Setup {
     let text = format!(
         r#"
 name = "perf"
@@ -60,7 +60,22 @@ area_cm2 = 0.02
         hours * 3600.0,
         hours * 1800.0
     );
-    Scenario::parse(&text, Path::new("<perf>")).expect("the perf scenario is valid")
+    let src = SourceFile {
+        path: "<perf>".into(),
+        text,
+    };
+    let (s, rig) =
+        tankbench_rig::Scenario::from_source(&src, None).expect("the perf scenario is valid");
+    Setup::with_calibration(
+        s,
+        src,
+        rig,
+        (
+            Calibration::bundled(),
+            tankbench_rig::setup::CalibrationSource::Bundled,
+        ),
+    )
+    .expect("the perf setup is valid")
 }
 
 /// Peak RSS of this process, MB.
@@ -92,8 +107,9 @@ pub fn process_cpu_s() -> f64 {
 
 /// Run one case `repeat` times in this process; `tmp` holds the recording.
 pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Result<PerfResult> {
-    let s = perf_scenario(hours);
-    let cal = Calibration::bundled();
+    let setup = perf_setup(hours);
+    let s = &setup.scenario;
+    let cal = setup.calibration().clone();
     let mut best = f64::INFINITY;
     let mut best_cpu = f64::NAN;
     let mut frames = 0;
@@ -106,34 +122,23 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
         let c0 = process_cpu_s();
         match case {
             "record" | "record-bg" => {
-                let mut ls = Lockstep::new(&s, cal.clone())?;
-                let mut opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
                 // "record": everything on one thread (the one-core figure); "record-bg": the
                 // chunk compression on a second thread (same bytes).
-                opts.background_compression = case == "record-bg";
-                let mut rec = SessionRecorder::create(&path, opts)?;
-                let mut scorer = crate::session::scorer_for(&s, "lockstep");
-                ls.run(&mut RecordAndScore {
-                    recorder: Some(&mut rec),
-                    scorer: &mut scorer,
-                })?;
-                let stats = rec.finish()?;
+                let opts = SessionOptions {
+                    record: Some(RecordTo {
+                        path: path.clone(),
+                        background_compression: case == "record-bg",
+                    }),
+                    progress: false,
+                };
+                let out = run_session(&setup, &opts)?;
+                let stats = out.record.unwrap_or_default();
                 frames = stats.raw_frames;
                 mcap_bytes = stats.file_bytes;
             }
             "no-record" => {
-                let mut ls = Lockstep::new(&s, cal.clone())?;
-                let mut scorer = crate::session::scorer_for(&s, "lockstep");
-                ls.run(&mut RecordAndScore {
-                    recorder: None,
-                    scorer: &mut scorer,
-                })?;
-                frames = scorer
-                    .finish(s.duration_s)
-                    .frames
-                    .values()
-                    .map(|c| c.recorded)
-                    .sum();
+                let out = run_session(&setup, &SessionOptions::default())?;
+                frames = out.summary.frames.values().map(|c| c.recorded).sum();
             }
             "plant-controller" => {
                 let mut plant = Plant::new(PlantParams::default())?;

@@ -1,27 +1,31 @@
 //! `bench replay`: the diagnosis offline over a recording, with the same code as the live
 //! diag node (a fresh [`DiagNode`]), and the check that a lockstep session replays exactly.
 //!
-//! The recording's frames are split by sender (the `BO_` sender in tank.dbc): the diag
-//! node's own frames (PumpCmd, DiagStatus, DiagEstimate, DiagCounters, DiagHeartbeat) are the
-//! reference and are not fed to the node; every other frame (plant, ground truth, bench) is
-//! delivered in recording order. The order of the lockstep run ([`crate::lockstep`]) is
+//! The recording's frames are split by sender: the diag node's own frames (the rig's pump
+//! command message, and the tank.dbc status messages on the bus: DiagStatus, DiagEstimate,
+//! DiagCounters, DiagHeartbeat) are the reference and are not fed to the node; every other
+//! frame (plant, ground truth, bench) is delivered in recording order. The rig, scenario and
+//! calibration come from the recording ([`crate::recorded`]) unless given. The order of the lockstep run ([`crate::lockstep`]) is
 //! reproduced: before the frames of time `t` are delivered the node is polled at each of its
 //! wake-ups `w <= t` (at `w` itself, as the lockstep loop does), and after the last frame it
 //! is polled up to the end of the run. A frame whose time is earlier than the one before it
 //! (a live capture's clock stepping back) is delivered at the later time and counted.
 //!
-//! Time base (`start_ns` of the node's timers):
-//! - lockstep recordings (metadata `tankbench.mode = "lockstep"`): 0, as in the run; the
-//!   replay then reproduces every diag frame bit for bit, or it is a bug (exit code 1);
+//! Time base (`start_ns` of the node's timers), on the recording's clock (ns since the epoch:
+//! a lockstep session's UTC time base, a live capture's kernel time):
+//! - lockstep recordings (metadata `tankbench.mode = "lockstep"`): the recorded time base
+//!   (`scenario.start_ns`), as in the run; the replay then reproduces every diag frame bit for
+//!   bit, or it is a bug (exit code 1);
 //! - SocketCAN recordings and candump logs: the time of the log's first frame (any sender).
 //!   A live node's timers started near its first frame, so its frames are matched only
 //!   approximately and the match rate is reported. A candump export of a lockstep session
-//!   starts at 0 (the lockstep run sends its first frames at t = 0), so this rule gives 0
-//!   and the replay is exact again (microsecond timestamps lose nothing on the lockstep's
-//!   millisecond grid).
+//!   starts at its time base (the lockstep run sends its first frames there), so this rule
+//!   gives the same time base and the replay is exact again (microsecond timestamps lose
+//!   nothing on the lockstep's millisecond grid).
 //!
-//! The run ends at `start_ns` + the scenario's duration when the time base is 0 (simulated
-//! time), otherwise at the last frame of the recording.
+//! The run ends at `start_ns` + the scenario's duration for a lockstep recording, otherwise at
+//! the last frame of the recording. Memory is bounded whatever the time stamps: only the lag
+//! between recorded and replayed diag frames is queued.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -29,14 +33,14 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use diag_node::DiagNode;
-use diag_node::diagnosis::Calibration;
 use tankbench_dbc::generic::Database;
-use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, PumpCmd};
+use tankbench_dbc::msg::{DiagEstimate, DiagStatus};
 use tankbench_dbc::{CanFrame, Node, TimedFrame};
+use tankbench_rig::Setup;
 
 use crate::candump::CandumpReader;
+use crate::recorded::{self, RecordedOverrides};
 use crate::recording::{RecordError, read_session};
-use crate::scenario::{LoadedScenario, Scenario};
 use crate::score::{Scorer, Summary};
 use crate::session::{self, InputError};
 
@@ -51,6 +55,8 @@ pub struct ReplayOptions {
     pub calibration: Option<PathBuf>,
     /// Scenario describing the run (default: the one recorded in the MCAP metadata).
     pub scenario: Option<PathBuf>,
+    /// Rig profile of the recording's bus (default: the one recorded, else the bundled).
+    pub rig: Option<PathBuf>,
     /// Write the replay's summary.json here (a `.json` path, else a directory that gets
     /// `summary.json`).
     pub out: Option<PathBuf>,
@@ -78,8 +84,9 @@ impl ReplaySource {
     }
 }
 
-/// Messages whose whole `(t_ns, frame)` sequence is compared.
-pub const COMPARED: [&str; 3] = [DiagStatus::NAME, DiagEstimate::NAME, PumpCmd::NAME];
+/// tank.dbc messages whose whole `(t_ns, frame)` sequence is compared (beside the rig's pump
+/// command, which always is).
+pub const COMPARED: [&str; 2] = [DiagStatus::NAME, DiagEstimate::NAME];
 
 /// The first difference between the recorded and the replayed sequence of one message.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -96,7 +103,7 @@ pub struct Mismatch {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct MessageComparison {
     /// DBC message name.
-    pub name: &'static str,
+    pub name: String,
     /// Frames in the recording.
     pub recorded: u64,
     /// Frames the replayed node sent.
@@ -121,6 +128,8 @@ impl MessageComparison {
 /// What a replay found.
 #[derive(Clone, Debug)]
 pub struct ReplayReport {
+    /// The recording's bus (to describe its frames).
+    pub bus: Database,
     /// Where the frames came from.
     pub source: ReplaySource,
     /// The node's time base, ns.
@@ -249,6 +258,7 @@ pub struct ReplayOutcome {
 /// constant memory: only the lag between recorded and replayed diag frames is queued.
 pub struct Replayer {
     node: DiagNode,
+    bus: Database,
     tx: Vec<CanFrame>,
     scorer: Scorer,
     tracked: Vec<TrackedMsg>,
@@ -258,34 +268,38 @@ pub struct Replayer {
     start_ns: u64,
 }
 
-/// True when tank.dbc names the diag node as the message's sender.
-pub fn is_diag_output(meta: &msg::MessageMeta) -> bool {
-    meta.senders.contains(&"DiagNode")
+/// The diag node's messages on a rig's bus: its pump command and the status messages the
+/// rig lets onto the bus, as (name, id, extended, sequence compared).
+pub fn diag_outputs(setup: &Setup) -> Vec<(String, u32, bool, bool)> {
+    let rig = setup.rig();
+    let cmd = &rig.resolved.pump_cmd_pct.binding;
+    let mut out = vec![(cmd.message().to_string(), cmd.id(), cmd.extended(), true)];
+    for name in rig.publish.names() {
+        if let Some(m) = rig.bus.message_by_name(name) {
+            out.push((m.name.clone(), m.id, m.extended, COMPARED.contains(&name)));
+        }
+    }
+    out
 }
 
 impl Replayer {
-    /// A fresh diag node for `scenario` (bundled DBC bindings) with its timers starting at
-    /// `start_ns`, and a scorer for the scenario's ground truth.
-    pub fn new(
-        scenario: &Scenario,
-        cal: Calibration,
-        start_ns: u64,
-    ) -> Result<Self, diag_node::config::ConfigError> {
-        let node = DiagNode::new(scenario.node_config(), Database::bundled(), cal, start_ns)?;
-        let tracked = msg::MESSAGES
-            .iter()
-            .filter(|m| is_diag_output(m))
-            .map(|m| TrackedMsg {
-                id: m.id,
-                extended: m.extended,
+    /// A fresh diag node of `setup` with its timers starting at `start_ns` (on the
+    /// recording's clock), and a scorer for the scenario's ground truth.
+    pub fn new(setup: &Setup, start_ns: u64) -> Result<Self, diag_node::config::ConfigError> {
+        let node = setup.diag.node(start_ns)?;
+        let tracked = diag_outputs(setup)
+            .into_iter()
+            .map(|(name, id, extended, sequence_checked)| TrackedMsg {
+                id,
+                extended,
                 recorded_q: VecDeque::new(),
                 replayed_q: VecDeque::new(),
                 pairs: 0,
                 cmp: MessageComparison {
-                    name: m.name,
+                    name,
                     recorded: 0,
                     replayed: 0,
-                    sequence_checked: COMPARED.contains(&m.name),
+                    sequence_checked,
                     exact: 0,
                     same_payload: 0,
                     first_mismatch: None,
@@ -294,8 +308,9 @@ impl Replayer {
             .collect();
         Ok(Replayer {
             node,
+            bus: setup.rig().bus.clone(),
             tx: Vec::with_capacity(16),
-            scorer: session::scorer_for(scenario, "replay"),
+            scorer: session::scorer_for(setup, "replay", start_ns),
             tracked,
             last_t_ns: None,
             input_frames: 0,
@@ -424,48 +439,30 @@ impl Frames {
     }
 }
 
-/// The scenario of a replay: `--scenario`, else the recording's `scenario` metadata.
-fn resolve_scenario(
-    opts: &ReplayOptions,
-    metadata: Option<&std::collections::BTreeMap<String, String>>,
-) -> Result<LoadedScenario, InputError> {
-    if let Some(p) = &opts.scenario {
-        return Ok(Scenario::load(p)?);
-    }
-    let Some(text) = metadata.and_then(|m| m.get("toml")) else {
-        let what = if opts.candump {
-            "a candump log carries no scenario"
-        } else {
-            "the recording has no scenario metadata"
-        };
-        return Err(InputError::Other(format!(
-            "{}: {what}; pass --scenario FILE (the scenario the run used)",
-            opts.input.display()
-        )));
-    };
-    let label = PathBuf::from(format!("{} (recorded scenario)", opts.input.display()));
-    let scenario = Scenario::parse(text, &label)?;
-    // The recorded scenario path, so a relative `[diagnosis] calibration` resolves as in the run.
-    let path = metadata
-        .and_then(|m| m.get("path"))
-        .map(PathBuf::from)
-        .unwrap_or_else(|| opts.input.clone());
-    Ok(LoadedScenario {
-        scenario,
-        text: text.clone(),
-        path,
-    })
-}
-
 /// Run the diagnosis over the recording and compare; see the module docs.
 pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
-    std::fs::metadata(&opts.input).map_err(|cause| InputError::Read {
-        path: opts.input.clone(),
-        cause,
-    })?;
-    let (source, scenario_meta, mut frames) = if opts.candump {
+    std::fs::metadata(&opts.input)
+        .map_err(|e| InputError::Other(format!("{}: cannot read: {e}", opts.input.display())))?;
+    let overrides = RecordedOverrides {
+        scenario: opts.scenario.clone(),
+        rig: opts.rig.clone(),
+        calibration: opts.calibration.clone(),
+    };
+    let (source, setup, recorded_start_ns, mut frames) = if opts.candump {
+        let Some(scenario) = &opts.scenario else {
+            return Err(InputError::Other(format!(
+                "{}: a candump log carries no scenario; pass --scenario FILE (the scenario the run used)",
+                opts.input.display()
+            ))
+            .into());
+        };
+        let o = tankbench_rig::Overrides {
+            rig: opts.rig.clone(),
+            calibration: opts.calibration.clone(),
+        };
         (
             ReplaySource::Candump,
+            Setup::load(scenario, &o).map_err(InputError::from)?,
             None,
             Frames::Candump(
                 CandumpReader::open(&opts.input).map_err(|e| InputError::Other(e.to_string()))?,
@@ -482,25 +479,24 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         } else {
             ReplaySource::SocketCan
         };
+        let setup = recorded::setup_of(&reader, &overrides, recorded::Diagnosis::On)
+            .map_err(InputError::from)?
+            .ok_or_else(|| {
+                InputError::Other(format!(
+                    "{}: the recording has no scenario metadata; pass --scenario FILE (the scenario the run used)",
+                    opts.input.display()
+                ))
+            })?;
+        // Recordings before time bases were recorded ran from 0.
+        let start = reader
+            .metadata_record("scenario")
+            .map(|m| m.get("start_ns").and_then(|v| v.parse().ok()).unwrap_or(0));
         (
             source,
-            reader.metadata_record("scenario").cloned(),
+            setup,
+            start,
             Frames::Mcap(Box::new(reader.frames())),
         )
-    };
-    let ls = resolve_scenario(opts, scenario_meta.as_ref())?;
-    // The calibration: --calibration, else the one recorded with the session, else the
-    // scenario's (or the bundled one).
-    let recorded_cal = scenario_meta
-        .as_ref()
-        .and_then(|m| m.get("calibration_toml"));
-    let cal = match (&opts.calibration, recorded_cal) {
-        (None, Some(text)) => diag_node::diagnosis::Calibration::from_toml(
-            text,
-            &format!("{} (recorded calibration)", opts.input.display()),
-        )
-        .map_err(|e| InputError::Other(e.to_string()))?,
-        _ => session::load_calibration(opts.calibration.as_deref(), Some(&ls))?,
     };
     let mut truncated = None;
     let first = frames
@@ -511,12 +507,12 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
             InputError::Other(format!("{}: no frames to replay", opts.input.display())).into(),
         );
     };
-    let start_ns = match source {
-        ReplaySource::Lockstep => 0,
-        ReplaySource::SocketCan | ReplaySource::Candump => first.t_ns,
+    let start_ns = match (source, recorded_start_ns) {
+        (ReplaySource::Lockstep, Some(t)) => t,
+        _ => first.t_ns,
     };
-    let mut replayer = Replayer::new(&ls.scenario, cal, start_ns)
-        .with_context(|| format!("building the diag node for {}", ls.path.display()))?;
+    let mut replayer = Replayer::new(&setup, start_ns)
+        .with_context(|| format!("building the diag node for {}", setup.source.path.display()))?;
     let stuck = |t_ns| ReplayError::Stuck {
         path: opts.input.clone(),
         t_ns,
@@ -533,15 +529,17 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     if let Some(t) = &truncated {
         tracing::warn!("{t}; replayed the frames before it");
     }
-    let end_ns = if start_ns == 0 {
-        last_t_ns.max((ls.scenario.duration_s * 1e9).round() as u64)
+    let end_ns = if source == ReplaySource::Lockstep {
+        last_t_ns.max(start_ns.saturating_add(setup.scenario.duration_ns()))
     } else {
         last_t_ns
     };
+    let bus = replayer.bus.clone();
     let outcome = replayer.finish(end_ns).map_err(stuck)?;
     let mut summary = outcome.summary;
     summary.mode = format!("replay-{}", source.as_str());
     Ok(ReplayReport {
+        bus,
         source,
         start_ns,
         end_ns,
@@ -553,14 +551,16 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     })
 }
 
-/// A frame decoded for a report: `t=12.300000000 s DiagStatus {...}`, or its bytes.
-pub fn describe(tf: Option<&TimedFrame>) -> String {
+/// A frame decoded for a report: `t=1767225612.300000000 s DiagStatus {...}`, or its bytes.
+pub fn describe(bus: &Database, tf: Option<&TimedFrame>) -> String {
     let Some(tf) = tf else {
         return "(none)".to_owned();
     };
-    let mut buf = Vec::with_capacity(256);
-    let body = match msg::write_json(&tf.frame, &mut buf) {
-        Ok(name) => format!("{name} {}", String::from_utf8_lossy(&buf)),
+    let body = match bus.decode(&tf.frame) {
+        Ok(d) => {
+            let values: Vec<String> = d.values.iter().map(|(n, v)| format!("{n}={v}")).collect();
+            format!("{} {{{}}}", d.message.name, values.join(", "))
+        }
         Err(_) => format!("0x{:X} {:02X?}", tf.frame.id, tf.frame.payload()),
     };
     format!(
@@ -630,8 +630,8 @@ pub fn report_lines(r: &ReplayReport, input: &Path) -> Vec<String> {
                     "  first mismatch, {} frame #{}: recorded {} / replayed {}",
                     m.name,
                     mm.index,
-                    describe(mm.recorded.as_ref()),
-                    describe(mm.replayed.as_ref())
+                    describe(&r.bus, mm.recorded.as_ref()),
+                    describe(&r.bus, mm.replayed.as_ref())
                 ));
             }
         }
@@ -758,17 +758,8 @@ area_cm2 = 0.02
             let dir = unique_dir("session");
             let scenario = dir.join("pi-leak-300.toml");
             std::fs::write(&scenario, PI_LEAK_300S).unwrap();
-            let ls = Scenario::load(&scenario).unwrap();
-            let cal = session::load_calibration(None, Some(&ls)).unwrap();
-            let summary = session::run_lockstep_session(
-                &ls,
-                session::LockstepOptions {
-                    out_dir: &dir,
-                    calibration: cal,
-                    progress: false,
-                },
-            )
-            .unwrap();
+            let setup = Setup::load(&scenario, &tankbench_rig::Overrides::default()).unwrap();
+            let summary = session::run_lockstep_session(&setup, &dir).unwrap();
             Session {
                 mcap: dir.join("session.mcap"),
                 dir,
@@ -784,6 +775,7 @@ area_cm2 = 0.02
             candump: false,
             calibration: None,
             scenario: None,
+            rig: None,
             out: None,
         }
     }
@@ -802,8 +794,10 @@ area_cm2 = 0.02
             r.message(DiagEstimate::NAME).unwrap().recorded
         );
         assert_eq!(
-            r.message(PumpCmd::NAME).unwrap().exact,
-            r.message(PumpCmd::NAME).unwrap().recorded
+            r.message(tankbench_dbc::msg::PumpCmd::NAME).unwrap().exact,
+            r.message(tankbench_dbc::msg::PumpCmd::NAME)
+                .unwrap()
+                .recorded
         );
     }
 
@@ -812,8 +806,9 @@ area_cm2 = 0.02
         let s = session();
         let r = replay(&opts(&s.mcap)).unwrap();
         assert_eq!(r.source, ReplaySource::Lockstep);
-        assert_eq!(r.start_ns, 0);
-        assert_eq!(r.end_ns, 300_000_000_000);
+        let base = tankbench_rig::timebase::DEFAULT_START_UTC_NS;
+        assert_eq!(r.start_ns, base, "the scenario's UTC time base");
+        assert_eq!(r.end_ns, base + 300_000_000_000);
         assert!(r.truncated.is_none());
         assert_eq!(r.out_of_order_frames, 0);
         assert_exact(&r);
@@ -843,7 +838,7 @@ area_cm2 = 0.02
     }
 
     #[test]
-    fn candump_export_of_the_session_replays_exactly_from_time_base_zero() {
+    fn candump_export_of_the_session_replays_exactly_from_its_utc_time_base() {
         let s = session();
         let log = s.dir.join("session.log");
         let n = crate::candump::export_candump(&s.mcap, Some(&log), None).unwrap();
@@ -853,7 +848,11 @@ area_cm2 = 0.02
         o.scenario = Some(s.scenario.clone());
         let r = replay(&o).unwrap();
         assert_eq!(r.source, ReplaySource::Candump);
-        assert_eq!(r.start_ns, 0, "the lockstep run's first frame is at t = 0");
+        assert_eq!(
+            r.start_ns,
+            tankbench_rig::timebase::DEFAULT_START_UTC_NS,
+            "the lockstep run's first frame is at its time base"
+        );
         assert_exact(&r);
         assert_eq!(r.summary.detections, s.summary.detections);
     }
@@ -889,7 +888,7 @@ area_cm2 = 0.02
         o.scenario = Some(other);
         let r = replay(&o).unwrap();
         assert!(!r.is_exact());
-        let pump = r.message(PumpCmd::NAME).unwrap();
+        let pump = r.message(tankbench_dbc::msg::PumpCmd::NAME).unwrap();
         let mm = pump
             .first_mismatch
             .as_ref()
@@ -909,7 +908,11 @@ area_cm2 = 0.02
         let mcap = dir.join("bare.mcap");
         let mut rec = SessionRecorder::create(
             &mcap,
-            RecorderOptions::new(RecordingMode::SocketCan, "vcan0"),
+            RecorderOptions::for_rig(
+                &tankbench_rig::RigProfile::bundled(),
+                RecordingMode::SocketCan,
+                "vcan0",
+            ),
         )
         .unwrap();
         rec.record(5_000_000_000, &CanFrame::new(0x100, &[0; 8]))
@@ -954,21 +957,27 @@ area_cm2 = 0.02
 
     #[test]
     fn socketcan_recording_replays_from_its_first_frame_time() {
-        // A live-style recording: epoch timestamps; the node's timers start at the first frame.
+        // A live-style recording: the node's timers start at the first frame, here 2023-11-14
+        // (the session's frames shifted back from its 2026 time base).
         let s = session();
         let dir = unique_dir("live");
         let live = dir.join("live.mcap");
         let t0 = 1_700_000_000_000_000_000u64;
+        let base = tankbench_rig::timebase::DEFAULT_START_UTC_NS;
         {
             use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
             let mut rec = SessionRecorder::create(
                 &live,
-                RecorderOptions::new(RecordingMode::SocketCan, "vcan0"),
+                RecorderOptions::for_rig(
+                    &tankbench_rig::RigProfile::bundled(),
+                    RecordingMode::SocketCan,
+                    "vcan0",
+                ),
             )
             .unwrap();
             for tf in crate::recording::read_frames_streaming(&s.mcap) {
                 let tf = tf.unwrap();
-                rec.record(t0 + tf.t_ns, &tf.frame).unwrap();
+                rec.record(tf.t_ns - base + t0, &tf.frame).unwrap();
             }
             rec.finish().unwrap();
         }

@@ -10,12 +10,21 @@
 //! - `estimate`: the last `DiagEstimate`/`DiagStatus` beside the true leak;
 //! - `control`: IAE and max |e| of the measured H1 after settling;
 //! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps).
+//!
+//! The bus is the rig's ([`tankbench_rig::RigProfile::bus`]): H1 and the pump command are read
+//! through the rig's roles, the diag node's status and the emulator's ground truth through the
+//! tank.dbc messages, when the rig's profile lets them onto the bus (a rig that keeps the diag
+//! node's status off its bus has no detections to score from frames: `diagnosis_observed` is
+//! false). Times in the summary are seconds since the session's start (`start_ns` on the bus's
+//! clock: the UTC time base of a lockstep run, the first frame of a recording).
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, PlantLevels, PumpCmd, TruthLeak};
+use tankbench_dbc::generic::Database;
+use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, TruthLeak};
+use tankbench_dbc::roles::ResolvedRoles;
 
 use crate::lockstep::{FrameSink, Sender};
 
@@ -66,18 +75,21 @@ pub struct EstimateReport {
     pub true_fault_kind: String,
 }
 
-/// Control performance.
+/// Control performance. The error figures are measured after settling; when the level never
+/// settled (`setpoint_reached` false) they are `null`, never a flattering 0.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ControlReport {
     pub setpoint_cm: f64,
+    /// True once the level entered the settling band and stayed there 30 s.
+    pub setpoint_reached: bool,
     /// First time the level entered the settling band and stayed there 30 s.
     pub settled_at_s: Option<f64>,
     pub settle_band_cm: f64,
     /// Integral of |r - H1| dt after settling, cm s.
-    pub iae_cm_s: f64,
-    pub max_abs_error_cm: f64,
+    pub iae_cm_s: Option<f64>,
+    pub max_abs_error_cm: Option<f64>,
     /// Mean |e| after settling, cm.
-    pub mean_abs_error_cm: f64,
+    pub mean_abs_error_cm: Option<f64>,
 }
 
 /// Loop latency statistics, ms.
@@ -94,7 +106,15 @@ pub struct LatencyReport {
 pub struct Summary {
     pub scenario: String,
     pub mode: String,
+    /// The rig profile's name.
+    pub rig: String,
+    /// The session's time 0 on the bus's clock, RFC 3339 UTC (lockstep: the scenario's
+    /// `start_utc`).
+    pub start_utc: String,
     pub duration_s: f64,
+    /// False when the diag node's DiagStatus is not on this bus (a rig profile that keeps it
+    /// off): detections and false alarms could not be scored from the frames.
+    pub diagnosis_observed: bool,
     pub frames: BTreeMap<String, FrameCounts>,
     pub undecodable_frames: u64,
     pub faults: Vec<TruthFault>,
@@ -105,6 +125,8 @@ pub struct Summary {
     pub latency: LatencyReport,
     /// The diag node's own counters (from its last DiagCounters frame).
     pub diag_counters: BTreeMap<String, u64>,
+    /// What made this run say less than it could (e.g. a pump too weak for the setpoint).
+    pub warnings: Vec<String>,
 }
 
 const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
@@ -176,8 +198,54 @@ impl Default for LatencyHistogram {
     }
 }
 
+/// What the scorer knows of the bus: names, roles, which tank.dbc messages are on it.
+#[derive(Clone, Debug)]
+pub struct ScoredBus {
+    pub db: Database,
+    pub roles: ResolvedRoles,
+    /// The rig profile's name.
+    pub rig: String,
+}
+
+impl ScoredBus {
+    /// The bundled bus.
+    pub fn bundled() -> ScoredBus {
+        let rig = tankbench_rig::RigProfile::bundled();
+        ScoredBus {
+            db: rig.bus,
+            roles: rig.resolved,
+            rig: rig.name,
+        }
+    }
+
+    /// The bus of a rig profile.
+    pub fn of(rig: &tankbench_rig::RigProfile) -> ScoredBus {
+        ScoredBus {
+            db: rig.bus.clone(),
+            roles: rig.resolved.clone(),
+            rig: rig.name.clone(),
+        }
+    }
+
+    /// True when tank.dbc's message `name` (ID `id`) is on this bus.
+    fn has(&self, name: &str, id: u32) -> bool {
+        self.db
+            .message_by_name(name)
+            .is_some_and(|m| m.id == id && !m.extended)
+    }
+}
+
 /// Builds a [`Summary`] from the frames.
 pub struct Scorer {
+    bus: ScoredBus,
+    /// Which tank.dbc messages are on the bus: DiagStatus, DiagEstimate, DiagCounters,
+    /// TruthLeak.
+    has_status: bool,
+    has_estimate: bool,
+    has_counters: bool,
+    has_truth: bool,
+    /// The session's time 0 on the bus's clock, ns.
+    start_ns: u64,
     faults: Vec<TruthFault>,
     onset_ns: Option<u64>,
     setpoint_cm: f64,
@@ -214,16 +282,28 @@ pub struct Scorer {
 }
 
 impl Scorer {
-    /// A scorer for a run with known ground truth (`faults`, from the scenario) and setpoint.
+    /// A scorer for a run on `bus` starting at `start_ns` (the bus's clock), with known ground
+    /// truth (`faults`, from the scenario; onsets in seconds since the start) and setpoint.
     pub fn new(
         scenario: &str,
         mode: &str,
+        bus: ScoredBus,
+        start_ns: u64,
         faults: Vec<TruthFault>,
         setpoint_cm: f64,
         onoff: bool,
     ) -> Self {
-        let onset_ns = faults.iter().map(|f| (f.onset_s * 1e9) as u64).min();
+        let onset_ns = faults
+            .iter()
+            .map(|f| start_ns.saturating_add((f.onset_s * 1e9) as u64))
+            .min();
         Scorer {
+            has_status: bus.has(DiagStatus::NAME, DiagStatus::ID),
+            has_estimate: bus.has(DiagEstimate::NAME, DiagEstimate::ID),
+            has_counters: bus.has(msg::DiagCounters::NAME, msg::DiagCounters::ID),
+            has_truth: bus.has(TruthLeak::NAME, TruthLeak::ID),
+            bus,
+            start_ns,
             faults,
             onset_ns,
             setpoint_cm,
@@ -274,8 +354,13 @@ impl Scorer {
         self.counts.entry((id, extended)).or_default().1 += n;
     }
 
+    /// Seconds since the session's start.
+    fn rel_s(&self, t_ns: u64) -> f64 {
+        t_ns.saturating_sub(self.start_ns) as f64 * 1e-9
+    }
+
     fn edge(&mut self, idx: usize, name: &str, t_ns: u64) {
-        let t_s = t_ns as f64 * 1e-9;
+        let t_s = self.rel_s(t_ns);
         match self.onset_ns {
             Some(on) if t_ns >= on => {
                 if !self.detected[idx] {
@@ -298,103 +383,106 @@ impl Scorer {
     pub fn observe(&mut self, t_ns: u64, f: &CanFrame) {
         self.end_ns = self.end_ns.max(t_ns);
         self.counts.entry((f.id, f.extended)).or_default().2 += 1;
-        if f.error || f.rtr || f.extended {
-            if f.extended || f.rtr {
-                self.undecodable += 1;
+        if f.error {
+            return;
+        }
+        let Some(def) = self.bus.db.message_by_id(f.id, f.extended) else {
+            self.undecodable += 1;
+            return;
+        };
+        if f.rtr || f.dlc != def.dlc {
+            self.undecodable += 1;
+            return;
+        }
+        if let Some(Ok(h1_cm)) = self.bus.roles.h1_cm.read(f) {
+            self.on_level(t_ns, h1_cm);
+        }
+        if self.bus.roles.is_command(f) {
+            if let Some(s) = self.last_sensor_ns.take() {
+                self.latencies.add(t_ns.saturating_sub(s));
             }
             return;
         }
-        match f.id {
-            PlantLevels::ID => {
-                let Ok(m) = PlantLevels::decode(f) else {
-                    self.undecodable += 1;
-                    return;
-                };
-                self.last_sensor_ns = Some(t_ns);
-                let e = (self.setpoint_cm - m.h1_cm).abs();
-                let dt = self
-                    .last_level_ns
-                    .map(|p| (t_ns - p) as f64 * 1e-9)
-                    .unwrap_or(0.0);
-                self.last_level_ns = Some(t_ns);
-                if let Some(_s) = self.settled_ns {
-                    self.iae += e * dt;
-                    self.max_e = self.max_e.max(e);
-                    self.sum_e += e;
-                    self.n_e += 1;
-                } else if e < self.band_cm {
-                    let since = *self.band_since_ns.get_or_insert(t_ns);
-                    if t_ns - since >= 30_000_000_000 {
-                        self.settled_ns = Some(since);
-                    }
-                } else {
-                    self.band_since_ns = None;
-                }
-            }
-            PumpCmd::ID => {
-                if let Some(s) = self.last_sensor_ns.take() {
-                    self.latencies.add(t_ns.saturating_sub(s));
-                }
-                if PumpCmd::decode(f).is_err() {
-                    self.undecodable += 1;
-                }
-            }
-            DiagStatus::ID => {
-                let Ok(s) = DiagStatus::decode(f) else {
-                    self.undecodable += 1;
-                    return;
-                };
-                let flags = [
-                    s.limit_flag,
-                    s.slope_flag,
-                    s.kalman_lrt_flag,
-                    s.cusum_flag,
-                    s.rls_flag,
-                    s.ekf_flag,
-                ];
-                for (i, &fl) in flags.iter().enumerate() {
-                    let on = fl != 0;
-                    if on && !self.prev_flags[i] {
-                        self.edge(i, STAGES[i], t_ns);
-                    }
-                    self.prev_flags[i] = on;
-                }
-                let slot = STAGES.len() + s.diag_state as usize - 1;
-                if s.diag_state != self.prev_state && s.diag_state > 0 && slot < EDGE_SLOTS {
-                    let name = value_label("DiagStatus", "DiagState", s.diag_state);
-                    self.edge(slot, &name, t_ns);
-                }
-                self.prev_state = s.diag_state;
-                self.last_status = Some(s);
-            }
-            DiagEstimate::ID => match DiagEstimate::decode(f) {
-                Ok(e) => self.last_estimate = Some(e),
-                Err(_) => self.undecodable += 1,
-            },
-            msg::DiagCounters::ID => match msg::DiagCounters::decode(f) {
-                Ok(c) => self.diag_counters = Some(c),
-                Err(_) => self.undecodable += 1,
-            },
-            TruthLeak::ID => match TruthLeak::decode(f) {
-                Ok(t) => self.last_truth = Some(t),
-                Err(_) => self.undecodable += 1,
-            },
-            _ => {
-                // Unknown ID, or a known one with a wrong DLC.
-                if msg::Message::decode(f).is_err() {
-                    self.undecodable += 1;
-                }
-            }
+        if f.extended {
+            return;
         }
+        match f.id {
+            DiagStatus::ID if self.has_status => {
+                if let Ok(s) = DiagStatus::decode(f) {
+                    self.on_status(t_ns, s);
+                }
+            }
+            DiagEstimate::ID if self.has_estimate => {
+                self.last_estimate = DiagEstimate::decode(f).ok().or(self.last_estimate);
+            }
+            msg::DiagCounters::ID if self.has_counters => {
+                self.diag_counters = msg::DiagCounters::decode(f).ok().or(self.diag_counters);
+            }
+            TruthLeak::ID if self.has_truth => {
+                self.last_truth = TruthLeak::decode(f).ok().or(self.last_truth);
+            }
+            _ => {}
+        }
+    }
+
+    fn on_level(&mut self, t_ns: u64, h1_cm: f64) {
+        self.last_sensor_ns = Some(t_ns);
+        let e = (self.setpoint_cm - h1_cm).abs();
+        let dt = self
+            .last_level_ns
+            .map(|p| t_ns.saturating_sub(p) as f64 * 1e-9)
+            .unwrap_or(0.0);
+        self.last_level_ns = Some(t_ns);
+        if self.settled_ns.is_some() {
+            self.iae += e * dt;
+            self.max_e = self.max_e.max(e);
+            self.sum_e += e;
+            self.n_e += 1;
+        } else if e < self.band_cm {
+            let since = *self.band_since_ns.get_or_insert(t_ns);
+            if t_ns - since >= 30_000_000_000 {
+                self.settled_ns = Some(since);
+            }
+        } else {
+            self.band_since_ns = None;
+        }
+    }
+
+    fn on_status(&mut self, t_ns: u64, s: DiagStatus) {
+        let flags = [
+            s.limit_flag,
+            s.slope_flag,
+            s.kalman_lrt_flag,
+            s.cusum_flag,
+            s.rls_flag,
+            s.ekf_flag,
+        ];
+        for (i, &fl) in flags.iter().enumerate() {
+            let on = fl != 0;
+            if on && !self.prev_flags[i] {
+                self.edge(i, STAGES[i], t_ns);
+            }
+            self.prev_flags[i] = on;
+        }
+        let slot = STAGES.len() + s.diag_state as usize - 1;
+        if s.diag_state != self.prev_state && s.diag_state > 0 && slot < EDGE_SLOTS {
+            let name = value_label("DiagStatus", "DiagState", s.diag_state);
+            self.edge(slot, &name, t_ns);
+        }
+        self.prev_state = s.diag_state;
+        self.last_status = Some(s);
     }
 
     /// The summary.
     pub fn finish(&self, duration_s: f64) -> Summary {
         let mut frames = BTreeMap::new();
         for (&(id, ext), &(sent, received, recorded)) in &self.counts {
-            let name = msg::meta_by_id(id, ext)
-                .map(|m| m.name.to_string())
-                .unwrap_or_else(|| format!("unknown_0x{id:X}"));
+            let name = self
+                .bus
+                .db
+                .message_by_id(id, ext)
+                .map(|m| m.name.clone())
+                .unwrap_or_else(|| format!("unknown_0x{id:X}{}", if ext { "x" } else { "" }));
             let e: &mut FrameCounts = frames.entry(name).or_default();
             e.sent += sent;
             e.received += received;
@@ -415,7 +503,10 @@ impl Scorer {
         Summary {
             scenario: self.scenario.clone(),
             mode: self.mode.clone(),
+            rig: self.bus.rig.clone(),
+            start_utc: tankbench_rig::timebase::format_utc(self.start_ns),
             duration_s,
+            diagnosis_observed: self.has_status,
             frames,
             undecodable_frames: self.undecodable,
             faults: self.faults.clone(),
@@ -443,15 +534,12 @@ impl Scorer {
             },
             control: ControlReport {
                 setpoint_cm: self.setpoint_cm,
-                settled_at_s: self.settled_ns.map(|n| n as f64 * 1e-9),
+                setpoint_reached: self.settled_ns.is_some(),
+                settled_at_s: self.settled_ns.map(|n| self.rel_s(n)),
                 settle_band_cm: self.band_cm,
-                iae_cm_s: self.iae,
-                max_abs_error_cm: self.max_e,
-                mean_abs_error_cm: if self.n_e > 0 {
-                    self.sum_e / self.n_e as f64
-                } else {
-                    0.0
-                },
+                iae_cm_s: self.settled_ns.map(|_| self.iae),
+                max_abs_error_cm: self.settled_ns.map(|_| self.max_e),
+                mean_abs_error_cm: (self.n_e > 0).then(|| self.sum_e / self.n_e as f64),
             },
             latency: LatencyReport {
                 samples: lat.count,
@@ -460,6 +548,7 @@ impl Scorer {
                 max_ms: lat.max_ns as f64 * 1e-6 / self.speed,
             },
             diag_counters,
+            warnings: Vec::new(),
         }
     }
 }

@@ -1,77 +1,32 @@
-//! A bench session: a lockstep run of a scenario, recorded to `DIR/session.mcap` and scored to
-//! `DIR/summary.json`.
+//! The session harness: one lockstep run of a [`Setup`], scored, optionally recorded to MCAP.
+//! Every in-process run goes through [`run_session`]: `bench run`, `bench campaign`,
+//! `bench perf`, `bench calibrate` of a scenario, and the end-to-end tests.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use diag_node::control::ControllerKind;
-use diag_node::diagnosis::Calibration;
+use anyhow::Context;
 use tankbench_dbc::CanFrame;
+use tankbench_rig::Setup;
 
 use crate::lockstep::{FrameSink, Lockstep, Sender};
-use crate::recording::{RecordError, RecorderOptions, RecordingMode, SessionRecorder};
-use crate::scenario::{LoadedScenario, Scenario};
-use crate::score::{Scorer, Summary, TruthFault};
+use crate::recording::{RecordError, RecordStats, RecorderOptions, RecordingMode, SessionRecorder};
+use crate::score::{ScoredBus, Scorer, Summary, TruthFault};
 
 /// Errors of a session that are the user's input (exit code 2).
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
     #[error(transparent)]
-    Scenario(#[from] crate::scenario::ScenarioError),
-    /// (Causes are part of the messages, not `source`s: printing the chain would repeat them.)
-    #[error("{}", calibration_message(path, cause))]
-    Calibration {
-        path: PathBuf,
-        cause: diag_node::diagnosis::CalibrationError,
-    },
-    #[error("{path}: cannot read: {cause}")]
-    Read {
-        path: PathBuf,
-        cause: std::io::Error,
-    },
+    Input(#[from] tankbench_rig::InputError),
     #[error("{0}")]
     Other(String),
 }
 
-/// A parse error already names the file; a validation error gets it prefixed.
-fn calibration_message(path: &Path, cause: &diag_node::diagnosis::CalibrationError) -> String {
-    match cause {
-        diag_node::diagnosis::CalibrationError::Parse { .. } => cause.to_string(),
-        _ => format!("{}: {cause}", path.display()),
-    }
-}
-
-/// Load the calibration a scenario asks for: an explicit path wins, then the scenario's
-/// `[diagnosis] calibration` (relative to the scenario file), then the bundled default.
-pub fn load_calibration(
-    explicit: Option<&Path>,
-    scenario: Option<&LoadedScenario>,
-) -> Result<Calibration, InputError> {
-    let path = explicit.map(Path::to_path_buf).or_else(|| {
-        let ls = scenario?;
-        let p = ls.scenario.diagnosis.calibration.as_ref()?;
-        Some(if p.is_absolute() {
-            p.clone()
-        } else {
-            ls.path.parent().unwrap_or(Path::new(".")).join(p)
-        })
-    });
-    match path {
-        None => Ok(Calibration::bundled()),
-        Some(path) => {
-            let text = std::fs::read_to_string(&path).map_err(|cause| InputError::Read {
-                path: path.clone(),
-                cause,
-            })?;
-            Calibration::from_toml(&text, &path.display().to_string())
-                .map_err(|cause| InputError::Calibration { path, cause })
-        }
-    }
-}
-
 /// The ground truth of a scenario.
-pub fn truth_faults(s: &Scenario) -> Vec<TruthFault> {
-    s.faults
+pub fn truth_faults(setup: &Setup) -> Vec<TruthFault> {
+    setup
+        .scenario
+        .faults
         .iter()
         .map(|f| TruthFault {
             kind: f.kind.name().to_string(),
@@ -82,48 +37,78 @@ pub fn truth_faults(s: &Scenario) -> Vec<TruthFault> {
         .collect()
 }
 
-/// A scorer for a scenario.
-pub fn scorer_for(s: &Scenario, mode: &str) -> Scorer {
+/// A scorer for a setup's run, on its bus from its time base.
+pub fn scorer_for(setup: &Setup, mode: &str, start_ns: u64) -> Scorer {
+    let s = &setup.scenario;
     Scorer::new(
         &s.name,
         mode,
-        truth_faults(s),
+        ScoredBus::of(setup.rig()),
+        start_ns,
+        truth_faults(setup),
         s.controller.setpoint_cm,
-        s.controller.kind == ControllerKind::Onoff,
+        s.controller.kind == diag_node::control::ControllerKind::Onoff,
     )
 }
 
-/// The metadata records of a session: the scenario (its file verbatim), the calibration the
-/// diag node used (so `bench replay` reproduces the run without being told), and the pace.
+/// The metadata records of a session: the scenario (its file verbatim and its time base), the
+/// rig profile (so a recording of a rig's bus is decoded and replayed without being told), the
+/// calibration the diag node used (so `bench replay` reproduces the run), and the pace.
 pub fn session_metadata(
-    ls: &LoadedScenario,
-    cal: &Calibration,
+    setup: &Setup,
     speed: Option<f64>,
 ) -> Vec<(String, BTreeMap<String, String>)> {
+    let s = &setup.scenario;
     let mut m = BTreeMap::new();
-    m.insert("name".to_string(), ls.scenario.name.clone());
-    m.insert("path".to_string(), ls.path.display().to_string());
-    m.insert("toml".to_string(), ls.text.clone());
-    m.insert("seed".to_string(), ls.scenario.seed.to_string());
-    m.insert("duration_s".to_string(), ls.scenario.duration_s.to_string());
+    m.insert("name".to_string(), s.name.clone());
+    m.insert("path".to_string(), setup.source.path.display().to_string());
+    m.insert("toml".to_string(), setup.source.text.clone());
+    m.insert("seed".to_string(), s.seed.to_string());
+    m.insert("duration_s".to_string(), s.duration_s.to_string());
     m.insert(
         "controller".to_string(),
-        ls.scenario.controller.kind.as_str().to_string(),
+        s.controller.kind.as_str().to_string(),
     );
-    m.insert("calibration_toml".to_string(), cal.to_toml());
+    m.insert(
+        "start_utc".to_string(),
+        tankbench_rig::timebase::format_utc(s.start_utc_ns),
+    );
+    m.insert("start_ns".to_string(), s.start_utc_ns.to_string());
+    m.insert(
+        "calibration_toml".to_string(),
+        setup.calibration().to_toml(),
+    );
+    m.insert(
+        "calibration_path".to_string(),
+        setup.diag.calibration_source.describe(),
+    );
     if let Some(speed) = speed {
         m.insert("speed".to_string(), speed.to_string());
     }
-    vec![("scenario".to_string(), m)]
+    vec![
+        ("scenario".to_string(), m),
+        ("rig".to_string(), rig_metadata(setup.rig())),
+    ]
 }
 
-/// Recorder + scorer as one sink.
-pub struct RecordAndScore<'a> {
-    pub recorder: Option<&'a mut SessionRecorder>,
-    pub scorer: &'a mut Scorer,
+/// The `rig` metadata record: the profile verbatim and the DBC it names.
+pub fn rig_metadata(rig: &tankbench_rig::RigProfile) -> BTreeMap<String, String> {
+    let mut r = BTreeMap::new();
+    r.insert("name".to_string(), rig.name.clone());
+    r.insert("path".to_string(), rig.source.path.display().to_string());
+    r.insert("toml".to_string(), rig.source.text.clone());
+    r.insert("dbc_name".to_string(), rig.dbc_name.clone());
+    r
 }
 
-impl FrameSink for RecordAndScore<'_> {
+/// Recorder + scorer (+ an optional tap that sees every frame) as one sink.
+struct RecordAndScore<'a, 'b> {
+    recorder: Option<&'a mut SessionRecorder>,
+    scorer: &'a mut Scorer,
+    tap: &'a mut (dyn FnMut(u64, &CanFrame) + 'b),
+}
+
+impl FrameSink for RecordAndScore<'_, '_> {
     type Error = RecordError;
     #[inline]
     fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, sender: Sender) -> Result<(), RecordError> {
@@ -131,36 +116,64 @@ impl FrameSink for RecordAndScore<'_> {
             r.record(t_ns, frame)?;
         }
         let _ = self.scorer.on_frame(t_ns, frame, sender);
+        (self.tap)(t_ns, frame);
         Ok(())
     }
 }
 
-/// Options of a lockstep session.
-pub struct LockstepOptions<'a> {
-    pub out_dir: &'a Path,
-    pub calibration: Calibration,
+/// Where and how a session is recorded.
+#[derive(Clone, Debug)]
+pub struct RecordTo {
+    pub path: PathBuf,
+    /// zstd chunk compression on a second thread (same bytes).
+    pub background_compression: bool,
+}
+
+/// How a session runs.
+#[derive(Clone, Debug, Default)]
+pub struct SessionOptions {
+    /// Record every frame to this MCAP file.
+    pub record: Option<RecordTo>,
+    /// A progress bar on stderr for runs of an hour of simulated time or more.
     pub progress: bool,
 }
 
-/// Run a scenario lockstep, write `session.mcap` and `summary.json` into `out_dir`.
-pub fn run_lockstep_session(
-    ls: &LoadedScenario,
-    opts: LockstepOptions<'_>,
-) -> anyhow::Result<Summary> {
-    use anyhow::Context;
-    let s = &ls.scenario;
-    let metadata = session_metadata(ls, &opts.calibration, None);
-    let mut lockstep = Lockstep::new(s, opts.calibration).context("building the lockstep run")?;
-    std::fs::create_dir_all(opts.out_dir)
-        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
-    let mcap_path = opts.out_dir.join("session.mcap");
-    let mut rec_opts = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
-    rec_opts.metadata = metadata;
-    let mut recorder = SessionRecorder::create(&mcap_path, rec_opts)?;
-    let mut scorer = scorer_for(s, "lockstep");
-    let end_ns = (s.duration_s * 1e9).round() as u64;
-    let bar = if opts.progress && s.duration_s >= 3600.0 {
-        let b = indicatif::ProgressBar::new(end_ns / 1_000_000_000);
+/// A finished session.
+#[derive(Clone, Debug)]
+pub struct SessionOutcome {
+    pub summary: Summary,
+    pub record: Option<RecordStats>,
+}
+
+/// Runs a setup lockstep to its end: scores it, records it if asked. The recording is
+/// finalized whatever happens (nothing recorded is lost).
+pub fn run_session(setup: &Setup, opts: &SessionOptions) -> anyhow::Result<SessionOutcome> {
+    run_session_with(setup, opts, &mut |_, _| {})
+}
+
+/// As [`run_session`], handing every frame that crosses the bus to `tap` as well (in bus
+/// order, with its time on the bus's clock), e.g. to calibrate from a run without a file.
+pub fn run_session_with(
+    setup: &Setup,
+    opts: &SessionOptions,
+    tap: &mut dyn FnMut(u64, &CanFrame),
+) -> anyhow::Result<SessionOutcome> {
+    let s = &setup.scenario;
+    let mut lockstep = Lockstep::new(setup).context("building the lockstep run")?;
+    let mut recorder = match &opts.record {
+        Some(r) => {
+            let mut ro = RecorderOptions::for_rig(setup.rig(), RecordingMode::Lockstep, "lockstep");
+            ro.metadata = session_metadata(setup, None);
+            ro.background_compression = r.background_compression;
+            Some(SessionRecorder::create(&r.path, ro)?)
+        }
+        None => None,
+    };
+    let start_ns = s.start_utc_ns;
+    let mut scorer = scorer_for(setup, "lockstep", start_ns);
+    let end_ns = lockstep.end_ns();
+    let bar = (opts.progress && s.duration_s >= 3600.0).then(|| {
+        let b = indicatif::ProgressBar::new(s.duration_s as u64);
         b.set_style(
             indicatif::ProgressStyle::with_template(
                 "{spinner} {msg} [{bar:40}] {pos}/{len} simulated s ({eta})",
@@ -168,22 +181,21 @@ pub fn run_lockstep_session(
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         b.set_message(s.name.clone());
-        Some(b)
-    } else {
-        None
-    };
+        b
+    });
     let step_ns = 60_000_000_000u64;
-    let mut t = 0u64;
+    let mut t = start_ns;
     let result = loop {
-        t = (t + step_ns).min(end_ns);
+        t = t.saturating_add(step_ns).min(end_ns);
         let mut sink = RecordAndScore {
-            recorder: Some(&mut recorder),
+            recorder: recorder.as_mut(),
             scorer: &mut scorer,
+            tap: &mut *tap,
         };
         match lockstep.run_until(t, &mut sink) {
             Ok(more) => {
                 if let Some(b) = &bar {
-                    b.set_position(t / 1_000_000_000);
+                    b.set_position((t - start_ns) / 1_000_000_000);
                 }
                 if !more || t >= end_ns {
                     break Ok(());
@@ -196,18 +208,38 @@ pub fn run_lockstep_session(
         b.finish_and_clear();
     }
     // Finalize the recording whatever happened: nothing recorded is lost.
-    let stats = recorder.finish();
-    result.with_context(|| format!("recording {}", mcap_path.display()))?;
-    let stats = stats.with_context(|| format!("finalizing {}", mcap_path.display()))?;
+    let stats = recorder.map(SessionRecorder::finish).transpose();
+    let path = opts.record.as_ref().map(|r| r.path.display().to_string());
+    result.with_context(|| format!("recording {}", path.clone().unwrap_or_default()))?;
+    let stats = stats.with_context(|| format!("finalizing {}", path.unwrap_or_default()))?;
     let mut summary = scorer.finish(s.duration_s);
-    summary.undecodable_frames = summary.undecodable_frames.max(stats.undecodable());
-    write_summary(&opts.out_dir.join("summary.json"), &summary)?;
-    Ok(summary)
+    if let Some(st) = &stats {
+        summary.undecodable_frames = summary.undecodable_frames.max(st.undecodable());
+    }
+    summary.warnings = setup.warnings.clone();
+    Ok(SessionOutcome {
+        summary,
+        record: stats,
+    })
+}
+
+/// `bench run` lockstep: `out_dir/session.mcap` and `out_dir/summary.json`.
+pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Summary> {
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let opts = SessionOptions {
+        record: Some(RecordTo {
+            path: out_dir.join("session.mcap"),
+            background_compression: true,
+        }),
+        progress: true,
+    };
+    let out = run_session(setup, &opts)?;
+    write_summary(&out_dir.join("summary.json"), &out.summary)?;
+    Ok(out.summary)
 }
 
 /// Write `summary.json` atomically (temp file + rename: never half-written).
 pub fn write_summary(path: &Path, summary: &Summary) -> anyhow::Result<()> {
-    use anyhow::Context;
     let json = serde_json::to_string_pretty(summary).context("serialising the summary")?;
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, json + "\n").with_context(|| format!("writing {}", tmp.display()))?;

@@ -85,7 +85,24 @@ impl DecodedMessage<'_> {
 impl Database {
     /// Parses and validates DBC text; `origin` (a file name) is named in every error.
     pub fn parse(text: &str, origin: &str) -> Result<Database, DbcError> {
-        let messages = parse_dbc(text, origin)?;
+        Database::from_messages(parse_dbc(text, origin)?, origin)
+    }
+
+    /// A database of `messages` (e.g. a rig's DBC plus messages of another); IDs and names
+    /// must be unique.
+    pub fn from_messages(messages: Vec<MessageDef>, origin: &str) -> Result<Database, DbcError> {
+        for (i, m) in messages.iter().enumerate() {
+            if let Some(o) = messages[..i]
+                .iter()
+                .find(|o| (o.id, o.extended) == (m.id, m.extended) || o.name == m.name)
+            {
+                return Err(DbcError::Invalid {
+                    origin: origin.to_string(),
+                    what: format!("message {} (0x{:X})", m.name, m.id),
+                    why: format!("same ID or name as message {} (0x{:X})", o.name, o.id),
+                });
+            }
+        }
         let by_id = messages
             .iter()
             .enumerate()

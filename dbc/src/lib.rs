@@ -5,15 +5,17 @@
 //!   time by `build.rs`.
 //! - [`generic`]: a run-time decoder for any DBC file, looked up by message and signal name
 //!   (recordings, rigs that bring their own DBC).
-//! - [`transport`]: SocketCAN (socketcan 4 + tokio, kernel timestamps, ID filters) and the
-//!   in-memory bus of the lockstep run.
+//! - [`roles`]: which signal carries which quantity of the tank rig (H1, Qi, the pump
+//!   command...), with its unit conversion: what both nodes read and write by.
+//!
+//! No I/O lives here (no tokio, no sockets): the SocketCAN transport and the tokio shell that
+//! puts a [`Node`] on a bus are in the `tankbench-can` crate, as quinn is to quinn-proto.
 
 mod codegen_shared;
-pub mod driver;
 pub mod frame;
 pub mod generic;
 pub mod msg;
-pub mod transport;
+pub mod roles;
 
 pub use frame::{CanFrame, FrameError, Node, TimedFrame};
 pub use msg::DecodeError;

@@ -1,195 +1,133 @@
-//! Diag-node configuration: the controller, the timers, and the signal bindings by name.
+//! Diag-node configuration: the controller, the timers, the roles it reads and writes, and
+//! which of its status messages it may send.
 //!
-//! The node never hard-codes a CAN ID: it reads and writes the signals named here, looked
-//! up in a DBC (the bundled `dbc/tank.dbc` by default). A rig with its own DBC and IDs is
-//! attached by a config file such as:
-//!
-//! ```toml
-//! dbc = "rig.dbc"
-//! [controller]
-//! kind = "pi"
-//! setpoint_cm = 25
-//! [bindings.h1_cm]
-//! message = "TankLevel"
-//! signal = "Level1_mm"
-//! scale = 0.1            # mm -> cm
-//! [bindings.qi_cm3s]
-//! message = "FlowMeter"
-//! signal = "Flow_lpm"
-//! scale = 16.6667        # l/min -> cm^3/s
-//! [bindings.pump_cmd_pct]
-//! message = "PumpDrive"
-//! signal = "Speed_pct"
-//! ```
+//! The node never hard-codes a CAN ID: it reads the sensor roles and writes the pump command
+//! through [`tankbench_dbc::roles`], looked up by name in the bus's DBC. This struct is built by
+//! `tankbench_rig::DiagSetup` from a rig profile and a scenario (one typed path for every
+//! mode); it is not a file format of its own.
 
-use std::path::{Path, PathBuf};
-
-use serde::{Deserialize, Serialize};
-use tankbench_dbc::generic::{Database, SignalBinding};
+use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus};
+use tankbench_dbc::roles::RoleBindings;
 
 use crate::control::ControllerConfig;
 
-/// A signal named by message and signal, with a linear conversion to the bench's unit:
-/// `bench_value = scale * dbc_value + offset` (and the inverse on output).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SignalRef {
-    pub message: String,
-    pub signal: String,
-    #[serde(default = "one")]
-    pub scale: f64,
-    #[serde(default)]
-    pub offset: f64,
+/// Which of its tank.dbc status messages the diag node sends. On a rig's own bus: only those
+/// the rig profile names (`[bus] diag_publish`), so nothing of the node's lands on a bus that
+/// has no room for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct DiagPublish {
+    /// DiagStatus (state, stage flags, residual), every `status_period_ms`.
+    pub status: bool,
+    /// DiagEstimate (leak area and flow, a_hat), every `slow_period_ms`.
+    pub estimate: bool,
+    /// DiagCounters, every `slow_period_ms`.
+    pub counters: bool,
+    /// DiagHeartbeat, every `slow_period_ms`.
+    pub heartbeat: bool,
 }
 
-fn one() -> f64 {
-    1.0
-}
+impl DiagPublish {
+    /// The message names, in the order of the fields.
+    pub const ALL_NAMES: [&'static str; 4] = [
+        DiagStatus::NAME,
+        DiagEstimate::NAME,
+        DiagCounters::NAME,
+        DiagHeartbeat::NAME,
+    ];
 
-impl SignalRef {
-    /// A binding without conversion.
-    pub fn new(message: &str, signal: &str) -> Self {
-        SignalRef {
-            message: message.into(),
-            signal: signal.into(),
-            scale: 1.0,
-            offset: 0.0,
+    /// Every status message.
+    pub fn all() -> DiagPublish {
+        DiagPublish {
+            status: true,
+            estimate: true,
+            counters: true,
+            heartbeat: true,
         }
     }
-}
 
-/// Which signals the node reads and writes. Without a `[bindings]` table: the bundled DBC's
-/// signals ([`Bindings::default`]). A `[bindings]` table replaces them all: `h1_cm` and
-/// `pump_cmd_pct` are required, every other role is absent unless given (a rig's DBC rarely
-/// has a CtrlMode or sequence counter).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Bindings {
-    /// Level of tank 1, cm (required: the controlled variable). Its message paces the loop.
-    pub h1_cm: SignalRef,
-    /// Level of tank 2, cm (optional).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub h2_cm: Option<SignalRef>,
-    /// Inflow (pump discharge), cm^3/s (optional, but the diagnosis needs it).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub qi_cm3s: Option<SignalRef>,
-    /// The pump command the node sends, %.
-    pub pump_cmd_pct: SignalRef,
-    /// Optional extra signals of the pump command message.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ctrl_mode: Option<SignalRef>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub interlock: Option<SignalRef>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub sensor_timeout: Option<SignalRef>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub cmd_seq: Option<SignalRef>,
-}
-
-impl Default for Bindings {
-    fn default() -> Self {
-        Bindings {
-            h1_cm: SignalRef::new("PlantLevels", "H1_cm"),
-            h2_cm: Some(SignalRef::new("PlantLevels", "H2_cm")),
-            qi_cm3s: Some(SignalRef::new("PlantInflow", "Qi_cm3s")),
-            pump_cmd_pct: SignalRef::new("PumpCmd", "PumpCmd_pct"),
-            ctrl_mode: Some(SignalRef::new("PumpCmd", "CtrlMode")),
-            interlock: Some(SignalRef::new("PumpCmd", "Interlock")),
-            sensor_timeout: Some(SignalRef::new("PumpCmd", "SensorTimeout")),
-            cmd_seq: Some(SignalRef::new("PumpCmd", "CmdSeq")),
+    /// From tank.dbc message names; an unknown name is an error listing the valid ones.
+    pub fn from_names(names: &[String]) -> Result<DiagPublish, String> {
+        let mut p = DiagPublish::default();
+        for n in names {
+            match n.as_str() {
+                n if n == DiagStatus::NAME => p.status = true,
+                n if n == DiagEstimate::NAME => p.estimate = true,
+                n if n == DiagCounters::NAME => p.counters = true,
+                n if n == DiagHeartbeat::NAME => p.heartbeat = true,
+                other => {
+                    return Err(format!(
+                        "{other:?} is not a diag node message; the diag node can send {}",
+                        DiagPublish::ALL_NAMES.join(", ")
+                    ));
+                }
+            }
         }
+        Ok(p)
+    }
+
+    /// The names of the messages sent.
+    pub fn names(&self) -> Vec<&'static str> {
+        [self.status, self.estimate, self.counters, self.heartbeat]
+            .iter()
+            .zip(DiagPublish::ALL_NAMES)
+            .filter_map(|(on, n)| on.then_some(n))
+            .collect()
+    }
+
+    /// True when any message of the slow timer is sent.
+    pub fn any_slow(&self) -> bool {
+        self.estimate || self.counters || self.heartbeat
     }
 }
 
 /// Everything the diag node needs to run.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct DiagNodeConfig {
-    /// The DBC the bindings refer to; `None` = the bundled `dbc/tank.dbc`.
-    #[serde(default)]
-    pub dbc: Option<PathBuf>,
     /// The level controller.
     pub controller: ControllerConfig,
     /// Nominal sensor period, ms (the controller's and the diagnosis's sample time).
-    #[serde(default = "d_period")]
     pub period_ms: u32,
     /// A sensor frame missing for this long raises the sensor-timeout fault, ms.
-    #[serde(default = "d_timeout")]
     pub sensor_timeout_ms: u32,
     /// Overfill interlock level for H1, cm.
-    #[serde(default = "d_interlock")]
     pub interlock_cm: f64,
     /// Interlock release band, cm.
-    #[serde(default = "d_interlock_hyst")]
     pub interlock_hysteresis_cm: f64,
-    /// Publish DiagStatus every this many ms.
-    #[serde(default = "d_status")]
+    /// DiagStatus period, ms.
     pub status_period_ms: u32,
-    /// Publish DiagEstimate, DiagCounters and DiagHeartbeat every this many ms.
-    #[serde(default = "d_slow")]
+    /// DiagEstimate, DiagCounters and DiagHeartbeat period, ms.
     pub slow_period_ms: u32,
-    /// Publish the bundled status messages (DiagStatus, DiagEstimate, DiagCounters,
-    /// DiagHeartbeat). Turn off on a rig whose IDs collide with them.
-    #[serde(default = "d_true")]
-    pub publish_status: bool,
-    /// Signal bindings.
-    #[serde(default)]
-    pub bindings: Bindings,
-    /// Calibration file (from `bench calibrate`); `None` = the bundled default calibration.
-    #[serde(default)]
-    pub calibration: Option<PathBuf>,
-}
-
-fn d_period() -> u32 {
-    100
-}
-fn d_timeout() -> u32 {
-    500
-}
-fn d_interlock() -> f64 {
-    55.0
-}
-fn d_interlock_hyst() -> f64 {
-    2.0
-}
-fn d_status() -> u32 {
-    100
-}
-fn d_slow() -> u32 {
-    1000
-}
-fn d_true() -> bool {
-    true
+    /// Which status messages go on the bus.
+    pub publish: DiagPublish,
+    /// The signals the node reads and writes.
+    pub roles: RoleBindings,
 }
 
 impl DiagNodeConfig {
-    /// A config with every default and the given controller.
+    /// The bundled bus's defaults with the given controller.
     pub fn new(controller: ControllerConfig) -> Self {
         DiagNodeConfig {
-            dbc: None,
             controller,
-            period_ms: d_period(),
-            sensor_timeout_ms: d_timeout(),
-            interlock_cm: d_interlock(),
-            interlock_hysteresis_cm: d_interlock_hyst(),
-            status_period_ms: d_status(),
-            slow_period_ms: d_slow(),
-            publish_status: true,
-            bindings: Bindings::default(),
-            calibration: None,
+            period_ms: 100,
+            sensor_timeout_ms: 500,
+            interlock_cm: 55.0,
+            interlock_hysteresis_cm: 2.0,
+            status_period_ms: 100,
+            slow_period_ms: 1000,
+            publish: DiagPublish::all(),
+            roles: RoleBindings::default(),
         }
     }
 
-    /// Parse a TOML config; errors name the file, line and key.
-    pub fn from_toml(text: &str, origin: &Path) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::parse(origin, text, &e))
-    }
-
-    /// Validate the timers.
+    /// Validate the timers (the scenario loader checks them with file and line first; this
+    /// keeps a node built in code from starting with values that would stall or flood it).
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |field: &'static str, reason: String| Err(ConfigError::Invalid { field, reason });
-        if self.period_ms == 0 {
-            return bad("period_ms", "must be > 0".into());
+        if !(1..=60_000).contains(&self.period_ms) {
+            return bad(
+                "period_ms",
+                format!("must be in [1, 60000], got {}", self.period_ms),
+            );
         }
         if self.sensor_timeout_ms < self.period_ms {
             return bad(
@@ -200,10 +138,15 @@ impl DiagNodeConfig {
                 ),
             );
         }
-        if self.status_period_ms == 0 || self.slow_period_ms == 0 {
-            return bad("status_period_ms", "status periods must be > 0".into());
+        for (field, v) in [
+            ("status_period_ms", self.status_period_ms),
+            ("slow_period_ms", self.slow_period_ms),
+        ] {
+            if !(1..=60_000).contains(&v) {
+                return bad(field, format!("must be in [1, 60000], got {v}"));
+            }
         }
-        if self.interlock_cm.is_nan() || self.interlock_cm <= 0.0 {
+        if !(self.interlock_cm.is_finite() && self.interlock_cm > 0.0) {
             return bad(
                 "interlock_cm",
                 format!("must be > 0, got {}", self.interlock_cm),
@@ -216,162 +159,24 @@ impl DiagNodeConfig {
 /// Errors of the configuration and of binding it to a DBC.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{path}: line {line}, column {column}: {message}")]
-    Parse {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        message: String,
-    },
     #[error("config field {field}: {reason}")]
     Invalid { field: &'static str, reason: String },
-    #[error("binding {role}: {source}")]
-    Binding {
-        role: &'static str,
-        #[source]
-        source: tankbench_dbc::generic::DbcError,
-    },
-    #[error("binding {role}: {reason}")]
-    BindingShape { role: &'static str, reason: String },
     #[error(transparent)]
-    Dbc(#[from] tankbench_dbc::generic::DbcError),
+    Roles(#[from] tankbench_dbc::roles::RoleError),
     #[error("controller: {0}")]
     Controller(#[from] crate::control::ControllerConfigError),
     #[error("calibration: {0}")]
     Calibration(String),
 }
 
-impl ConfigError {
-    /// Turn a toml error into one that names the file, line and column.
-    pub fn parse(path: &Path, text: &str, e: &toml::de::Error) -> Self {
-        let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((0, 0));
-        ConfigError::Parse {
-            path: path.to_path_buf(),
-            line,
-            column,
-            message: e.message().to_string(),
-        }
-    }
-}
-
-/// 1-based line and column of a byte offset.
-pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
-    let offset = offset.min(text.len());
-    let before = &text[..offset];
-    let line = before.matches('\n').count() + 1;
-    let column = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
-    (line, column)
-}
-
-/// A binding resolved against a DBC, with its unit conversion.
-#[derive(Clone, Debug)]
-pub struct Bound {
-    pub binding: SignalBinding,
-    pub scale: f64,
-    pub offset: f64,
-}
-
-impl Bound {
-    fn resolve(db: &Database, role: &'static str, r: &SignalRef) -> Result<Bound, ConfigError> {
-        if !(r.scale.is_finite() && r.scale != 0.0 && r.offset.is_finite()) {
-            return Err(ConfigError::BindingShape {
-                role,
-                reason: format!(
-                    "scale must be finite and non-zero, offset finite (got {}, {})",
-                    r.scale, r.offset
-                ),
-            });
-        }
-        let binding = db
-            .signal(&r.message, &r.signal)
-            .map_err(|source| ConfigError::Binding { role, source })?;
-        Ok(Bound {
-            binding,
-            scale: r.scale,
-            offset: r.offset,
-        })
-    }
-
-    /// Physical value in the bench's unit, if the frame carries this signal.
-    #[inline]
-    pub fn read(
-        &self,
-        frame: &tankbench_dbc::CanFrame,
-    ) -> Option<Result<f64, tankbench_dbc::generic::DecodeError>> {
-        if !self.binding.matches(frame) {
-            return None;
-        }
-        Some(
-            self.binding
-                .decode(frame)
-                .map(|v| self.scale * v + self.offset),
-        )
-    }
-
-    /// Write a value given in the bench's unit.
-    #[inline]
-    pub fn write(&self, value: f64, data: &mut [u8; 8]) {
-        self.binding
-            .encode_into((value - self.offset) / self.scale, data);
-    }
-}
-
-/// All bindings resolved against one DBC.
-#[derive(Clone, Debug)]
-pub struct ResolvedBindings {
-    pub h1_cm: Bound,
-    pub h2_cm: Option<Bound>,
-    pub qi_cm3s: Option<Bound>,
-    pub pump_cmd_pct: Bound,
-    pub ctrl_mode: Option<Bound>,
-    pub interlock: Option<Bound>,
-    pub sensor_timeout: Option<Bound>,
-    pub cmd_seq: Option<Bound>,
-}
-
-impl ResolvedBindings {
-    /// Resolve every binding; the pump command's extra signals must live in the pump
-    /// command's message.
-    pub fn resolve(db: &Database, b: &Bindings) -> Result<Self, ConfigError> {
-        let opt =
-            |role: &'static str, r: &Option<SignalRef>| -> Result<Option<Bound>, ConfigError> {
-                r.as_ref().map(|r| Bound::resolve(db, role, r)).transpose()
-            };
-        let pump = Bound::resolve(db, "pump_cmd_pct", &b.pump_cmd_pct)?;
-        let same_msg =
-            |role: &'static str, x: Option<Bound>| -> Result<Option<Bound>, ConfigError> {
-                if let Some(x) = &x
-                    && (x.binding.id() != pump.binding.id()
-                        || x.binding.extended() != pump.binding.extended())
-                {
-                    return Err(ConfigError::BindingShape {
-                        role,
-                        reason: format!(
-                            "must be a signal of the pump command's message {}",
-                            b.pump_cmd_pct.message
-                        ),
-                    });
-                }
-                Ok(x)
-            };
-        Ok(ResolvedBindings {
-            h1_cm: Bound::resolve(db, "h1_cm", &b.h1_cm)?,
-            h2_cm: opt("h2_cm", &b.h2_cm)?,
-            qi_cm3s: opt("qi_cm3s", &b.qi_cm3s)?,
-            ctrl_mode: same_msg("ctrl_mode", opt("ctrl_mode", &b.ctrl_mode)?)?,
-            interlock: same_msg("interlock", opt("interlock", &b.interlock)?)?,
-            sensor_timeout: same_msg("sensor_timeout", opt("sensor_timeout", &b.sensor_timeout)?)?,
-            cmd_seq: same_msg("cmd_seq", opt("cmd_seq", &b.cmd_seq)?)?,
-            pump_cmd_pct: pump,
-        })
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::DiagNode;
+    use crate::control::ControllerKind;
     use crate::diagnosis::Calibration;
+    use tankbench_dbc::generic::Database;
+    use tankbench_dbc::roles::SignalRef;
     use tankbench_dbc::{CanFrame, Node};
 
     const RIG_DBC: &str = r#"VERSION ""
@@ -387,37 +192,39 @@ BO_ 1536 PumpDrive: 2 Ctrl
  SG_ Speed_pct : 0|16@1+ (0.01,0) [0|100] "%" Rig
 "#;
 
-    const RIG_CONFIG: &str = r#"
-dbc = "rig.dbc"
-[controller]
-kind = "pi"
-setpoint_cm = 30
-[bindings.h1_cm]
-message = "TankLevel"
-signal = "Level1_mm"
-scale = 0.1
-[bindings.h2_cm]
-message = "TankLevel"
-signal = "Level2_mm"
-scale = 0.1
-[bindings.qi_cm3s]
-message = "FlowMeter"
-signal = "Flow_lpm"
-scale = 16.666666666666668
-[bindings.pump_cmd_pct]
-message = "PumpDrive"
-signal = "Speed_pct"
-"#;
+    fn rig_config() -> DiagNodeConfig {
+        let mut c = DiagNodeConfig::new(ControllerConfig::new(ControllerKind::Pi, 30.0));
+        c.publish = DiagPublish::default();
+        c.roles = RoleBindings {
+            h1_cm: SignalRef {
+                scale: 0.1,
+                ..SignalRef::new("TankLevel", "Level1_mm")
+            },
+            h2_cm: Some(SignalRef {
+                scale: 0.1,
+                ..SignalRef::new("TankLevel", "Level2_mm")
+            }),
+            qi_cm3s: Some(SignalRef {
+                scale: 1000.0 / 60.0,
+                ..SignalRef::new("FlowMeter", "Flow_lpm")
+            }),
+            level_seq: None,
+            level_status: None,
+            flow_seq: None,
+            flow_status: None,
+            pump_cmd_pct: SignalRef::new("PumpDrive", "Speed_pct"),
+            ctrl_mode: None,
+            interlock: None,
+            sensor_timeout: None,
+            cmd_seq: None,
+        };
+        c
+    }
 
     #[test]
     fn a_rig_with_its_own_dbc_and_ids_is_attached_by_configuration_alone() {
-        let cfg = DiagNodeConfig::from_toml(RIG_CONFIG, Path::new("rig.toml")).unwrap();
-        assert!(
-            cfg.bindings.ctrl_mode.is_none(),
-            "roles not given are absent"
-        );
         let db = Database::parse(RIG_DBC, "rig.dbc").unwrap();
-        let mut node = DiagNode::new(cfg, db, Calibration::bundled(), 0).unwrap();
+        let mut node = DiagNode::new(rig_config(), db, Calibration::bundled(), 0).unwrap();
         // Level 250 mm = 25 cm (below the 30 cm setpoint): the PI controller must pump.
         let level = CanFrame::new(0x500, &[0xC4, 0x09, 0xE2, 0x04]); // 2500, 1250 (x0.1 mm)
         let mut tx = Vec::new();
@@ -436,11 +243,29 @@ signal = "Speed_pct"
     }
 
     #[test]
-    fn a_bindings_table_without_the_required_roles_is_an_error_naming_the_key() {
-        let text = "[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[bindings.h2_cm]\nmessage = \"A\"\nsignal = \"B\"\n";
-        let e = DiagNodeConfig::from_toml(text, Path::new("c.toml"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("c.toml") && e.contains("h1_cm"), "{e}");
+    fn without_diag_publish_the_node_sends_nothing_but_the_pump_command() {
+        let db = Database::parse(RIG_DBC, "rig.dbc").unwrap();
+        let mut node = DiagNode::new(rig_config(), db, Calibration::bundled(), 0).unwrap();
+        let mut tx = Vec::new();
+        let level = CanFrame::new(0x500, &[0xC4, 0x09, 0xE2, 0x04]);
+        for k in 0..50u64 {
+            let t = k * 100_000_000;
+            node.poll(t, &mut tx);
+            node.on_frame(t, &level, &mut tx);
+        }
+        assert!(!tx.is_empty());
+        assert!(
+            tx.iter().all(|f| f.id == 0x600),
+            "{:?}",
+            tx.iter().map(|f| f.id).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn diag_publish_names_are_checked() {
+        let p = DiagPublish::from_names(&["DiagStatus".into(), "DiagHeartbeat".into()]).unwrap();
+        assert_eq!(p.names(), ["DiagStatus", "DiagHeartbeat"]);
+        let e = DiagPublish::from_names(&["PumpCmd".into()]).unwrap_err();
+        assert!(e.contains("DiagEstimate"), "{e}");
     }
 }

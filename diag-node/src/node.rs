@@ -14,16 +14,22 @@
 use std::collections::BTreeMap;
 
 use tankbench_dbc::generic::Database;
-use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus};
+use tankbench_dbc::msg::{
+    DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, TruthLeak, TruthState,
+};
+use tankbench_dbc::roles::ResolvedRoles;
 use tankbench_dbc::{CanFrame, Node};
 
-use crate::config::{ConfigError, DiagNodeConfig, ResolvedBindings};
+use crate::config::{ConfigError, DiagNodeConfig};
 use crate::control::{Controller, ControllerParams, Interlock};
 use crate::diagnosis::{Calibration, DiagReport, Diagnosis, Sample};
 
-/// IDs 0x780-0x7FF of the bundled DBC are emulator-only ground truth: the diag node
-/// refuses to bind to them.
-pub const TRUTH_ID_RANGE: std::ops::RangeInclusive<u32> = 0x780..=0x7FF;
+/// The emulator-only ground truth of tank.dbc (IDs 0x780-0x7FF): the diag node refuses to
+/// bind a role to these messages.
+pub const GROUND_TRUTH: [(&str, u32); 2] = [
+    (TruthLeak::NAME, TruthLeak::ID),
+    (TruthState::NAME, TruthState::ID),
+];
 
 /// Counters the node keeps (also published in DiagCounters).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
@@ -47,10 +53,12 @@ pub struct NodeCounters {
 pub struct DiagNode {
     cfg: DiagNodeConfig,
     db: Database,
-    b: ResolvedBindings,
+    b: ResolvedRoles,
     ctrl: Controller,
     interlock: Interlock,
-    diag: Diagnosis,
+    /// None: control only, no diagnosis ([`DiagNode::control_only`]).
+    diag: Option<Diagnosis>,
+    idle_report: DiagReport,
     period_ns: u64,
     timeout_ns: u64,
     // Sample assembly.
@@ -76,7 +84,7 @@ pub struct DiagNode {
 }
 
 impl DiagNode {
-    /// Build a node from its config, the DBC its bindings refer to, and a calibration.
+    /// Build a node from its config, the bus's DBC its roles refer to, and a calibration.
     /// `start_ns` is the time the node starts (its timers count from there).
     pub fn new(
         cfg: DiagNodeConfig,
@@ -84,33 +92,56 @@ impl DiagNode {
         cal: Calibration,
         start_ns: u64,
     ) -> Result<Self, ConfigError> {
+        DiagNode::build(cfg, db, Some(cal), start_ns)
+    }
+
+    /// A node that closes the loop but runs no diagnosis (a calibration run on a rig that has
+    /// no calibration yet): its status stays `normal`, its estimates zero. A P controller
+    /// without `bias_pct` gets no bias (there is no calibrated operating point).
+    pub fn control_only(
+        cfg: DiagNodeConfig,
+        db: Database,
+        start_ns: u64,
+    ) -> Result<Self, ConfigError> {
+        DiagNode::build(cfg, db, None, start_ns)
+    }
+
+    fn build(
+        cfg: DiagNodeConfig,
+        db: Database,
+        cal: Option<Calibration>,
+        start_ns: u64,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        let b = ResolvedBindings::resolve(&db, &cfg.bindings)?;
-        for (role, bound) in [
-            ("h1_cm", Some(&b.h1_cm)),
-            ("h2_cm", b.h2_cm.as_ref()),
-            ("qi_cm3s", b.qi_cm3s.as_ref()),
-        ] {
-            if let Some(bound) = bound
-                && !bound.binding.extended()
-                && TRUTH_ID_RANGE.contains(&bound.binding.id())
-                && cfg.dbc.is_none()
-            {
-                return Err(ConfigError::BindingShape {
+        let b = ResolvedRoles::resolve(&db, &cfg.roles)?;
+        for (role, bound) in b.sensor_roles() {
+            let truth = GROUND_TRUTH.iter().any(|&(name, id)| {
+                bound.binding.message() == name
+                    && bound.binding.id() == id
+                    && !bound.binding.extended()
+            });
+            if truth {
+                return Err(ConfigError::Roles(tankbench_dbc::roles::RoleError::Shape {
                     role,
-                    reason: "IDs 0x780-0x7FF are emulator-only ground truth; the diag node never reads them".into(),
-                });
+                    reason: format!(
+                        "{} is the emulator-only ground truth (IDs 0x780-0x7FF); the diag node never reads it",
+                        bound.binding.message()
+                    ),
+                }));
             }
         }
-        let nominal_u = cal.nominal_u_pct(cfg.controller.setpoint_cm);
+        let nominal_u = cal
+            .as_ref()
+            .map_or(0.0, |c| c.nominal_u_pct(cfg.controller.setpoint_cm));
         let params: ControllerParams = cfg.controller.resolve(nominal_u)?;
         let period_s = cfg.period_ms as f64 / 1000.0;
-        let diag = Diagnosis::new(&cal, &params, period_s)
-            .map_err(|e| ConfigError::Calibration(e.to_string()))?;
-        let pump_id = b.pump_cmd_pct.binding.id();
-        let mut pump_template =
-            CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
-        pump_template.extended = b.pump_cmd_pct.binding.extended();
+        let diag = cal
+            .map(|cal| {
+                Diagnosis::new(&cal, &params, period_s)
+                    .map_err(|e| ConfigError::Calibration(e.to_string()))
+            })
+            .transpose()?;
+        let mut pump_template = b.command_template();
         if let Some(m) = &b.ctrl_mode {
             m.write(params.kind.dbc_code() as f64, &mut pump_template.data);
         }
@@ -124,6 +155,7 @@ impl DiagNode {
             interlock: Interlock::new(cfg.interlock_cm, cfg.interlock_hysteresis_cm),
             ctrl: Controller::new(params),
             diag,
+            idle_report: DiagReport::default(),
             db,
             b,
             cfg,
@@ -149,14 +181,16 @@ impl DiagNode {
         &self.counters
     }
 
-    /// The latest diagnosis report.
+    /// The latest diagnosis report (the idle report of a control-only node).
     pub fn report(&self) -> &DiagReport {
-        self.diag.report()
+        self.diag
+            .as_ref()
+            .map_or(&self.idle_report, Diagnosis::report)
     }
 
-    /// The diagnosis (for offline inspection).
-    pub fn diagnosis(&self) -> &Diagnosis {
-        &self.diag
+    /// The diagnosis (for offline inspection); `None` for a control-only node.
+    pub fn diagnosis(&self) -> Option<&Diagnosis> {
+        self.diag.as_ref()
     }
 
     /// True while the sensor-timeout fault is active.
@@ -254,7 +288,9 @@ impl DiagNode {
             if !complete {
                 self.counters.stale_samples += 1;
             }
-            self.diag.update(&s);
+            if let Some(d) = self.diag.as_mut() {
+                d.update(&s);
+            }
         }
     }
 
@@ -281,7 +317,7 @@ impl DiagNode {
     }
 
     fn status_frame(&mut self) -> CanFrame {
-        let r = self.diag.report();
+        let r = *self.report();
         let s = DiagStatus {
             diag_state: r.state as u8,
             limit_flag: r.flags.limit as u8,
@@ -305,7 +341,8 @@ impl DiagNode {
     }
 
     fn slow_frames(&mut self, tx: &mut Vec<CanFrame>) {
-        let r = self.diag.report();
+        let r = *self.report();
+        let p = self.cfg.publish;
         let est = DiagEstimate {
             leak_area_cm2: r.leak_area_cm2,
             leak_flow_cm3s: r.leak_flow_cm3s,
@@ -329,8 +366,10 @@ impl DiagNode {
         }
         .encode();
         self.alive = (self.alive + 1) & 0x0F;
-        for f in [est, counters, hb] {
-            self.send(f, tx);
+        for (on, f) in [(p.estimate, est), (p.counters, counters), (p.heartbeat, hb)] {
+            if on {
+                self.send(f, tx);
+            }
         }
     }
 }
@@ -397,8 +436,9 @@ impl Node for DiagNode {
                 self.qi_silent = true;
             }
         }
-        if self.cfg.publish_status {
-            if now_ns >= self.next_status_ns {
+        let publish = self.cfg.publish;
+        {
+            if publish.status && now_ns >= self.next_status_ns {
                 let f = self.status_frame();
                 self.send(f, tx);
                 self.next_status_ns += self.cfg.status_period_ms as u64 * 1_000_000;
@@ -406,7 +446,7 @@ impl Node for DiagNode {
                     self.next_status_ns = now_ns + self.cfg.status_period_ms as u64 * 1_000_000;
                 }
             }
-            if now_ns >= self.next_slow_ns {
+            if publish.any_slow() && now_ns >= self.next_slow_ns {
                 self.slow_frames(tx);
                 self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;
                 if self.next_slow_ns <= now_ns {
@@ -423,8 +463,11 @@ impl Node for DiagNode {
             self.last_h1_ns.unwrap_or(self.start_ns) + self.timeout_ns
         };
         let mut t = timeout;
-        if self.cfg.publish_status {
-            t = t.min(self.next_status_ns).min(self.next_slow_ns);
+        if self.cfg.publish.status {
+            t = t.min(self.next_status_ns);
+        }
+        if self.cfg.publish.any_slow() {
+            t = t.min(self.next_slow_ns);
         }
         t
     }

@@ -189,6 +189,18 @@ pub enum FaultError {
     },
 }
 
+impl FaultError {
+    /// The field at fault, as in the `[[fault]]` table.
+    pub fn field(&self) -> &'static str {
+        match self {
+            FaultError::OutOfRange { field, .. }
+            | FaultError::MissingField { field, .. }
+            | FaultError::ForeignField { field, .. } => field,
+            FaultError::EndsBeforeStart { .. } => "until_s",
+        }
+    }
+}
+
 /// One scheduled fault, as written in a scenario's `[[fault]]` table.
 ///
 /// Exactly the magnitude field of its kind must be given: `area_cm2` for `leak`, `gain` for

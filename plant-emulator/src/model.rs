@@ -134,6 +134,15 @@ pub enum ParamError {
     },
 }
 
+impl ParamError {
+    /// The field at fault, as in the TOML table `[plant]`.
+    pub fn field(&self) -> &'static str {
+        match self {
+            ParamError::OutOfRange { field, .. } => field,
+        }
+    }
+}
+
 impl PlantParams {
     /// Rejects non-physical values with an error naming the field.
     pub fn validate(&self) -> Result<(), ParamError> {
@@ -705,6 +714,17 @@ impl Plant {
     /// pruned as time advances).
     pub fn command_history_len(&self) -> usize {
         self.history.len()
+    }
+
+    /// The leak-free inflow that holds H1 at `h1_cm` (eqs. (3), (4) at steady state), whatever
+    /// the pump can give: the water tank 2's outlet lets out, 0 for the single tank. `None` if
+    /// the parameters are invalid, H1 is outside tank 1, or tank 2 would overflow.
+    pub fn leak_free_inflow_cm3s(params: &PlantParams, h1_cm: f64) -> Option<f64> {
+        let strong = PlantParams {
+            pump_gain_cm3s_per_pct: f64::MAX / 1e3,
+            ..params.clone()
+        };
+        Plant::steady_state(&strong, h1_cm).map(|op| op.qi_cm3s)
     }
 
     /// Analytic steady state without leak for a given H1 (see [`Plant::steady_state_with_leak`]).

@@ -3,14 +3,17 @@
 //! arrive, obeys fault-injection frames, and stops the pump when commands stop arriving
 //! (watchdog, safe state).
 //!
-//! Frames sent: `PlantLevels` and `PlantInflow` every sensor period, `PlantHeartbeat` every
-//! second, and the emulator-only ground truth `TruthLeak` (every second and at every fault
-//! change) and `TruthState` (every second), in the ID range 0x780-0x7FF.
+//! The emulator speaks the bus through roles ([`tankbench_dbc::roles`]): every sensor period
+//! it sends the messages that carry the sensor roles (on the bundled bus `PlantLevels` and
+//! `PlantInflow`; on a rig's bus the rig's own messages, in the rig's units), and it reads the
+//! pump command from the signal bound to `pump_cmd_pct`. With the bus's emulator extras it also
+//! sends `PlantHeartbeat` every second and the emulator-only ground truth `TruthLeak` (every
+//! second and at every fault change) and `TruthState` (every second), in the ID range
+//! 0x780-0x7FF, and obeys `BenchFaultCmd`.
 
 use serde::{Deserialize, Serialize};
-use tankbench_dbc::msg::{
-    BenchFaultCmd, PlantHeartbeat, PlantInflow, PlantLevels, PumpCmd, TruthLeak, TruthState,
-};
+use tankbench_dbc::msg::{BenchFaultCmd, PlantHeartbeat, TruthLeak, TruthState};
+use tankbench_dbc::roles::{Bound, ResolvedRoles};
 use tankbench_dbc::{CanFrame, Node};
 
 use crate::faults::{Fault, FaultKind, FaultSchedule};
@@ -36,8 +39,35 @@ impl Default for EmulatorConfig {
     }
 }
 
+/// What the emulator sends and reads on its bus.
+#[derive(Clone, Debug)]
+pub struct EmulatorBus {
+    /// The roles resolved against the bus's DBC.
+    pub roles: ResolvedRoles,
+    /// Send PlantHeartbeat and the ground truth (TruthLeak, TruthState), obey BenchFaultCmd.
+    pub extras: bool,
+}
+
+/// A quantity the emulator writes into a sensor message.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Quantity {
+    H1,
+    H2,
+    Qi,
+    Seq,
+    LevelStatus,
+    FlowStatus,
+}
+
+/// A sensor message and the roles it carries.
+#[derive(Clone, Debug)]
+struct SensorFrame {
+    template: CanFrame,
+    fields: Vec<(Quantity, Bound)>,
+}
+
 /// Counters of the emulator.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EmulatorCounters {
     pub samples: u64,
     pub pump_cmds: u64,
@@ -62,10 +92,14 @@ pub struct EmulatorNode {
     alive: u8,
     last_truth_fault: (u8, bool),
     counters: EmulatorCounters,
+    roles: ResolvedRoles,
+    sensor_frames: Vec<SensorFrame>,
+    extras: bool,
 }
 
 impl EmulatorNode {
-    /// A plant at its initial state, with the scheduled faults, starting at `start_ns`.
+    /// A plant at its initial state, with the scheduled faults, starting at `start_ns`, on
+    /// `bus`.
     pub fn new(
         params: PlantParams,
         sensors: SensorParams,
@@ -73,10 +107,35 @@ impl EmulatorNode {
         cfg: EmulatorConfig,
         seed: u64,
         start_ns: u64,
+        bus: EmulatorBus,
     ) -> Result<Self, ParamError> {
         let mut plant = Plant::new(params)?;
         plant.set_faults(faults);
         let period_ns = sensors.period_ms as u64 * 1_000_000;
+        let r = &bus.roles;
+        let sensor_frames = r
+            .sensor_messages
+            .iter()
+            .map(|m| {
+                let (id, ext) = (m.template.id, m.template.extended);
+                let fields = [
+                    (Quantity::H1, Some(&r.h1_cm)),
+                    (Quantity::H2, r.h2_cm.as_ref()),
+                    (Quantity::Qi, r.qi_cm3s.as_ref()),
+                    (Quantity::Seq, r.level_seq.as_ref()),
+                    (Quantity::LevelStatus, r.level_status.as_ref()),
+                    (Quantity::Seq, r.flow_seq.as_ref()),
+                    (Quantity::FlowStatus, r.flow_status.as_ref()),
+                ]
+                .into_iter()
+                .filter_map(|(q, b)| b.filter(|b| b.in_message(id, ext)).map(|b| (q, b.clone())))
+                .collect();
+                SensorFrame {
+                    template: m.template,
+                    fields,
+                }
+            })
+            .collect();
         Ok(EmulatorNode {
             plant,
             sensors: Sensors::new(sensors, seed),
@@ -93,6 +152,9 @@ impl EmulatorNode {
             last_truth_fault: (0, false),
             cfg,
             counters: EmulatorCounters::default(),
+            roles: bus.roles,
+            sensor_frames,
+            extras: bus.extras,
         })
     }
 
@@ -157,60 +219,57 @@ impl EmulatorNode {
 
 impl Node for EmulatorNode {
     fn on_frame(&mut self, now_ns: u64, frame: &CanFrame, tx: &mut Vec<CanFrame>) {
-        if frame.error || frame.rtr || frame.extended {
+        if frame.error || frame.rtr {
             return;
         }
-        match frame.id {
-            PumpCmd::ID => {
-                let Ok(cmd) = PumpCmd::decode(frame) else {
-                    self.counters.bad_frames += 1;
-                    return;
-                };
-                self.advance(now_ns);
-                self.counters.pump_cmds += 1;
-                self.last_cmd_ns = now_ns;
-                self.tripped = false;
-                let t = self.plant.time_s();
-                self.plant.set_pump_cmd(t, cmd.pump_cmd_pct);
-            }
-            BenchFaultCmd::ID => {
-                let Ok(cmd) = BenchFaultCmd::decode(frame) else {
-                    self.counters.bad_frames += 1;
-                    return;
-                };
-                self.advance(now_ns);
-                let t = self.plant.time_s();
-                let kind = FaultKind::from_dbc_code(cmd.fault_kind);
-                match (cmd.fault_action, kind) {
-                    (0, Some(kind)) => {
-                        self.plant.clear(kind, t);
-                        self.counters.fault_cmds += 1;
-                    }
-                    (0, None) if cmd.fault_kind == 0 => {
-                        for k in FaultKind::ALL {
-                            self.plant.clear(k, t);
-                        }
-                        self.counters.fault_cmds += 1;
-                    }
-                    (1, Some(kind)) => {
-                        match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
-                            Ok(f) => {
-                                self.plant.inject(f, t);
-                                self.counters.fault_cmds += 1;
-                            }
-                            Err(e) => {
-                                tracing::warn!("BenchFaultCmd refused: {e}");
-                                self.counters.rejected_fault_cmds += 1;
-                            }
-                        }
-                    }
-                    _ => self.counters.rejected_fault_cmds += 1,
-                }
-                // Ground truth changes are published at once.
-                self.truth_frames(now_ns, tx);
-            }
-            _ => {}
+        if let Some(r) = self.roles.pump_cmd_pct.read(frame) {
+            let Ok(u_pct) = r else {
+                self.counters.bad_frames += 1;
+                return;
+            };
+            self.advance(now_ns);
+            self.counters.pump_cmds += 1;
+            self.last_cmd_ns = now_ns;
+            self.tripped = false;
+            let t = self.plant.time_s();
+            self.plant.set_pump_cmd(t, u_pct);
+            return;
         }
+        if !self.extras || frame.extended || frame.id != BenchFaultCmd::ID {
+            return;
+        }
+        let Ok(cmd) = BenchFaultCmd::decode(frame) else {
+            self.counters.bad_frames += 1;
+            return;
+        };
+        self.advance(now_ns);
+        let t = self.plant.time_s();
+        let kind = FaultKind::from_dbc_code(cmd.fault_kind);
+        match (cmd.fault_action, kind) {
+            (0, Some(kind)) => {
+                self.plant.clear(kind, t);
+                self.counters.fault_cmds += 1;
+            }
+            (0, None) if cmd.fault_kind == 0 => {
+                for k in FaultKind::ALL {
+                    self.plant.clear(k, t);
+                }
+                self.counters.fault_cmds += 1;
+            }
+            (1, Some(kind)) => match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
+                Ok(f) => {
+                    self.plant.inject(f, t);
+                    self.counters.fault_cmds += 1;
+                }
+                Err(e) => {
+                    tracing::warn!("BenchFaultCmd refused: {e}");
+                    self.counters.rejected_fault_cmds += 1;
+                }
+            },
+            _ => self.counters.rejected_fault_cmds += 1,
+        }
+        // Ground truth changes are published at once.
+        self.truth_frames(now_ns, tx);
     }
 
     fn poll(&mut self, now_ns: u64, tx: &mut Vec<CanFrame>) {
@@ -234,24 +293,23 @@ impl Node for EmulatorNode {
             let st = self.plant.state();
             let t = self.t_s(now_ns);
             let r = self.sensors.sample(&st, self.plant.faults(), t);
-            let status = if st.overflow { 1 } else { 0 };
-            tx.push(
-                PlantLevels {
-                    h1_cm: r.h1_cm,
-                    h2_cm: r.h2_cm,
-                    level_seq: self.seq,
-                    level_status: status,
+            let status = if st.overflow { 1.0 } else { 0.0 };
+            let seq = f64::from(self.seq);
+            for sf in &self.sensor_frames {
+                let mut f = sf.template;
+                for (q, b) in &sf.fields {
+                    let v = match q {
+                        Quantity::H1 => r.h1_cm,
+                        Quantity::H2 => r.h2_cm,
+                        Quantity::Qi => r.qi_cm3s,
+                        Quantity::Seq => seq,
+                        Quantity::LevelStatus => status,
+                        Quantity::FlowStatus => 0.0,
+                    };
+                    b.write(v, &mut f.data);
                 }
-                .encode(),
-            );
-            tx.push(
-                PlantInflow {
-                    qi_cm3s: r.qi_cm3s,
-                    flow_seq: self.seq,
-                    flow_status: 0,
-                }
-                .encode(),
-            );
+                tx.push(f);
+            }
             self.seq = self.seq.wrapping_add(1);
             self.counters.samples += 1;
             self.next_sample_ns += self.period_ns;
@@ -260,7 +318,7 @@ impl Node for EmulatorNode {
                 self.next_sample_ns = now_ns + self.period_ns;
             }
         }
-        if now_ns >= self.next_slow_ns {
+        if self.extras && now_ns >= self.next_slow_ns {
             self.advance(now_ns);
             let state = if self.tripped && self.counters.pump_cmds > 0 {
                 2
@@ -280,7 +338,7 @@ impl Node for EmulatorNode {
             if self.next_slow_ns <= now_ns {
                 self.next_slow_ns = now_ns + self.cfg.slow_period_ms as u64 * 1_000_000;
             }
-        } else {
+        } else if self.extras {
             // A scheduled fault that starts or ends between slow ticks is published at once.
             let t = self.t_s(now_ns);
             let now_fault = self
@@ -297,7 +355,11 @@ impl Node for EmulatorNode {
     }
 
     fn next_wakeup_ns(&self) -> u64 {
-        let mut t = self.next_sample_ns.min(self.next_slow_ns);
+        let mut t = if self.extras {
+            self.next_sample_ns.min(self.next_slow_ns)
+        } else {
+            self.next_sample_ns
+        };
         if !self.tripped {
             t = t.min(self.last_cmd_ns + self.cfg.watchdog_ms as u64 * 1_000_000);
         }

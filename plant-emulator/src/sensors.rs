@@ -68,6 +68,15 @@ pub enum SensorParamError {
     },
 }
 
+impl SensorParamError {
+    /// The field at fault, as in the TOML table `[sensors]`.
+    pub fn field(&self) -> &'static str {
+        match self {
+            SensorParamError::OutOfRange { field, .. } => field,
+        }
+    }
+}
+
 impl SensorParams {
     /// Rejects unusable values with an error naming the field.
     pub fn validate(&self) -> Result<(), SensorParamError> {

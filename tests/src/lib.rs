@@ -55,7 +55,7 @@ pub fn bin_dir() -> PathBuf {
 
 static BUILD: OnceLock<Result<(), String>> = OnceLock::new();
 
-/// Builds `bench`, `plant-emulator` and `diag-node` (debug) once per test process, so a test
+/// Builds `bench`, `plant-emulator` and `diag-node` (debug; the nodes are tankbench-can's) once per test process, so a test
 /// never runs stale binaries. Skipped when `TANKBENCH_BIN_DIR` is set or inside the vcan guest
 /// (`TANKBENCH_VCAN=1`: the host built them), where the binaries must already exist.
 fn ensure_built() -> Result<(), String> {
@@ -67,15 +67,7 @@ fn ensure_built() -> Result<(), String> {
             let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
             let out = Command::new(cargo)
                 .current_dir(workspace_dir())
-                .args([
-                    "build",
-                    "-p",
-                    "bench",
-                    "-p",
-                    "plant-emulator",
-                    "-p",
-                    "diag-node",
-                ])
+                .args(["build", "-p", "bench", "-p", "tankbench-can"])
                 .stdin(Stdio::null())
                 .output()
                 .map_err(|e| format!("cannot run cargo build: {e}"))?;
@@ -83,7 +75,7 @@ fn ensure_built() -> Result<(), String> {
                 Ok(())
             } else {
                 Err(format!(
-                    "cargo build -p bench -p plant-emulator -p diag-node failed ({}):\n{}",
+                    "cargo build -p bench -p tankbench-can failed ({}):\n{}",
                     out.status,
                     String::from_utf8_lossy(&out.stderr)
                 ))
@@ -101,7 +93,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = bin_dir().join(name);
     assert!(
         p.is_file(),
-        "{} does not exist (TANKBENCH_VCAN={}: build on the host with `cargo build -p bench -p plant-emulator -p diag-node`)",
+        "{} does not exist (TANKBENCH_VCAN={}: build on the host with `cargo build -p bench -p tankbench-can`)",
         p.display(),
         std::env::var("TANKBENCH_VCAN").unwrap_or_default()
     );

@@ -83,15 +83,18 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
         n > 10_000,
         "only {n} frames read back from {killed_at} bytes"
     );
+    // Times are on the scenario's UTC time base (the default start_utc).
+    let base = tankbench_rig::timebase::DEFAULT_START_UTC_NS;
+    let rel_t = last_t - base;
     assert!(
-        last_t < 14_400_000_000_000,
-        "the run cannot have finished: last frame at {last_t} ns"
+        rel_t < 14_400_000_000_000,
+        "the run cannot have finished: last frame at {rel_t} ns"
     );
-    assert!(last_t > 60_000_000_000, "last frame at {last_t} ns");
+    assert!(rel_t > 60_000_000_000, "last frame at {rel_t} ns");
 
     // The frames are exactly the first n frames of the same run recorded to its end: run the
     // same scenario cut shortly after the last frame read back.
-    let cut_s = (last_t / 1_000_000_000) + 5;
+    let cut_s = (rel_t / 1_000_000_000) + 5;
     let sc2 = write_scenario(
         &tmp,
         "cut.toml",

@@ -5,21 +5,21 @@
 use std::path::Path;
 
 use diag_node::diagnosis::Calibration;
-use tankbench::lockstep::Lockstep;
-use tankbench::scenario::Scenario;
+use tankbench::recorded::RecordedOverrides;
 use tankbench::score::Summary;
-use tankbench::session::{RecordAndScore, scorer_for};
+use tankbench::session::{SessionOptions, run_session};
+use tankbench_rig::{Overrides, Scenario, Setup, SourceFile};
 
 fn run(toml: &str) -> Summary {
-    let s = Scenario::parse(toml, Path::new("<test>")).expect("valid scenario");
-    let mut ls = Lockstep::new(&s, Calibration::bundled()).expect("lockstep");
-    let mut scorer = scorer_for(&s, "lockstep");
-    ls.run(&mut RecordAndScore {
-        recorder: None,
-        scorer: &mut scorer,
-    })
-    .expect("run");
-    scorer.finish(s.duration_s)
+    let src = SourceFile {
+        path: "<test>".into(),
+        text: toml.to_string(),
+    };
+    let (s, rig) = Scenario::from_source(&src, None).expect("valid scenario");
+    let setup = Setup::from_parts(s, rig, Calibration::bundled()).expect("setup");
+    run_session(&setup, &SessionOptions::default())
+        .expect("run")
+        .summary
 }
 
 fn scenario(kind: &str, seed: u64, duration_s: f64, fault: &str) -> String {
@@ -111,20 +111,13 @@ fn calibration_from_a_scenario_and_from_its_recording_agree_and_recover_the_rig(
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let scenario = root.join("scenarios/calibrate-default.toml");
     let dir = std::env::temp_dir().join(format!("tankbench-cal-{}", std::process::id()));
-    let ls = Scenario::load(&scenario).expect("scenario");
-    tankbench::session::run_lockstep_session(
-        &ls,
-        tankbench::session::LockstepOptions {
-            out_dir: &dir,
-            calibration: Calibration::bundled(),
-            progress: false,
-        },
-    )
-    .expect("session");
-    let from_scenario = tankbench::calibrate::calibrate_from_path(&scenario, None)
+    let setup = Setup::load(&scenario, &Overrides::default()).expect("scenario");
+    tankbench::session::run_lockstep_session(&setup, &dir).expect("session");
+    let none = RecordedOverrides::default();
+    let from_scenario = tankbench::calibrate::calibrate_from_path(&scenario, &none)
         .expect("from scenario")
         .calibration;
-    let from_mcap = tankbench::calibrate::calibrate_from_path(&dir.join("session.mcap"), None)
+    let from_mcap = tankbench::calibrate::calibrate_from_path(&dir.join("session.mcap"), &none)
         .expect("from mcap")
         .calibration;
     let _ = std::fs::remove_dir_all(&dir);

@@ -234,7 +234,8 @@ fn leak_scenario_records_the_leak_in_the_ground_truth() {
             continue;
         }
         let tl = TruthLeak::decode(&f).expect("TruthLeak decodes");
-        let t_s = t_ns as f64 * 1e-9;
+        // Simulated seconds: the recording's times are on the scenario's UTC time base.
+        let t_s = (t_ns - tankbench_rig::timebase::DEFAULT_START_UTC_NS) as f64 * 1e-9;
         if t_s < 900.0 {
             assert_eq!(
                 tl.true_leak_area_cm2, 0.0,

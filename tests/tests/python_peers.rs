@@ -32,7 +32,11 @@ fn record(
 ) -> tankbench::recording::RecordStats {
     let mut meta = BTreeMap::new();
     meta.insert("name".to_owned(), "synthetic".to_owned());
-    let mut opts = RecorderOptions::new(RecordingMode::SocketCan, "vcan0");
+    let mut opts = RecorderOptions::for_rig(
+        &tankbench_rig::RigProfile::bundled(),
+        RecordingMode::SocketCan,
+        "vcan0",
+    );
     opts.metadata.push(("scenario".to_owned(), meta));
     opts.chunk_size = chunk_size;
     let mut rec = SessionRecorder::create(path, opts).expect("create recording");

@@ -3,13 +3,14 @@
 //! Every frame that crosses the bus is recorded in order, `log_time = publish_time = t_ns`:
 //! - `/can/raw` (schema `tankbench.CanFrame`, `jsonschema`; messages `json`): id, extended,
 //!   rtr, error, dlc, data (base64), interface. Every frame, decodable or not.
-//! - `/can/<MessageName>` (schema `tankbench.<MessageName>` from
-//!   [`tankbench_dbc::msg::json_schema`]; messages `json`): the decoded physical values.
-//!   Registered lazily, the first time the message decodes; a frame with an unknown ID, a
-//!   wrong DLC, an RTR or an error frame goes to `/can/raw` only and is counted.
-//! - attachment `tank.dbc` (`text/x-dbc`), metadata `tankbench` (version, mode, interface)
-//!   then the caller's metadata records (e.g. `scenario` with name, toml, ...), all written
-//!   at the start of the data section, so even a crashed file carries them.
+//! - `/can/<MessageName>` (schema `tankbench.<MessageName>`, JSON Schema from the DBC;
+//!   messages `json`): the decoded physical values of every message of the bus's DBC (the
+//!   bundled tank.dbc, or a rig's own through the generic decoder), value-table labels beside
+//!   the numbers. Registered lazily, the first time the message decodes; a frame with an
+//!   unknown ID, a wrong DLC, an RTR or an error frame goes to `/can/raw` only and is counted.
+//! - the bus's DBC files as attachments (`text/x-dbc`), metadata `tankbench` (version, mode,
+//!   interface) then the caller's metadata records (e.g. `scenario` with name, toml, ...), all
+//!   written at the start of the data section, so even a crashed file carries them.
 //!
 //! Chunks are zstd-compressed and written (with their message indexes) as soon as they reach
 //! [`RecorderOptions::chunk_size`] uncompressed bytes, then the file is flushed to the OS:
@@ -30,7 +31,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::msg::{self, DecodeError};
+use tankbench_dbc::generic::{Database, DecodeError, MessageDef};
 
 use mcap_writer::{McapWriteError, McapWriter};
 
@@ -136,10 +137,10 @@ pub struct RecorderOptions {
     pub mode: RecordingMode,
     /// CAN interface name (`vcan0`, or e.g. `lockstep`), in every raw message and metadata.
     pub interface: String,
-    /// Attachment name of the DBC, e.g. `tank.dbc`.
-    pub dbc_name: String,
-    /// The DBC text, attached verbatim.
-    pub dbc_text: String,
+    /// The bus's messages: every frame of one of them is decoded on its own channel.
+    pub bus: Database,
+    /// DBC files attached verbatim: (file name, text).
+    pub attachments: Vec<(String, String)>,
     /// Extra metadata records, written in this order after `tankbench` (e.g. `scenario`
     /// with keys name, toml, ...).
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
@@ -153,14 +154,27 @@ pub struct RecorderOptions {
 }
 
 impl RecorderOptions {
-    /// Options for `tank.dbc` (the bundled text), default chunk size and zstd level, no extra
-    /// metadata.
-    pub fn new(mode: RecordingMode, interface: &str) -> Self {
+    /// Options for a rig's bus: decoded channels for every message of the bus (the rig's DBC
+    /// and the tank.dbc messages on it), the rig's DBC attached (and tank.dbc when some of its
+    /// messages are on a rig's own bus).
+    pub fn for_rig(rig: &tankbench_rig::RigProfile, mode: RecordingMode, interface: &str) -> Self {
+        let mut o = RecorderOptions::new(mode, interface, rig.bus.clone());
+        o.attachments = vec![(rig.dbc_name.clone(), rig.dbc_text.clone())];
+        if !rig.is_bundled_bus() && rig.bus.messages().len() > rig.rig_dbc.messages().len() {
+            o.attachments
+                .push(("tank.dbc".to_string(), tankbench_dbc::TANK_DBC.to_string()));
+        }
+        o
+    }
+
+    /// Options for the bus `bus` (nothing attached), default chunk size and zstd level, no
+    /// extra metadata. [`crate::session::recorder_options`] fills in a rig's attachments.
+    pub fn new(mode: RecordingMode, interface: &str, bus: Database) -> Self {
         RecorderOptions {
             mode,
             interface: interface.to_owned(),
-            dbc_name: "tank.dbc".to_owned(),
-            dbc_text: tankbench_dbc::TANK_DBC.to_owned(),
+            bus,
+            attachments: Vec::new(),
             metadata: Vec::new(),
             chunk_size: DEFAULT_CHUNK_SIZE,
             zstd_level: DEFAULT_ZSTD_LEVEL,
@@ -173,7 +187,7 @@ impl RecorderOptions {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct MessageCount {
     /// DBC message name (the channel is `/can/<name>`).
-    pub name: &'static str,
+    pub name: String,
     /// Frames decoded and recorded on that channel.
     pub count: u64,
 }
@@ -219,9 +233,59 @@ impl RecordStats {
     }
 }
 
+/// Appends the decoded values of `frame` as one JSON object (keys = DBC signal names) and
+/// returns its message; nothing is appended on error.
+#[inline]
+fn decoded_json<'a>(
+    bus: &'a Database,
+    frame: &CanFrame,
+    out: &mut Vec<u8>,
+) -> Result<&'a MessageDef, DecodeError> {
+    let d = bus.decode(frame)?;
+    out.push(b'{');
+    for (i, (name, v)) in d.values.iter().enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        out.push(b'"');
+        out.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(b"\":");
+        if v.is_finite() {
+            let mut b = ryu::Buffer::new();
+            out.extend_from_slice(b.format(*v).as_bytes());
+        } else {
+            out.extend_from_slice(b"null");
+        }
+    }
+    out.push(b'}');
+    Ok(d.message)
+}
+
+/// The JSON Schema of the channel of `m`.
+fn decoded_schema(m: &MessageDef) -> String {
+    let props: serde_json::Map<String, serde_json::Value> = m
+        .signals
+        .iter()
+        .map(|s| {
+            (
+                s.name.clone(),
+                serde_json::json!({"type": "number", "description": s.unit}),
+            )
+        })
+        .collect();
+    serde_json::json!({
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": m.name,
+        "type": "object",
+        "properties": props,
+    })
+    .to_string()
+}
+
 /// Records a session to an MCAP file, frame by frame.
 pub struct SessionRecorder {
     path: PathBuf,
+    bus: Database,
     writer: McapWriter<BufWriter<File>>,
     raw_channel: u16,
     /// `,"interface":"..."}` of every raw message.
@@ -267,15 +331,11 @@ impl SessionRecorder {
         let raw_channel = writer
             .add_channel(schema, RAW_TOPIC, "json", &BTreeMap::new())
             .map_err(werr)?;
-        writer
-            .attach(
-                &opts.dbc_name,
-                DBC_MEDIA_TYPE,
-                0,
-                0,
-                opts.dbc_text.as_bytes(),
-            )
-            .map_err(werr)?;
+        for (name, text) in &opts.attachments {
+            writer
+                .attach(name, DBC_MEDIA_TYPE, 0, 0, text.as_bytes())
+                .map_err(werr)?;
+        }
         let mut tb = BTreeMap::new();
         tb.insert("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned());
         tb.insert("mode".to_owned(), opts.mode.as_str().to_owned());
@@ -286,6 +346,7 @@ impl SessionRecorder {
         }
         Ok(SessionRecorder {
             path: path.to_owned(),
+            bus: opts.bus,
             writer,
             raw_channel,
             raw_suffix: raw_json::interface_suffix(&opts.interface),
@@ -303,7 +364,7 @@ impl SessionRecorder {
     }
 
     /// Record one frame that crossed the bus at `t_ns`: always on `/can/raw`, and decoded on
-    /// `/can/<MessageName>` when it is a valid tank.dbc data frame.
+    /// `/can/<MessageName>` when it is a valid data frame of the bus's DBC.
     #[inline]
     pub fn record(&mut self, t_ns: u64, frame: &CanFrame) -> Result<(), RecordError> {
         let suffix = &self.raw_suffix;
@@ -325,9 +386,10 @@ impl SessionRecorder {
         let outcome = match slot {
             Some(slot) => {
                 let channel = self.slot_channels[usize::from(slot)];
+                let bus = &self.bus;
                 match self
                     .writer
-                    .write_message_with(channel, t_ns, t_ns, |buf| msg::write_json(frame, buf))
+                    .write_message_with(channel, t_ns, t_ns, |buf| decoded_json(bus, frame, buf))
                 {
                     Ok(Ok(_)) => Ok(slot),
                     Ok(Err(e)) => Err(e),
@@ -344,9 +406,9 @@ impl SessionRecorder {
         match outcome {
             Ok(slot) => self.stats.per_message[usize::from(slot)].count += 1,
             Err(DecodeError::UnknownId { .. }) => self.stats.unknown_id += 1,
-            Err(DecodeError::WrongDlc { .. }) => self.stats.bad_dlc += 1,
             Err(DecodeError::Rtr { .. }) => self.stats.rtr += 1,
             Err(DecodeError::ErrorFrame { .. }) => self.stats.error_frames += 1,
+            Err(_) => self.stats.bad_dlc += 1,
         }
         Ok(())
     }
@@ -376,18 +438,11 @@ impl SessionRecorder {
         frame: &CanFrame,
     ) -> Result<Result<u16, DecodeError>, RecordError> {
         self.scratch.clear();
-        let name = match msg::write_json(frame, &mut self.scratch) {
-            Ok(name) => name,
+        let (name, schema_json) = match decoded_json(&self.bus, frame, &mut self.scratch) {
+            Ok(m) => (m.name.clone(), decoded_schema(m)),
             Err(e) => return Ok(Err(e)),
         };
-        let Some(meta) = msg::meta_by_id(frame.id, frame.extended) else {
-            return Ok(Err(DecodeError::UnknownId {
-                id: frame.id,
-                extended: frame.extended,
-            }));
-        };
         let registered = (|| -> Result<u16, McapWriteError> {
-            let schema_json = msg::json_schema(meta);
             let schema = self.writer.add_schema(
                 &format!("tankbench.{name}"),
                 "jsonschema",

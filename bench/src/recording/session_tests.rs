@@ -19,7 +19,11 @@ fn options(chunk_size: usize) -> RecorderOptions {
     let mut scenario = BTreeMap::new();
     scenario.insert("name".to_owned(), "leak_step".to_owned());
     scenario.insert("toml".to_owned(), "[plant]\narea_cm2 = 154\n".to_owned());
-    let mut o = RecorderOptions::new(RecordingMode::Lockstep, "lockstep");
+    let mut o = RecorderOptions::for_rig(
+        &tankbench_rig::RigProfile::bundled(),
+        RecordingMode::Lockstep,
+        "lockstep",
+    );
     o.metadata.push(("scenario".to_owned(), scenario));
     o.chunk_size = chunk_size;
     o

@@ -12,6 +12,17 @@ use serde::{Deserialize, Serialize};
 
 /// The bundled calibration of the default rig.
 pub const DEFAULT_CALIBRATION_TOML: &str = include_str!("../../calibration/default.toml");
+/// Where the bundled calibration lives in the repository, as named in messages.
+pub const BUNDLED_CALIBRATION_PATH: &str = "diag-node/calibration/default.toml";
+
+/// 1-based line and column of a byte offset.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rfind('\n').map_or(offset + 1, |i| offset - i);
+    (line, column)
+}
 
 /// A calibration that is unusable; the message names the field.
 #[derive(Debug, thiserror::Error)]
@@ -183,20 +194,14 @@ pub struct Calibration {
 impl Calibration {
     /// The bundled default calibration (identified on the default rig).
     pub fn bundled() -> Calibration {
-        Calibration::from_toml(
-            DEFAULT_CALIBRATION_TOML,
-            "diag-node/calibration/default.toml",
-        )
-        .expect("the bundled calibration parses (checked by a unit test)")
+        Calibration::from_toml(DEFAULT_CALIBRATION_TOML, BUNDLED_CALIBRATION_PATH)
+            .expect("the bundled calibration parses (checked by a unit test)")
     }
 
     /// Parse a calibration file.
     pub fn from_toml(text: &str, origin: &str) -> Result<Calibration, CalibrationError> {
         let cal: Calibration = toml::from_str(text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| crate::config::line_col(text, s.start))
-                .unwrap_or((0, 0));
+            let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((0, 0));
             CalibrationError::Parse {
                 origin: origin.to_string(),
                 line,

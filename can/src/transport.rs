@@ -1,140 +1,30 @@
-//! Transports: the in-memory bus of the lockstep run ([`MemoryBus`]) and SocketCAN
-//! ([`CanBus`], socketcan 4 + tokio).
+//! SocketCAN ([`CanBus`], socketcan 4 + tokio): the transport of the nodes' processes and of
+//! the bench's recorder.
 //!
-//! [`CanBus`] opens and configures the socket with socketcan 4 (bind, ID filters, error
-//! filter, loopback on, own messages off) but receives with its own `recvmsg` inside tokio's
-//! `AsyncFd` readiness: socketcan's `read_frame_with_timestamp` does return the kernel
-//! `SO_TIMESTAMPNS` stamp, but it reports a CAN FD frame only as a bare `InvalidData`, and
-//! its frame types would be converted again on every frame. Receiving the raw `canfd_frame`
-//! ourselves lets a CAN FD frame be refused with an error that names it
-//! ([`TransportError::CanFd`]) and keeps the receive path allocation-free.
+//! [`CanBus`] opens and configures the socket with socketcan 4 (bind, error filter, loopback
+//! on, own messages off) but receives with its own `recvmsg` inside tokio's `AsyncFd`
+//! readiness: socketcan's `read_frame_with_timestamp` does return the kernel `SO_TIMESTAMPNS`
+//! stamp, but it reports a CAN FD frame only as a bare `InvalidData`, and its frame types would
+//! be converted again on every frame. Receiving the raw `canfd_frame` ourselves keeps the
+//! receive path allocation-free and lets a CAN FD frame (tankbench's frame type is classic CAN)
+//! be skipped by name: [`CanBus::recv`] counts it, logs a warning naming its ID once per ID,
+//! and goes on with the next frame.
 
-use std::collections::VecDeque;
+use std::collections::BTreeSet;
 use std::io;
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
+use std::sync::Mutex;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use socketcan::{Socket as _, SocketOptions as _};
 use tokio::io::Interest;
 use tokio::io::unix::AsyncFd;
 
-use crate::frame::{CanFrame, TimedFrame};
-
-// ---------------------------------------------------------------------------------------------
-// In-memory bus
-// ---------------------------------------------------------------------------------------------
-
-/// The lockstep run's bus: a FIFO of timed frames. Senders push in time order; receivers pop
-/// in the same order. No allocation once the queue has grown to its working size.
-#[derive(Clone, Debug, Default)]
-pub struct MemoryBus {
-    queue: VecDeque<TimedFrame>,
-}
-
-impl MemoryBus {
-    /// An empty bus.
-    pub fn new() -> MemoryBus {
-        MemoryBus::default()
-    }
-
-    /// An empty bus with room for `frames` frames before it reallocates.
-    pub fn with_capacity(frames: usize) -> MemoryBus {
-        MemoryBus {
-            queue: VecDeque::with_capacity(frames),
-        }
-    }
-
-    /// Puts `frame` on the bus at `t_ns`.
-    #[inline]
-    pub fn send(&mut self, t_ns: u64, frame: CanFrame) {
-        self.queue.push_back(TimedFrame { t_ns, frame });
-    }
-
-    /// Takes the oldest frame off the bus.
-    #[inline]
-    pub fn pop(&mut self) -> Option<TimedFrame> {
-        self.queue.pop_front()
-    }
-
-    /// The oldest frame, without taking it.
-    pub fn peek(&self) -> Option<&TimedFrame> {
-        self.queue.front()
-    }
-
-    /// Frames waiting.
-    #[inline]
-    pub fn len(&self) -> usize {
-        self.queue.len()
-    }
-
-    /// True when no frame is waiting.
-    #[inline]
-    pub fn is_empty(&self) -> bool {
-        self.queue.is_empty()
-    }
-
-    /// Drops every waiting frame.
-    pub fn clear(&mut self) {
-        self.queue.clear();
-    }
-}
+use tankbench_dbc::{CanFrame, TimedFrame};
 
 // ---------------------------------------------------------------------------------------------
 // SocketCAN
 // ---------------------------------------------------------------------------------------------
-
-/// A receive filter: a frame passes when `frame_id & mask == id & mask` and its ID kind
-/// (11-bit or 29-bit) matches `extended`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct CanFilter {
-    /// Identifier to match (without flag bits).
-    pub id: u32,
-    /// Which identifier bits must match.
-    pub mask: u32,
-    /// Match 29-bit identifiers instead of 11-bit ones.
-    pub extended: bool,
-}
-
-impl CanFilter {
-    /// A filter for 11-bit identifiers.
-    pub fn new(id: u32, mask: u32) -> CanFilter {
-        CanFilter {
-            id,
-            mask,
-            extended: false,
-        }
-    }
-
-    /// A filter for 29-bit identifiers.
-    pub fn new_extended(id: u32, mask: u32) -> CanFilter {
-        CanFilter {
-            id,
-            mask,
-            extended: true,
-        }
-    }
-
-    /// Exactly one 11-bit identifier.
-    pub fn exact(id: u32) -> CanFilter {
-        CanFilter::new(id, libc::CAN_SFF_MASK)
-    }
-
-    /// The kernel form: the EFF flag is always part of the mask so 11-bit and 29-bit IDs never
-    /// alias; RTR frames pass like data frames.
-    fn to_kernel(self) -> (u32, u32) {
-        if self.extended {
-            (
-                (self.id & libc::CAN_EFF_MASK) | libc::CAN_EFF_FLAG,
-                (self.mask & libc::CAN_EFF_MASK) | libc::CAN_EFF_FLAG,
-            )
-        } else {
-            (
-                self.id & libc::CAN_SFF_MASK,
-                (self.mask & libc::CAN_SFF_MASK) | libc::CAN_EFF_FLAG,
-            )
-        }
-    }
-}
 
 /// Why a SocketCAN operation failed. Every message names the interface.
 #[derive(Debug, thiserror::Error)]
@@ -147,11 +37,6 @@ pub enum TransportError {
         "SocketCAN interface {iface:?} went away: {source}. Bring it back up (ip link set up {iface}) and restart"
     )]
     BusGone { iface: String, source: io::Error },
-    /// A CAN FD frame was received; tankbench speaks classic CAN only.
-    #[error(
-        "CAN FD frame 0x{id:X} ({len} bytes) received on {iface:?}: CAN FD is not supported, tankbench uses classic CAN only"
-    )]
-    CanFd { iface: String, id: u32, len: u8 },
     /// A frame that cannot be sent (error frame, DLC > 8, ID out of range).
     #[error("cannot send frame 0x{id:X} on {iface:?}: {why}")]
     BadFrame {
@@ -226,6 +111,8 @@ impl RawFrame {
 pub struct CanBus {
     fd: AsyncFd<socketcan::CanSocket>,
     iface: String,
+    /// CAN FD frames skipped so far, and the IDs already warned about.
+    fd_skipped: Mutex<(u64, BTreeSet<u32>)>,
 }
 
 impl std::fmt::Debug for CanBus {
@@ -238,11 +125,10 @@ impl std::fmt::Debug for CanBus {
 }
 
 impl CanBus {
-    /// Opens `iface` with receive `filters` (empty = every frame); error frames are received
-    /// too. Enables kernel receive timestamps (SO_TIMESTAMPNS), asks for a 4 MiB receive
+    /// Opens `iface`: every frame is received, error frames too. Enables kernel receive timestamps (SO_TIMESTAMPNS), asks for a 4 MiB receive
     /// buffer, keeps loopback on (other local processes see our frames) and our own frames
     /// off. Must be called within a tokio runtime.
-    pub fn open(iface: &str, filters: &[CanFilter]) -> Result<CanBus, TransportError> {
+    pub fn open(iface: &str) -> Result<CanBus, TransportError> {
         let open_err = |source: io::Error| TransportError::Open {
             iface: iface.to_string(),
             source,
@@ -276,11 +162,6 @@ impl CanBus {
                 source,
             }
         };
-        if !filters.is_empty() {
-            let kernel: Vec<(u32, u32)> = filters.iter().map(|f| f.to_kernel()).collect();
-            sock.set_filters(&kernel)
-                .map_err(io_err("set ID filters"))?;
-        }
         sock.set_error_filter_accept_all()
             .map_err(io_err("set error filter"))?;
         sock.set_loopback(true).map_err(io_err("enable loopback"))?;
@@ -289,8 +170,8 @@ impl CanBus {
         sock.set_recv_timestamp(true)
             .map_err(io_err("enable SO_TIMESTAMPNS"))?;
         let fd = sock.as_raw_fd();
-        // CAN FD frames are let through so they can be refused by name (CanFd error) instead
-        // of vanishing silently; best effort (old kernels lack the option).
+        // CAN FD frames are let through so they can be skipped by name instead of vanishing
+        // silently; best effort (old kernels lack the option).
         if let Err(e) = setsockopt_int(fd, libc::SOL_CAN_RAW, libc::CAN_RAW_FD_FRAMES, 1) {
             tracing::debug!(iface, error = %e, "CAN_RAW_FD_FRAMES not available");
         }
@@ -308,6 +189,7 @@ impl CanBus {
         Ok(CanBus {
             fd,
             iface: iface.to_string(),
+            fd_skipped: Mutex::new((0, BTreeSet::new())),
         })
     }
 
@@ -334,8 +216,8 @@ impl CanBus {
 
     /// Receives the next frame (data, RTR or error frame) with its kernel receive timestamp
     /// (SO_TIMESTAMPNS, ns since the UNIX epoch; the host clock is used only if the kernel
-    /// attached none). A CAN FD frame yields [`TransportError::CanFd`]; the next call
-    /// continues with the following frame.
+    /// attached none). CAN FD frames are skipped: counted ([`CanBus::can_fd_skipped`]) and
+    /// logged as a warning naming the ID, once per ID.
     pub async fn recv(&self) -> Result<TimedFrame, TransportError> {
         loop {
             let mut guard = self
@@ -345,13 +227,7 @@ impl CanBus {
                 .map_err(|e| self.map_err("poll", e))?;
             match guard.try_io(|inner| recv_raw(inner.as_raw_fd())) {
                 Ok(Ok(Received::Classic(tf))) => return Ok(tf),
-                Ok(Ok(Received::Fd { id, len })) => {
-                    return Err(TransportError::CanFd {
-                        iface: self.iface.clone(),
-                        id,
-                        len,
-                    });
-                }
+                Ok(Ok(Received::Fd { id, len })) => self.skip_fd(id, len),
                 Ok(Ok(Received::Short(n))) => {
                     return Err(TransportError::Io {
                         iface: self.iface.clone(),
@@ -366,6 +242,24 @@ impl CanBus {
                 Err(_would_block) => continue,
             }
         }
+    }
+
+    fn skip_fd(&self, id: u32, len: u8) {
+        let mut g = self.fd_skipped.lock().unwrap_or_else(|p| p.into_inner());
+        g.0 += 1;
+        if g.1.insert(id) {
+            tracing::warn!(
+                iface = %self.iface,
+                "CAN FD frame 0x{id:X} ({len} bytes) skipped: tankbench's transport is classic CAN only"
+            );
+        }
+    }
+
+    /// CAN FD frames received and skipped so far.
+    pub fn can_fd_skipped(&self) -> u64 {
+        self.fd_skipped
+            .lock()
+            .map_or_else(|p| p.into_inner().0, |g| g.0)
     }
 
     /// Sends a data or RTR frame. Error frames, DLC > 8 and out-of-range IDs are refused. A
@@ -564,38 +458,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn memory_bus_is_a_fifo_of_timed_frames() {
-        let mut bus = MemoryBus::with_capacity(4);
-        assert!(bus.is_empty());
-        bus.send(100, CanFrame::new(0x100, &[1]));
-        bus.send(200, CanFrame::new(0x101, &[2]));
-        assert_eq!(bus.len(), 2);
-        assert_eq!(bus.peek().map(|f| f.t_ns), Some(100));
-        assert_eq!(bus.pop().map(|f| (f.t_ns, f.frame.id)), Some((100, 0x100)));
-        assert_eq!(bus.pop().map(|f| (f.t_ns, f.frame.id)), Some((200, 0x101)));
-        assert_eq!(bus.pop(), None);
-        bus.send(1, CanFrame::new(1, &[]));
-        bus.clear();
-        assert_eq!(bus.len(), 0);
-    }
-
-    #[test]
-    fn filters_keep_standard_and_extended_ids_apart() {
-        assert_eq!(
-            CanFilter::exact(0x100).to_kernel(),
-            (0x100, 0x7FF | libc::CAN_EFF_FLAG)
-        );
-        let (id, mask) = CanFilter::new_extended(0x1234_5678, 0x1FFF_FF00).to_kernel();
-        assert_eq!(
-            (id, mask),
-            (
-                0x1234_5678 | libc::CAN_EFF_FLAG,
-                0x1FFF_FF00 | libc::CAN_EFF_FLAG
-            )
-        );
-    }
-
-    #[test]
     fn kernel_frames_convert_with_flags_and_zeroed_tail() {
         let mut raw = RawFrame::ZERO;
         raw.can_id = 0x1ABC_DEF0 | libc::CAN_EFF_FLAG;
@@ -619,7 +481,7 @@ mod tests {
 
     #[tokio::test]
     async fn opening_a_missing_interface_names_it_and_the_os_error() {
-        let e = CanBus::open("tbnope0", &[]).unwrap_err();
+        let e = CanBus::open("tbnope0").unwrap_err();
         let msg = e.to_string();
         println!("{msg}");
         assert!(
@@ -650,14 +512,14 @@ mod tests {
 
     #[test]
     fn opening_outside_a_tokio_runtime_is_an_error_not_a_panic() {
-        let e = CanBus::open("vcan0", &[]).unwrap_err();
+        let e = CanBus::open("vcan0").unwrap_err();
         assert!(matches!(e, TransportError::NoRuntime { .. }), "{e}");
         assert!(e.to_string().contains("vcan0"));
     }
 }
 
-/// Tests on a real vcan0; they run only when `TANKBENCH_VCAN=1` (the guest VM of
-/// tests/vcan/run sets it) and return early otherwise.
+/// Tests on a real vcan0, built with the `vcan` feature (tests/vcan/run-tests runs them in a
+/// guest whose kernel has vcan) and ignored otherwise.
 #[cfg(test)]
 mod tests_vcan {
     use super::*;
@@ -665,27 +527,19 @@ mod tests_vcan {
 
     const IFACE: &str = "vcan0";
 
-    fn enabled() -> bool {
-        if std::env::var("TANKBENCH_VCAN").as_deref() == Ok("1") {
-            true
-        } else {
-            println!("skipped: TANKBENCH_VCAN not set");
-            false
-        }
-    }
-
-    fn open(filters: &[CanFilter]) -> CanBus {
-        CanBus::open(IFACE, filters).unwrap_or_else(|e| panic!("{e}"))
+    fn open() -> CanBus {
+        CanBus::open(IFACE).unwrap_or_else(|e| panic!("{e}"))
     }
 
     #[tokio::test]
+    #[cfg_attr(
+        not(feature = "vcan"),
+        ignore = "needs vcan0: run tests/vcan/run-tests"
+    )]
     async fn vcan_round_trip_between_two_sockets_with_kernel_timestamp() {
-        if !enabled() {
-            return;
-        }
-        let a = open(&[]);
-        let b = open(&[]);
-        let sent = crate::msg::PlantLevels {
+        let a = open();
+        let b = open();
+        let sent = tankbench_dbc::msg::PlantLevels {
             h1_cm: 30.12,
             h2_cm: 15.07,
             level_seq: 17,
@@ -721,93 +575,55 @@ mod tests_vcan {
         assert_eq!(got.frame, ext);
     }
 
-    #[tokio::test]
-    async fn vcan_id_filter_drops_other_ids() {
-        if !enabled() {
-            return;
-        }
-        let tx = open(&[]);
-        let rx = open(&[CanFilter::exact(0x100)]);
-        tx.send(&CanFrame::new(0x123, &[1]))
-            .await
-            .unwrap_or_else(|e| panic!("{e}"));
-        tx.send(&CanFrame::new(0x100, &[2]))
-            .await
-            .unwrap_or_else(|e| panic!("{e}"));
-        let got = timeout(Duration::from_secs(1), rx.recv()).await;
-        let got = got
-            .unwrap_or_else(|_| panic!("no frame within 1 s"))
-            .unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(
-            (got.frame.id, got.frame.data[0]),
-            (0x100, 2),
-            "0x123 should have been filtered out"
-        );
-        let more = timeout(Duration::from_millis(100), rx.recv()).await;
-        assert!(more.is_err(), "a filtered frame got through: {more:?}");
-    }
-
     /// Sets vcan1's MTU to CANFD_MTU (needs root; the guest of tests/vcan/run is root).
     fn vcan1_fd_capable() -> bool {
         let sh = "ip link set vcan1 down && ip link set vcan1 mtu 72 && ip link set vcan1 up";
-        let ok = std::process::Command::new("sh")
+        std::process::Command::new("sh")
             .args(["-c", sh])
             .status()
-            .is_ok_and(|s| s.success());
-        if !ok {
-            println!("skipped: cannot switch vcan1 to CAN FD (mtu 72)");
-        }
-        ok
+            .is_ok_and(|s| s.success())
     }
 
     #[tokio::test]
-    async fn vcan_can_fd_frames_are_refused_by_name_and_classic_frames_still_flow() {
+    #[cfg_attr(
+        not(feature = "vcan"),
+        ignore = "needs vcan0: run tests/vcan/run-tests"
+    )]
+    async fn vcan_can_fd_frames_are_skipped_and_counted_and_classic_frames_still_flow() {
         use socketcan::{EmbeddedFrame as _, Socket as _};
-        if !enabled() || !vcan1_fd_capable() {
-            return;
-        }
-        let rx = CanBus::open("vcan1", &[]).unwrap_or_else(|e| panic!("{e}"));
+        assert!(
+            vcan1_fd_capable(),
+            "cannot switch vcan1 to CAN FD (mtu 72): the guest runs as root"
+        );
+        let rx = CanBus::open("vcan1").unwrap_or_else(|e| panic!("{e}"));
         let fd_tx = socketcan::CanFdSocket::open("vcan1").unwrap_or_else(|e| panic!("{e}"));
         let id = socketcan::StandardId::new(0x321).unwrap_or(socketcan::StandardId::ZERO);
         let fd_frame = socketcan::CanFdFrame::new(id, &[0xAB; 12]).unwrap_or_default();
         fd_tx
             .write_frame(&fd_frame)
             .unwrap_or_else(|e| panic!("{e}"));
-        let got = timeout(Duration::from_secs(1), rx.recv())
-            .await
-            .unwrap_or_else(|_| panic!("nothing within 1 s"));
-        let e = got.unwrap_err();
-        assert!(
-            matches!(
-                e,
-                TransportError::CanFd {
-                    id: 0x321,
-                    len: 12,
-                    ..
-                }
-            ),
-            "{e}"
-        );
-        assert!(
-            e.to_string().contains("vcan1") && e.to_string().contains("CAN FD is not supported"),
-            "{e}"
-        );
-        let tx = CanBus::open("vcan1", &[]).unwrap_or_else(|e| panic!("{e}"));
+        let tx = CanBus::open("vcan1").unwrap_or_else(|e| panic!("{e}"));
         tx.send(&CanFrame::new(0x100, &[5]))
             .await
             .unwrap_or_else(|e| panic!("{e}"));
         let got = timeout(Duration::from_secs(1), rx.recv())
             .await
             .unwrap_or_else(|_| panic!("nothing within 1 s"));
-        assert_eq!(got.map(|t| t.frame.id).ok(), Some(0x100));
+        assert_eq!(
+            got.map(|t| t.frame.id).ok(),
+            Some(0x100),
+            "the FD frame is skipped"
+        );
+        assert_eq!(rx.can_fd_skipped(), 1);
     }
 
     #[tokio::test]
+    #[cfg_attr(
+        not(feature = "vcan"),
+        ignore = "needs vcan0: run tests/vcan/run-tests"
+    )]
     async fn vcan_refuses_to_send_error_frames_and_names_the_interface() {
-        if !enabled() {
-            return;
-        }
-        let a = open(&[]);
+        let a = open();
         let mut f = CanFrame::new(0x10, &[]);
         f.error = true;
         let e = a.send(&f).await.unwrap_err();

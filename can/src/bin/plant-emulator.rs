@@ -1,0 +1,142 @@
+//! `plant-emulator`: the two-tank rig emulator as its own process on a SocketCAN interface.
+//!
+//! It integrates the nonlinear tanks in (accelerated) real time and speaks the rig's bus (the
+//! bundled tank.dbc, or a rig profile's own DBC and roles): it sends the sensor messages every
+//! sensor period, applies pump commands as they arrive, obeys BenchFaultCmd frames and
+//! publishes the emulator-only ground truth (with the bus's emulator extras), and stops the
+//! pump when pump commands stop arriving for the watchdog time (safe state).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+use plant_emulator::faults::FaultSchedule;
+use plant_emulator::node::{EmulatorCounters, EmulatorNode};
+use serde::Serialize;
+use tankbench_can::driver::{DriveOptions, DriveStats, StopReason};
+use tankbench_can::shell::{self, InputError, NodeStats};
+use tankbench_rig::{Overrides, RigProfile, Setup};
+
+/// Emulate the two-tank rig on a SocketCAN interface.
+#[derive(Parser)]
+#[command(name = "plant-emulator", version, about, long_about = None)]
+struct Args {
+    /// SocketCAN interface, e.g. vcan0.
+    #[arg(long)]
+    iface: String,
+    /// Scenario file: its rig, [plant], [sensors], [emulator], [[fault]] and seed are used.
+    /// Without it: the rig profile's plant, no faults, until Ctrl-C/SIGTERM.
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Rig profile (its DBC, roles and plant); overrides the scenario's `rig`. Default: the
+    /// bundled rigs/tank.toml.
+    #[arg(long)]
+    rig: Option<PathBuf>,
+    /// Run this many times faster than real time (every node on the bus must agree).
+    #[arg(long, default_value_t = 1.0, value_parser = shell::parse_speed)]
+    speed: f64,
+    /// Stop after this many simulated seconds (default: the scenario's duration_s; without a
+    /// scenario, run until Ctrl-C/SIGTERM).
+    #[arg(long, value_parser = shell::parse_duration_s)]
+    duration_s: Option<f64>,
+    /// Run until Ctrl-C/SIGTERM even if the scenario has a duration.
+    #[arg(long)]
+    forever: bool,
+    /// Override the watchdog: stop the pump after this many ms without a pump command.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=60_000))]
+    watchdog_ms: Option<u32>,
+    /// Write the frame counters as JSON to this file at exit.
+    #[arg(long)]
+    stats_out: Option<PathBuf>,
+}
+
+/// The emulator's part of `--stats-out`.
+#[derive(Serialize)]
+struct EmulatorStats<'a> {
+    counters: &'a EmulatorCounters,
+    watchdog_tripped: bool,
+}
+
+fn main() -> ExitCode {
+    shell::init_logging("info");
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => shell::exit_with("plant-emulator", &e),
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let (mut node, duration_s) = match &args.scenario {
+        Some(p) => {
+            let o = Overrides {
+                rig: args.rig.clone(),
+                calibration: None,
+            };
+            let mut setup = Setup::load(p, &o)?;
+            if let Some(w) = args.watchdog_ms {
+                setup.scenario.emulator.watchdog_ms = w;
+            }
+            let node = setup
+                .emulator_node()
+                .map_err(|e| InputError(e.to_string()))?;
+            (node, Some(setup.scenario.duration_s))
+        }
+        None => {
+            let rig = match &args.rig {
+                Some(p) => RigProfile::load(p)?,
+                None => RigProfile::bundled(),
+            };
+            let mut emulator = rig.emulator.clone();
+            if let Some(w) = args.watchdog_ms {
+                emulator.watchdog_ms = w;
+            }
+            let node = EmulatorNode::new(
+                rig.plant.clone(),
+                rig.sensors.clone(),
+                FaultSchedule::default(),
+                emulator,
+                0,
+                0,
+                rig.emulator_bus(),
+            )
+            .map_err(|e| InputError(e.to_string()))?;
+            (node, None)
+        }
+    };
+    let duration = if args.forever {
+        None
+    } else {
+        args.duration_s.or(duration_s)
+    };
+    let mut stats = DriveStats::default();
+    let result = shell::run_on_bus(
+        &mut node,
+        &args.iface,
+        DriveOptions {
+            speed: args.speed,
+            stop_after_ns: duration.map(|d| (d * 1e9) as u64),
+        },
+        &mut stats,
+    );
+    if let Some(path) = &args.stats_out {
+        let s = NodeStats {
+            node: "plant-emulator".to_string(),
+            iface: args.iface.clone(),
+            stop: result.as_ref().ok().copied(),
+            error: result.as_ref().err().map(ToString::to_string),
+            drive: stats,
+            node_stats: EmulatorStats {
+                counters: node.counters(),
+                watchdog_tripped: node.watchdog_tripped(),
+            },
+        };
+        shell::write_stats(path, &s).with_context(|| format!("writing {}", path.display()))?;
+    }
+    match result {
+        Ok(StopReason::Shutdown) => tracing::info!("stopped by signal"),
+        Ok(StopReason::Duration) => tracing::info!("scenario duration reached"),
+        Err(e) => return Err(e).context(format!("on {}", args.iface)),
+    }
+    Ok(())
+}

@@ -1,0 +1,492 @@
+//! Scenario files (TOML): an experiment on a rig.
+//!
+//! ```toml
+//! name = "pi-leak"
+//! duration_s = 1800
+//! seed = 7
+//! start_utc = 2026-01-01T00:00:00Z   # the session's time base (default: this instant)
+//! rig = "../rigs/lab-rig.toml"       # the rig profile (default: the bundled rigs/tank.toml)
+//!
+//! [plant]                 # overrides of the rig profile's [plant], key by key
+//! config = "two-tank"     # or "single-tank" (link valve closed, paper Section VI)
+//! [sensors]               # overrides of the profile's [sensors] (period_ms, noise, ...)
+//! [emulator]              # overrides of the profile's [emulator] (watchdog_ms, ...)
+//! [node]                  # overrides of the profile's [node] (timers, interlock)
+//!
+//! [controller]            # diag_node::control::ControllerConfig
+//! kind = "pi"             # onoff | p | pi | pid
+//! setpoint_cm = 30
+//!
+//! [diagnosis]
+//! calibration = "my.cal.toml"   # relative to this file; default: the bundled calibration
+//!
+//! [[fault]]               # plant_emulator::faults::FaultSpec, any number
+//! kind = "leak"           # leak | pump | level_gain | level_bias | flow_bias
+//! at_s = 900
+//! area_cm2 = 0.02
+//! ```
+//!
+//! Unknown keys anywhere are errors; every refusal names the file, the line and the key
+//! ([`crate::source`]). A key of `[plant]`, `[sensors]`, `[emulator]` or `[node]` that the
+//! scenario sets wins over the rig profile's; the others come from the profile.
+
+use std::path::{Path, PathBuf};
+
+use diag_node::control::ControllerConfig;
+use plant_emulator::faults::{FaultSchedule, FaultSpec};
+use plant_emulator::model::PlantParams;
+use plant_emulator::node::EmulatorConfig;
+use plant_emulator::sensors::SensorParams;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use toml::value::Datetime;
+
+use crate::profile::RigProfile;
+use crate::source::{InputError, SourceFile};
+use crate::timebase;
+
+/// The diag node's timers and interlock on a rig (the `[node]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NodeSettings {
+    /// H1 silent this long -> sensor-timeout fault, pump off, ms.
+    pub sensor_timeout_ms: u32,
+    /// Overfill interlock on H1, cm.
+    pub interlock_cm: f64,
+    /// The interlock releases this far below `interlock_cm`, cm.
+    pub interlock_hysteresis_cm: f64,
+    /// DiagStatus period, ms.
+    pub status_period_ms: u32,
+    /// DiagEstimate, DiagCounters, DiagHeartbeat period, ms.
+    pub slow_period_ms: u32,
+}
+
+impl Default for NodeSettings {
+    fn default() -> Self {
+        NodeSettings {
+            sensor_timeout_ms: 500,
+            interlock_cm: 55.0,
+            interlock_hysteresis_cm: 2.0,
+            status_period_ms: 100,
+            slow_period_ms: 1000,
+        }
+    }
+}
+
+/// Diagnosis settings of a scenario.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiagnosisSettings {
+    /// Calibration file; relative paths are relative to the scenario file. Default: the
+    /// bundled calibration of the default rig.
+    pub calibration: Option<PathBuf>,
+}
+
+/// The scenario file's schema.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ScenarioFile {
+    name: String,
+    duration_s: f64,
+    #[serde(default)]
+    seed: u64,
+    #[serde(default)]
+    start_utc: Option<Datetime>,
+    #[serde(default)]
+    rig: Option<PathBuf>,
+    #[serde(default)]
+    plant: PlantParams,
+    #[serde(default)]
+    sensors: SensorParams,
+    #[serde(default)]
+    emulator: EmulatorConfig,
+    #[serde(default)]
+    node: NodeSettings,
+    controller: ControllerConfig,
+    #[serde(default)]
+    diagnosis: DiagnosisSettings,
+    #[serde(default, rename = "fault")]
+    faults: Vec<FaultSpec>,
+}
+
+/// A scenario with every value in effect (the rig profile's where the file sets none).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenario {
+    pub name: String,
+    /// Simulated seconds.
+    pub duration_s: f64,
+    /// Sensor-noise seed: same seed, same run, same bytes.
+    pub seed: u64,
+    /// The UTC instant simulated time 0 stands for, ns since the UNIX epoch.
+    pub start_utc_ns: u64,
+    pub plant: PlantParams,
+    pub sensors: SensorParams,
+    pub emulator: EmulatorConfig,
+    pub node: NodeSettings,
+    pub controller: ControllerConfig,
+    pub diagnosis: DiagnosisSettings,
+    pub faults: Vec<FaultSpec>,
+}
+
+/// Which rig profile a scenario runs on.
+enum RigChoice<'a> {
+    /// The scenario file's `rig` key, else the bundled profile.
+    File,
+    /// This profile file, whatever the scenario says.
+    Path(&'a Path),
+    /// A profile already loaded.
+    Loaded(Box<RigProfile>),
+}
+
+impl<'a> From<Option<&'a Path>> for RigChoice<'a> {
+    fn from(p: Option<&'a Path>) -> Self {
+        p.map_or(RigChoice::File, RigChoice::Path)
+    }
+}
+
+/// Longest scenario, simulated.
+pub const MAX_DURATION_S: f64 = 30.0 * 86_400.0;
+
+/// `over`'s keys named in `keys` replace `base`'s (both are flat tables of the same type).
+fn overlay<T: Serialize + DeserializeOwned + Clone>(base: &T, over: &T, keys: &[String]) -> T {
+    let (Ok(mut b), Ok(o)) = (toml::Table::try_from(base), toml::Table::try_from(over)) else {
+        return base.clone();
+    };
+    for k in keys {
+        match o.get(k) {
+            Some(v) => {
+                b.insert(k.clone(), v.clone());
+            }
+            None => {
+                b.remove(k);
+            }
+        }
+    }
+    b.try_into().unwrap_or_else(|_| base.clone())
+}
+
+impl Scenario {
+    /// A scenario on `rig` with the rig's plant and timers, the default time base, no faults.
+    pub fn on_rig(
+        name: &str,
+        duration_s: f64,
+        controller: ControllerConfig,
+        rig: &RigProfile,
+    ) -> Scenario {
+        Scenario {
+            name: name.to_string(),
+            duration_s,
+            seed: 0,
+            start_utc_ns: timebase::DEFAULT_START_UTC_NS,
+            plant: rig.plant.clone(),
+            sensors: rig.sensors.clone(),
+            emulator: rig.emulator.clone(),
+            node: rig.node.clone(),
+            controller,
+            diagnosis: DiagnosisSettings::default(),
+            faults: Vec::new(),
+        }
+    }
+
+    /// Parses a scenario file and the rig profile it runs on (`rig_override`, else the file's
+    /// `rig`, else the bundled profile), merges the profile's tables under the file's, and
+    /// validates everything that involves only the scenario and the rig.
+    pub fn load(
+        path: &Path,
+        rig_override: Option<&Path>,
+    ) -> Result<(Scenario, RigProfile, SourceFile), InputError> {
+        let source = SourceFile::read(path)?;
+        let (s, rig) = Scenario::from_source(&source, rig_override)?;
+        Ok((s, rig, source))
+    }
+
+    /// As [`Scenario::load`], from text already read.
+    pub fn from_source(
+        source: &SourceFile,
+        rig_override: Option<&Path>,
+    ) -> Result<(Scenario, RigProfile), InputError> {
+        Scenario::from_source_with(source, RigChoice::from(rig_override))
+    }
+
+    /// As [`Scenario::from_source`], on a rig profile already loaded (e.g. the one a recording
+    /// carries): the file's own `rig` key is not followed.
+    pub fn on_loaded_rig(
+        source: &SourceFile,
+        rig: RigProfile,
+    ) -> Result<(Scenario, RigProfile), InputError> {
+        Scenario::from_source_with(source, RigChoice::Loaded(Box::new(rig)))
+    }
+
+    fn from_source_with(
+        source: &SourceFile,
+        choice: RigChoice<'_>,
+    ) -> Result<(Scenario, RigProfile), InputError> {
+        let f: ScenarioFile = source.parse()?;
+        let rig = match (choice, &f.rig) {
+            (RigChoice::Loaded(r), _) => *r,
+            (RigChoice::Path(p), _) => RigProfile::load(p)?,
+            (RigChoice::File, Some(p)) => RigProfile::load(&source.resolve(p)).map_err(|e| {
+                if e.path == source.resolve(p) && e.location.is_none() && e.key.is_none() {
+                    source.invalid("rig", e.reason)
+                } else {
+                    e
+                }
+            })?,
+            (RigChoice::File, None) => RigProfile::bundled(),
+        };
+        let start_utc_ns = match &f.start_utc {
+            Some(dt) => {
+                timebase::epoch_ns(dt).map_err(|e| source.invalid("start_utc", e.to_string()))?
+            }
+            None => timebase::DEFAULT_START_UTC_NS,
+        };
+        let s = Scenario {
+            plant: overlay(&rig.plant, &f.plant, &source.table_keys("plant")),
+            sensors: overlay(&rig.sensors, &f.sensors, &source.table_keys("sensors")),
+            emulator: overlay(&rig.emulator, &f.emulator, &source.table_keys("emulator")),
+            node: overlay(&rig.node, &f.node, &source.table_keys("node")),
+            name: f.name,
+            duration_s: f.duration_s,
+            seed: f.seed,
+            start_utc_ns,
+            controller: f.controller,
+            diagnosis: f.diagnosis,
+            faults: f.faults,
+        };
+        s.validate(|key| {
+            let table = key.split('.').next().unwrap_or("");
+            let from_scenario = !matches!(table, "plant" | "sensors" | "emulator" | "node")
+                || source
+                    .table_keys(table)
+                    .iter()
+                    .any(|k| key.split('.').nth(1) == Some(k.as_str()));
+            if from_scenario { source } else { &rig.source }
+        })?;
+        Ok((s, rig))
+    }
+
+    /// Checks every value that involves only the scenario and its rig; `origin` names the file
+    /// a key came from (the scenario's, or the rig profile's for values it did not set).
+    pub fn validate<'a>(&self, origin: impl Fn(&str) -> &'a SourceFile) -> Result<(), InputError> {
+        let bad = |key: &str, reason: String| Err(origin(key).invalid(key, reason));
+        if self.name.trim().is_empty() {
+            return bad("name", "must not be empty".into());
+        }
+        if !(self.duration_s.is_finite()
+            && self.duration_s > 0.0
+            && self.duration_s <= MAX_DURATION_S)
+        {
+            return bad(
+                "duration_s",
+                format!("must be in (0, 30 days], got {}", self.duration_s),
+            );
+        }
+        if let Err(e) = self.plant.validate() {
+            return bad(&format!("plant.{}", e.field()), e.to_string());
+        }
+        if let Err(e) = self.sensors.validate() {
+            return bad(&format!("sensors.{}", e.field()), e.to_string());
+        }
+        if let Err(e) = self.controller.resolve(0.0) {
+            return bad(&format!("controller.{}", e.field), e.to_string());
+        }
+        let sp = self.controller.setpoint_cm;
+        if !(sp > 0.0 && sp < self.plant.height1_cm) {
+            return bad(
+                "controller.setpoint_cm",
+                format!(
+                    "must lie inside tank 1 (0 < setpoint < plant.height1_cm = {} cm), got {sp}",
+                    self.plant.height1_cm
+                ),
+            );
+        }
+        let n = &self.node;
+        if !(n.interlock_cm.is_finite() && n.interlock_cm > 0.0) {
+            return bad(
+                "node.interlock_cm",
+                format!("must be > 0, got {}", n.interlock_cm),
+            );
+        }
+        if n.interlock_cm <= sp {
+            return bad(
+                "node.interlock_cm",
+                format!(
+                    "{} cm is not above the setpoint ({sp} cm): the interlock would hold the pump off at the operating point",
+                    n.interlock_cm
+                ),
+            );
+        }
+        if !(n.interlock_hysteresis_cm.is_finite()
+            && n.interlock_hysteresis_cm >= 0.0
+            && n.interlock_hysteresis_cm < n.interlock_cm)
+        {
+            return bad(
+                "node.interlock_hysteresis_cm",
+                format!(
+                    "must be in [0, interlock_cm), got {}",
+                    n.interlock_hysteresis_cm
+                ),
+            );
+        }
+        let period = self.sensors.period_ms;
+        for (key, v) in [
+            ("node.sensor_timeout_ms", n.sensor_timeout_ms),
+            ("emulator.watchdog_ms", self.emulator.watchdog_ms),
+        ] {
+            if v < period || v > 60_000 {
+                return bad(
+                    key,
+                    format!("must be in [sensors.period_ms = {period}, 60000] ms, got {v}"),
+                );
+            }
+        }
+        for (key, v) in [
+            ("node.status_period_ms", n.status_period_ms),
+            ("node.slow_period_ms", n.slow_period_ms),
+            ("emulator.slow_period_ms", self.emulator.slow_period_ms),
+        ] {
+            if !(10..=60_000).contains(&v) {
+                return bad(key, format!("must be in [10, 60000] ms, got {v}"));
+            }
+        }
+        for (i, f) in self.faults.iter().enumerate() {
+            let at = format!("fault[{i}]");
+            if let Err(e) = f.validate_at(&at) {
+                return bad(&format!("{at}.{}", e.field()), e.to_string());
+            }
+            if f.at_s > self.duration_s {
+                return bad(
+                    &format!("{at}.at_s"),
+                    format!(
+                        "{} is after the end of the run ({} s)",
+                        f.at_s, self.duration_s
+                    ),
+                );
+            }
+        }
+        if let Err(e) = FaultSchedule::new(self.faults.clone()) {
+            return bad("fault", e.to_string());
+        }
+        Ok(())
+    }
+
+    /// The fault schedule for the emulator.
+    pub fn fault_schedule(&self) -> FaultSchedule {
+        FaultSchedule::new(self.faults.clone())
+            .expect("faults were validated when the scenario was loaded")
+    }
+
+    /// The end of the run, ns of simulated time.
+    pub fn duration_ns(&self) -> u64 {
+        (self.duration_s * 1e9).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t"
+duration_s = 60
+seed = 3
+[controller]
+kind = "pi"
+setpoint_cm = 30
+[[fault]]
+kind = "leak"
+at_s = 30
+area_cm2 = 0.02
+"#;
+
+    fn parse(text: &str) -> Result<Scenario, InputError> {
+        let src = SourceFile {
+            path: PathBuf::from("x.toml"),
+            text: text.to_string(),
+        };
+        Scenario::from_source(&src, None).map(|(s, _)| s)
+    }
+
+    #[test]
+    fn good_scenario_parses_with_the_bundled_rigs_values() {
+        let s = parse(GOOD).unwrap();
+        assert_eq!(s.faults.len(), 1);
+        assert_eq!(s.sensors.period_ms, 100);
+        assert_eq!(s.start_utc_ns, timebase::DEFAULT_START_UTC_NS);
+        assert_eq!(s.plant, RigProfile::bundled().plant);
+    }
+
+    #[test]
+    fn scenario_keys_override_the_profile_key_by_key() {
+        let s = parse(&GOOD.replace(
+            "seed = 3",
+            "seed = 3\n[plant]\narea1_cm2 = 154\n[sensors]\nlevel_noise_cm = 0.15\n",
+        ))
+        .unwrap();
+        assert_eq!(s.plant.area1_cm2, 154.0);
+        assert_eq!(s.plant.area2_cm2, 100.0, "from the profile");
+        assert_eq!(s.sensors.level_noise_cm, 0.15);
+        assert_eq!(s.sensors.period_ms, 100, "from the profile");
+    }
+
+    #[test]
+    fn unknown_key_is_an_error_naming_file_line_and_key() {
+        let e = parse(&GOOD.replace("seed = 3", "seed = 3\nsede = 4"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("x.toml: line 5"), "{e}");
+        assert!(e.contains("sede"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_values_name_their_line_and_key() {
+        let e = parse(&GOOD.replace("seed = 3", "seed = 3\n[plant]\narea1_cm2 = -1"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("x.toml: line 6, column 1: plant.area1_cm2"),
+            "{e}"
+        );
+        let e = parse(&GOOD.replace("at_s = 30", "at_s = 300"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 10") && e.contains("fault[0].at_s"), "{e}");
+    }
+
+    #[test]
+    fn a_setpoint_outside_the_tank_or_above_the_interlock_is_refused() {
+        let e = parse(&GOOD.replace("setpoint_cm = 30", "setpoint_cm = 70"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("controller.setpoint_cm") && e.contains("inside tank 1"),
+            "{e}"
+        );
+        let e = parse(&GOOD.replace("seed = 3", "seed = 3\n[node]\ninterlock_cm = 25"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("node.interlock_cm") && e.contains("not above the setpoint"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn start_utc_sets_the_time_base() {
+        let s =
+            parse(&GOOD.replace("seed = 3", "seed = 3\nstart_utc = 2024-02-29T12:34:56Z")).unwrap();
+        assert_eq!(s.start_utc_ns, 1_709_210_096_000_000_000);
+        let e = parse(&GOOD.replace("seed = 3", "seed = 3\nstart_utc = 2024-02-29T12:34:56"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("start_utc") && e.contains("offset"), "{e}");
+    }
+
+    #[test]
+    fn malformed_toml_names_the_line() {
+        let e = parse("name = \"x\"\nduration_s = = 3\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("x.toml: line 2"), "{e}");
+    }
+}
