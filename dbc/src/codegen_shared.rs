@@ -1,5 +1,5 @@
-//! The DBC model shared by the build-time code generator (`build.rs` includes this file with
-//! `#[path]`) and the run-time generic decoder ([`crate::generic`]).
+//! The DBC model shared by the code generator ([`crate::codegen`], which writes the committed
+//! `src/msg_generated.rs`) and the run-time generic decoder ([`crate::generic`]).
 //!
 //! One place turns the `can-dbc` AST into validated [`MessageDef`]s and knows the bit
 //! geometry of a signal, so the generated codecs and the generic decoder cannot disagree on
@@ -136,6 +136,26 @@ pub struct MessageDef {
     pub comment: String,
     /// Signals in DBC order.
     pub signals: Vec<SignalDef>,
+}
+
+/// A named value table (`VAL_TABLE_ name value "label" ...;`). Signals do not reference these by
+/// name in DBC; the code generator names the enum of every signal whose `VAL_` table has the
+/// same entries after the named table, so one Rust enum serves them all.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NamedValueTable {
+    /// Table name as in the DBC.
+    pub name: String,
+    /// Raw value and label, in DBC order.
+    pub values: Vec<(i64, String)>,
+}
+
+/// A parsed DBC: its messages and its named value tables.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParsedDbc {
+    /// Messages in DBC order.
+    pub messages: Vec<MessageDef>,
+    /// `VAL_TABLE_` definitions in DBC order.
+    pub value_tables: Vec<NamedValueTable>,
 }
 
 /// The raw-value limits of a signal after saturation to its raw range and `[min|max]`.
@@ -321,7 +341,7 @@ fn attr_u32(v: &can_dbc::AttributeValue) -> Option<u32> {
 }
 
 /// Parses DBC text into validated messages. `origin` (a file name) is named in every error.
-pub fn parse_dbc(text: &str, origin: &str) -> Result<Vec<MessageDef>, DbcError> {
+pub fn parse_dbc(text: &str, origin: &str) -> Result<ParsedDbc, DbcError> {
     let dbc = can_dbc::Dbc::try_from(text).map_err(|e| DbcError::Parse {
         origin: origin.to_string(),
         detail: e.to_string(),
@@ -465,7 +485,22 @@ pub fn parse_dbc(text: &str, origin: &str) -> Result<Vec<MessageDef>, DbcError> 
             signals,
         });
     }
-    Ok(out)
+    let value_tables = dbc
+        .value_tables
+        .iter()
+        .map(|t| NamedValueTable {
+            name: t.name.clone(),
+            values: t
+                .descriptions
+                .iter()
+                .map(|d| (d.id, d.description.clone()))
+                .collect(),
+        })
+        .collect();
+    Ok(ParsedDbc {
+        messages: out,
+        value_tables,
+    })
 }
 
 /// Formats `names` as a comma-separated list, closest to `wanted` first (edit distance), at

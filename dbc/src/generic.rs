@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-pub use crate::codegen_shared::{DbcError, MessageDef, RawBounds, SignalDef};
+pub use crate::codegen_shared::{DbcError, MessageDef, NamedValueTable, RawBounds, SignalDef};
 use crate::codegen_shared::{close_names, parse_dbc};
 use crate::frame::CanFrame;
 
@@ -54,6 +54,7 @@ pub enum DecodeError {
 pub struct Database {
     origin: String,
     messages: Vec<MessageDef>,
+    value_tables: Vec<NamedValueTable>,
     by_id: HashMap<(u32, bool), usize>,
     by_name: HashMap<String, usize>,
 }
@@ -85,7 +86,8 @@ impl DecodedMessage<'_> {
 impl Database {
     /// Parses and validates DBC text; `origin` (a file name) is named in every error.
     pub fn parse(text: &str, origin: &str) -> Result<Database, DbcError> {
-        let messages = parse_dbc(text, origin)?;
+        let parsed = parse_dbc(text, origin)?;
+        let messages = parsed.messages;
         let by_id = messages
             .iter()
             .enumerate()
@@ -99,6 +101,7 @@ impl Database {
         Ok(Database {
             origin: origin.to_string(),
             messages,
+            value_tables: parsed.value_tables,
             by_id,
             by_name,
         })
@@ -128,10 +131,11 @@ impl Database {
 
     /// The bundled tank.dbc ([`crate::TANK_DBC`]).
     pub fn bundled() -> Database {
-        // build.rs parsed and validated this very text with the same code (a failure fails the
-        // build), so this cannot fail at run time.
+        // The committed generated code was produced from this very text by the same parser, and
+        // the test `generated_code_is_up_to_date` parses it on every test run, so a DBC that
+        // does not parse cannot be committed.
         Database::parse(crate::TANK_DBC, "dbc/tank.dbc")
-            .expect("tank.dbc was validated by build.rs")
+            .expect("tank.dbc parses (checked by generated_code_is_up_to_date)")
     }
 
     /// Where the DBC came from (file name), as named in errors.
@@ -142,6 +146,11 @@ impl Database {
     /// All messages in DBC order.
     pub fn messages(&self) -> &[MessageDef] {
         &self.messages
+    }
+
+    /// The named value tables (`VAL_TABLE_`) in DBC order.
+    pub fn value_tables(&self) -> &[NamedValueTable] {
+        &self.value_tables
     }
 
     /// The message with this DBC name.
