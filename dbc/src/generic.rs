@@ -11,7 +11,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-pub use crate::codegen_shared::{DbcError, MessageDef, RawBounds, SignalDef};
+pub use crate::codegen_shared::{DbcError, MessageDef, NamedValueTable, RawBounds, SignalDef};
 use crate::codegen_shared::{close_names, parse_dbc};
 use crate::frame::CanFrame;
 
@@ -54,6 +54,7 @@ pub enum DecodeError {
 pub struct Database {
     origin: String,
     messages: Vec<MessageDef>,
+    value_tables: Vec<NamedValueTable>,
     by_id: HashMap<(u32, bool), usize>,
     by_name: HashMap<String, usize>,
 }
@@ -85,12 +86,21 @@ impl DecodedMessage<'_> {
 impl Database {
     /// Parses and validates DBC text; `origin` (a file name) is named in every error.
     pub fn parse(text: &str, origin: &str) -> Result<Database, DbcError> {
-        Database::from_messages(parse_dbc(text, origin)?, origin)
+        let parsed = parse_dbc(text, origin)?;
+        Database::assemble(parsed.messages, parsed.value_tables, origin)
     }
 
     /// A database of `messages` (e.g. a rig's DBC plus messages of another); IDs and names
     /// must be unique.
     pub fn from_messages(messages: Vec<MessageDef>, origin: &str) -> Result<Database, DbcError> {
+        Database::assemble(messages, Vec::new(), origin)
+    }
+
+    fn assemble(
+        messages: Vec<MessageDef>,
+        value_tables: Vec<NamedValueTable>,
+        origin: &str,
+    ) -> Result<Database, DbcError> {
         for (i, m) in messages.iter().enumerate() {
             if let Some(o) = messages[..i]
                 .iter()
@@ -116,6 +126,7 @@ impl Database {
         Ok(Database {
             origin: origin.to_string(),
             messages,
+            value_tables,
             by_id,
             by_name,
         })
@@ -145,10 +156,11 @@ impl Database {
 
     /// The bundled tank.dbc ([`crate::TANK_DBC`]).
     pub fn bundled() -> Database {
-        // build.rs parsed and validated this very text with the same code (a failure fails the
-        // build), so this cannot fail at run time.
+        // The committed generated code was produced from this very text by the same parser, and
+        // the test `generated_code_is_up_to_date` parses it on every test run, so a DBC that
+        // does not parse cannot be committed.
         Database::parse(crate::TANK_DBC, "dbc/tank.dbc")
-            .expect("tank.dbc was validated by build.rs")
+            .expect("tank.dbc parses (checked by generated_code_is_up_to_date)")
     }
 
     /// Where the DBC came from (file name), as named in errors.
@@ -159,6 +171,11 @@ impl Database {
     /// All messages in DBC order.
     pub fn messages(&self) -> &[MessageDef] {
         &self.messages
+    }
+
+    /// The named value tables (`VAL_TABLE_`) in DBC order.
+    pub fn value_tables(&self) -> &[NamedValueTable] {
+        &self.value_tables
     }
 
     /// The message with this DBC name.
