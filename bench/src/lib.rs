@@ -5,6 +5,7 @@
 //! - [`recording`]: the MCAP writer and reader.
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
 //! - [`session`]: a recorded, scored lockstep session.
+//! - [`report`]: the HTML reports of a session and of a campaign.
 
 pub mod calibrate;
 pub mod campaign;
@@ -14,6 +15,7 @@ pub mod lockstep;
 pub mod perf;
 pub mod recording;
 pub mod replay;
+pub mod report;
 pub mod scenario;
 pub mod score;
 pub mod session;

@@ -112,9 +112,9 @@ enum Cmd {
         iface: Option<String>,
     },
     /// Monte-Carlo sweep: leak sizes x the four controllers x seeds, leak-free runs and the
-    /// other fault kinds, in parallel on all cores. Writes OUT/campaign.md and OUT/campaign.csv:
-    /// per stage and controller, detection rate, delay, false alarms per hour, leak-size
-    /// error, degree and isolation accuracy.
+    /// other fault kinds, in parallel on all cores. Writes OUT/campaign.md, OUT/campaign.csv,
+    /// OUT/runs.jsonl and OUT/campaign.html: per stage and controller, detection rate, delay,
+    /// false alarms per hour, leak-size error, degree and isolation accuracy.
     Campaign {
         /// Output directory.
         #[arg(long, default_value = "out/campaign")]
@@ -132,8 +132,26 @@ enum Cmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
+    /// Write a self-contained HTML report (opens offline): for a session (a directory with
+    /// session.mcap, or a .mcap file) the levels, pump and inflow, Kalman residual with its
+    /// LRT, CUSUM, RLS and EKF estimates and a timeline of the stage flags on one time axis,
+    /// beside the detection table, control figures and verdicts of summary.json (computed
+    /// from the frames when there is none); for a campaign directory, campaign.html.
+    Report {
+        /// Session directory, recording (.mcap) or campaign directory.
+        input: PathBuf,
+        /// Output file (default: DIR/report.html, FILE.html beside a recording, or
+        /// DIR/campaign.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// For a session: show this summary.json (e.g. from `bench replay --out`) beside the
+        /// figures instead of the session directory's.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+    },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
-    /// recording, without recording, and the plant + controller alone; and peak memory.
+    /// recording, without recording, and the plant + controller alone; `bench report` of the
+    /// recorded session; and peak memory.
     Perf {
         /// Simulated hours per run.
         #[arg(long, default_value_t = 1.0)]
@@ -167,6 +185,8 @@ fn main() -> ExitCode {
                     || c.is::<tankbench::scenario::ScenarioError>()
                     || c.is::<diag_node::diagnosis::CalibrationError>()
                     || c.is::<diag_node::config::ConfigError>()
+                    || c.downcast_ref::<tankbench::report::ReportError>()
+                        .is_some_and(|r| r.is_input())
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
@@ -316,6 +336,33 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 calibration,
             })?;
             println!("{table}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Report {
+            input,
+            out,
+            summary,
+        } => {
+            let w = tankbench::report::write_report(&tankbench::report::ReportOptions {
+                input,
+                out,
+                summary,
+            })?;
+            if let Some(t) = &w.truncated {
+                eprintln!("warning: {t}");
+            }
+            println!(
+                "{}: {} report, {} {}, {} bytes",
+                w.path.display(),
+                w.kind,
+                w.items,
+                if w.kind == "campaign" {
+                    "runs"
+                } else {
+                    "frames"
+                },
+                w.bytes
+            );
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Perf {

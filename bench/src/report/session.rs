@@ -1,0 +1,1548 @@
+//! The report of one session (a lockstep or SocketCAN run, a `bench record` of a rig): its
+//! frames streamed once from the MCAP file, decoded through the [`RoleMap`], decimated into
+//! [`Envelopes`], and drawn on one time axis beside the session's summary.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use diag_node::diagnosis::Calibration;
+use diag_node::estimation::detect::LrtDetector;
+use serde_json::Value;
+
+use super::envelope::{Envelopes, LaneId, SeriesId};
+use super::html::{self, esc, num, table};
+use super::roles::{ROLE_COUNT, Role, RoleMap, RoleValues};
+use super::svg::{self, Chart, Mark, Series, XScale, color};
+use super::{MAX_BUCKETS, ReportError};
+use crate::recording::{RecordError, SessionReader, read_session};
+use crate::scenario::Scenario;
+use crate::score::Scorer;
+
+/// What the report shows beside the figures: a `summary.json` or the scorer's summary.
+#[derive(Clone, Debug)]
+pub enum SummarySource {
+    /// Read from this file (the session directory's `summary.json`, or `--summary`).
+    File(PathBuf),
+    /// Computed from the recording's frames by [`Scorer`].
+    Frames,
+}
+
+/// A rendered session report.
+#[derive(Clone, Debug)]
+pub struct SessionReport {
+    pub html: String,
+    /// Frames read from the recording.
+    pub frames: u64,
+    /// Set when the recording was cut short (crashed recorder): the report shows the frames
+    /// before the cut.
+    pub truncated: Option<String>,
+}
+
+/// The recorded settings a report needs, from the MCAP metadata.
+struct Recorded {
+    lockstep: bool,
+    mode: String,
+    version: String,
+    scenario: Option<Scenario>,
+    scenario_name: String,
+    calibration: Calibration,
+    speed: f64,
+    dbc_name: String,
+    notes: Vec<String>,
+}
+
+fn recorded(reader: &SessionReader, path: &Path) -> Recorded {
+    let mut notes = Vec::new();
+    let tb = reader.metadata_record("tankbench");
+    let mode = tb
+        .and_then(|m| m.get("mode"))
+        .cloned()
+        .unwrap_or_else(|| "unknown".into());
+    let version = tb
+        .and_then(|m| m.get("version"))
+        .cloned()
+        .unwrap_or_default();
+    let sc = reader.metadata_record("scenario");
+    let scenario = sc.and_then(|m| m.get("toml")).and_then(|text| {
+        let label = PathBuf::from(format!("{} (recorded scenario)", path.display()));
+        match Scenario::parse(text, &label) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                notes.push(format!(
+                    "The recorded scenario does not parse ({e}): no setpoint, no fault list."
+                ));
+                None
+            }
+        }
+    });
+    if sc.is_none() {
+        notes.push(
+            "The recording carries no scenario (e.g. `bench record` of a rig): no setpoint, no fault list, no ground truth unless the bus carries TruthLeak.".into(),
+        );
+    }
+    let calibration = match sc.and_then(|m| m.get("calibration_toml")) {
+        Some(text) => match Calibration::from_toml(
+            text,
+            &format!("{} (recorded calibration)", path.display()),
+        ) {
+            Ok(c) => c,
+            Err(e) => {
+                notes.push(format!("The recorded calibration does not parse ({e}): thresholds of the bundled calibration."));
+                Calibration::bundled()
+            }
+        },
+        None => {
+            notes.push(
+                "No calibration recorded: thresholds and theta0 of the bundled calibration.".into(),
+            );
+            Calibration::bundled()
+        }
+    };
+    let speed = sc
+        .and_then(|m| m.get("speed"))
+        .and_then(|s| s.parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .unwrap_or(1.0);
+    let dbc = reader
+        .attachments()
+        .iter()
+        .find(|a| a.media_type == "text/x-dbc" || a.name.ends_with(".dbc"));
+    let dbc_name = dbc
+        .map(|a| a.name.clone())
+        .unwrap_or_else(|| "(none attached)".into());
+    if let Some(a) = dbc
+        && a.data != tankbench_dbc::TANK_DBC.as_bytes()
+    {
+        notes.push(format!(
+            "The recording attaches its own DBC ({}); no role bindings are recorded with it, so the figures read the signals of the bundled tank.dbc.",
+            a.name
+        ));
+    }
+    Recorded {
+        lockstep: mode == "lockstep",
+        scenario_name: sc
+            .and_then(|m| m.get("name"))
+            .cloned()
+            .or_else(|| scenario.as_ref().map(|s| s.name.clone()))
+            .unwrap_or_else(|| {
+                path.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            }),
+        mode,
+        version,
+        scenario,
+        calibration,
+        speed,
+        dbc_name,
+        notes,
+    }
+}
+
+/// Lanes of the timeline, top to bottom.
+const FLAG_ROLES: [(Role, &str); 6] = [
+    (Role::LimitFlag, "stage 1 limit"),
+    (Role::SlopeFlag, "stage 2 slope"),
+    (Role::KalmanLrtFlag, "stage 3 Kalman LRT"),
+    (Role::CusumFlag, "stage 3 CUSUM"),
+    (Role::RlsFlag, "stage 4 RLS"),
+    (Role::EkfFlag, "stage 5 EKF"),
+];
+const STATE_CODES: [u8; 4] = [1, 2, 3, 4];
+
+/// The stage-3 LRT statistic recomputed from the residuals on the bus with the diag node's
+/// own detector (the node's statistic is not on the bus).
+struct LrtRecon {
+    det: LrtDetector,
+}
+
+impl LrtRecon {
+    fn new(cal: &Calibration) -> Result<Self, ReportError> {
+        let t = &cal.thresholds;
+        let det = LrtDetector::new(t.lrt_window, t.lrt_pfa, 1).map_err(|e| {
+            ReportError::Input(format!("calibration thresholds lrt_window/lrt_pfa: {e}"))
+        })?;
+        Ok(LrtRecon { det })
+    }
+
+    /// The threshold on `|mean| sqrt(N)`: Φ^-1(1 - p_fa / 2).
+    fn threshold(&self) -> f64 {
+        self.det.threshold()
+    }
+
+    /// Add a residual; the statistic the node compares with its threshold (|mean| sqrt(n)
+    /// over the window), signed by the window mean: a leak pulls it below -threshold.
+    fn update(&mut self, z: f64) -> f64 {
+        let d = self.det.update(z);
+        if self.det.mean() < 0.0 {
+            -d.statistic
+        } else {
+            d.statistic
+        }
+    }
+}
+
+struct Extract {
+    roles: RoleMap,
+    env: Envelopes,
+    series: [Option<SeriesId>; ROLE_COUNT],
+    lrt: Option<(LrtRecon, SeriesId)>,
+    area_hi: SeriesId,
+    area_lo: SeriesId,
+    flag_lanes: [LaneId; 6],
+    state_lanes: [LaneId; 4],
+    timeout_lane: LaneId,
+    interlock_lane: LaneId,
+    truth_lane: LaneId,
+    seen: [u64; ROLE_COUNT],
+    last_h1: Option<f64>,
+    two_g: f64,
+}
+
+impl Extract {
+    fn new(
+        roles: RoleMap,
+        env: Envelopes,
+        cal: &Calibration,
+        lrt_on: bool,
+    ) -> Result<Self, ReportError> {
+        let mut env = env;
+        let gap = |roles: &RoleMap, r: Role| -> u64 {
+            let ms = roles.get(r).and_then(|b| b.cycle_ms).unwrap_or(1000) as u64;
+            10 * ms * 1_000_000
+        };
+        let mut series = [None; ROLE_COUNT];
+        for r in [
+            Role::H1Cm,
+            Role::H2Cm,
+            Role::QiCm3s,
+            Role::PumpCmdPct,
+            Role::ResidualNorm,
+            Role::CusumStat,
+            Role::AHat,
+            Role::LeakAreaCm2,
+            Role::TrueLeakAreaCm2,
+        ] {
+            if roles.get(r).is_some() {
+                series[r.index()] = Some(env.add_series(gap(&roles, r)));
+            }
+        }
+        let lrt = if lrt_on {
+            let recon = LrtRecon::new(cal)?;
+            Some((recon, env.add_series(gap(&roles, Role::ResidualNorm))))
+        } else {
+            None
+        };
+        let est_gap = gap(&roles, Role::LeakAreaCm2);
+        let area_hi = env.add_series(est_gap);
+        let area_lo = env.add_series(est_gap);
+        let hold =
+            |r: Role| roles.get(r).and_then(|b| b.cycle_ms).unwrap_or(100) as u64 * 1_000_000;
+        let status_hold = hold(Role::DiagState);
+        let flag_lanes = [(); 6].map(|_| env.add_lane(status_hold));
+        let state_lanes = [(); 4].map(|_| env.add_lane(status_hold));
+        let timeout_lane = env.add_lane(status_hold);
+        let interlock_lane = env.add_lane(status_hold);
+        let truth_lane = env.add_lane(hold(Role::TrueFaultActive));
+        Ok(Extract {
+            roles,
+            env,
+            series,
+            lrt,
+            area_hi,
+            area_lo,
+            flag_lanes,
+            state_lanes,
+            timeout_lane,
+            interlock_lane,
+            truth_lane,
+            seen: [0; ROLE_COUNT],
+            last_h1: None,
+            two_g: 2.0 * cal.rig.g_cm_s2,
+        })
+    }
+
+    #[inline]
+    fn frame(&mut self, t_ns: u64, frame: &tankbench_dbc::CanFrame) {
+        let mut v: RoleValues = [None; ROLE_COUNT];
+        if !self.roles.decode(frame, &mut v) {
+            return;
+        }
+        for (i, x) in v.iter().enumerate() {
+            if let Some(x) = *x {
+                self.seen[i] += 1;
+                if let Some(id) = self.series[i] {
+                    self.env.push(id, t_ns, x);
+                }
+            }
+        }
+        let get = |r: Role| v[r.index()];
+        if let Some(h1) = get(Role::H1Cm) {
+            self.last_h1 = Some(h1);
+        }
+        if let (Some(z), Some((recon, id))) = (get(Role::ResidualNorm), self.lrt.as_mut()) {
+            let stat = recon.update(z);
+            self.env.push(*id, t_ns, stat);
+        }
+        for (k, (r, _)) in FLAG_ROLES.iter().enumerate() {
+            if let Some(f) = get(*r) {
+                self.env.push_lane(self.flag_lanes[k], t_ns, f != 0.0);
+            }
+        }
+        if let Some(s) = get(Role::DiagState) {
+            for (k, code) in STATE_CODES.iter().enumerate() {
+                self.env
+                    .push_lane(self.state_lanes[k], t_ns, s == *code as f64);
+            }
+        }
+        if let Some(f) = get(Role::SensorTimeout) {
+            self.env.push_lane(self.timeout_lane, t_ns, f != 0.0);
+        }
+        if let Some(f) = get(Role::Interlock) {
+            self.env.push_lane(self.interlock_lane, t_ns, f != 0.0);
+        }
+        if let Some(f) = get(Role::TrueFaultActive) {
+            self.env.push_lane(self.truth_lane, t_ns, f != 0.0);
+        }
+        if let (Some(area), Some(ci)) = (get(Role::LeakAreaCm2), get(Role::LeakFlowCi95Cm3s)) {
+            // The bus carries the flow's 95 % half-width, not the area's: Q_l = C_dl
+            // sqrt(2 g H1) (eq. 2) converts it at the measured level.
+            if let Some(h1) = self.last_h1.filter(|h| *h > 0.5) {
+                let half = ci / (self.two_g * h1).sqrt();
+                self.env.push(self.area_hi, t_ns, area + half);
+                self.env.push(self.area_lo, t_ns, area - half);
+            }
+        }
+    }
+}
+
+/// Maps recorded timestamps to session time: simulated ns in lockstep; for a SocketCAN
+/// recording (kernel timestamps), ns since the first frame times the run's speed.
+struct TimeBase {
+    t0_ns: Option<u64>,
+    speed: f64,
+}
+
+impl TimeBase {
+    #[inline]
+    fn session_ns(&mut self, t_ns: u64) -> u64 {
+        let t0 = *self.t0_ns.get_or_insert(t_ns);
+        let d = t_ns.saturating_sub(t0);
+        if self.speed == 1.0 {
+            d
+        } else {
+            (d as f64 * self.speed) as u64
+        }
+    }
+}
+
+fn s(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+fn line(env: &Envelopes, id: SeriesId) -> Mark {
+    Mark::Line {
+        segments: env
+            .segments(id)
+            .into_iter()
+            .map(|seg| seg.into_iter().map(|(t, v)| (s(t), v)).collect())
+            .collect(),
+        dashed: false,
+    }
+}
+
+fn hline(end_s: f64, v: f64) -> Mark {
+    Mark::Line {
+        segments: vec![vec![(0.0, v), (end_s, v)]],
+        dashed: true,
+    }
+}
+
+/// Read `summary.json` (any JSON object; the report shows the fields it knows).
+pub fn read_summary_file(path: &Path) -> Result<Value, ReportError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ReportError::Input(format!("{}: cannot read: {e}", path.display())))?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| ReportError::Input(format!("{}: not JSON: {e}", path.display())))?;
+    if !v.is_object() {
+        return Err(ReportError::Input(format!(
+            "{}: not a summary (a JSON object expected)",
+            path.display()
+        )));
+    }
+    Ok(v)
+}
+
+/// Build the report of the recording `mcap`; beside the figures the summary of `summary`.
+pub fn session_report(
+    mcap: &Path,
+    summary_source: &SummarySource,
+) -> Result<SessionReport, ReportError> {
+    let summary_file = match summary_source {
+        SummarySource::File(p) => Some(read_summary_file(p)?),
+        SummarySource::Frames => None,
+    };
+    let reader = read_session(mcap).map_err(ReportError::Record)?;
+    let rec = recorded(&reader, mcap);
+    // The roles of the recording's signals: the bundled tank.dbc with the diag node's default
+    // bindings. (A rig profile recorded in the metadata binds its own here, through
+    // RoleMap::resolve with the rig's DBC and bindings.)
+    let roles = RoleMap::bundled();
+    let speed = if rec.lockstep { 1.0 } else { rec.speed };
+    let mut tb = TimeBase {
+        t0_ns: rec.lockstep.then_some(0),
+        speed,
+    };
+    // The grid: when the file's statistics give its span, a width with no merge.
+    let width = match reader.statistics() {
+        Some(st) if st.message_end_ns > 0 => {
+            let start = if rec.lockstep { 0 } else { st.message_start_ns };
+            let span = (st.message_end_ns.saturating_sub(start) as f64 * speed) as u64;
+            Envelopes::width_for_span(span, MAX_BUCKETS)
+        }
+        _ => 100_000_000,
+    };
+    let lrt_on = rec
+        .scenario
+        .as_ref()
+        .is_none_or(|s| s.node.status_period_ms == s.sensors.period_ms);
+    let mut ex = Extract::new(
+        roles,
+        Envelopes::new(width, MAX_BUCKETS),
+        &rec.calibration,
+        lrt_on,
+    )?;
+    let mut scorer = match (&summary_file, &rec.scenario) {
+        (Some(_), _) => None,
+        (None, Some(sc)) => Some(crate::session::scorer_for(sc, &rec.mode).with_speed(speed)),
+        (None, None) => Some(Scorer::new(
+            &rec.scenario_name,
+            &rec.mode,
+            vec![],
+            f64::NAN,
+            false,
+        )),
+    };
+    let mut frames = 0u64;
+    let mut truncated = None;
+    for item in reader.frames() {
+        match item {
+            Ok(tf) => {
+                frames += 1;
+                let t = tb.session_ns(tf.t_ns);
+                if let Some(sc) = scorer.as_mut() {
+                    sc.observe(t, &tf.frame);
+                }
+                ex.frame(t, &tf.frame);
+            }
+            Err(e @ RecordError::Truncated { .. }) => {
+                tracing::warn!("{e}; the report shows the frames before it");
+                truncated = Some(e.to_string());
+            }
+            Err(e) => return Err(ReportError::Record(e)),
+        }
+    }
+    if frames == 0 {
+        return Err(ReportError::Input(format!(
+            "{}: no frames to report",
+            mcap.display()
+        )));
+    }
+    let end_ns = ex.env.end_ns();
+    let summary = match summary_file {
+        Some(v) => v,
+        None => {
+            let dur = rec
+                .scenario
+                .as_ref()
+                .map(|s| s.duration_s)
+                .unwrap_or(s(end_ns));
+            let sc = scorer
+                .as_ref()
+                .expect("a scorer when there is no summary file");
+            serde_json::to_value(sc.finish(dur))
+                .map_err(|e| ReportError::Input(format!("summary: {e}")))?
+        }
+    };
+    let source = match summary_source {
+        SummarySource::File(p) => format!("from {}", p.display()),
+        SummarySource::Frames => {
+            "computed from the recording's frames by the bench's scorer".to_string()
+        }
+    };
+    let html = render(
+        mcap,
+        &rec,
+        &ex,
+        &summary,
+        &source,
+        frames,
+        truncated.as_deref(),
+    );
+    Ok(SessionReport {
+        html,
+        frames,
+        truncated,
+    })
+}
+
+fn onset_series(rec: &Recorded) -> Option<Series> {
+    let sc = rec.scenario.as_ref()?;
+    let mut lines = Vec::new();
+    for f in &sc.faults {
+        lines.push((
+            f.at_s,
+            format!(
+                "{} onset at {} s ({} = {})",
+                f.kind.name(),
+                f.at_s,
+                f.kind.magnitude_field(),
+                f.magnitude()
+            ),
+        ));
+        if let Some(u) = f.until_s {
+            lines.push((u, format!("{} ends at {u} s", f.kind.name())));
+        }
+    }
+    (!lines.is_empty()).then(|| Series::new("fault onset", color::RED, Mark::VLines { lines }))
+}
+
+fn time_chart(id: &str, title: &str, end_s: f64, y_title: &str) -> Chart {
+    let (_, unit) = svg::time_ticks(end_s);
+    Chart::new(
+        id,
+        title,
+        XScale::Time { end_s },
+        &format!("session time ({unit})"),
+        y_title,
+    )
+}
+
+fn render(
+    mcap: &Path,
+    rec: &Recorded,
+    ex: &Extract,
+    summary: &Value,
+    source: &str,
+    frames: u64,
+    truncated: Option<&str>,
+) -> String {
+    let env = &ex.env;
+    let duration_s = rec.scenario.as_ref().map(|s| s.duration_s).unwrap_or(0.0);
+    let end_s = s(env.end_ns()).max(duration_s).max(1e-3);
+    let cal = &rec.calibration;
+    let onsets = onset_series(rec);
+    let sid = |r: Role| ex.series[r.index()];
+    let has = |r: Role| sid(r).is_some_and(|id| env.samples(id) > 0);
+    let with_onsets = |mut c: Chart| {
+        if let Some(o) = &onsets {
+            c.series.push(o.clone());
+        }
+        c
+    };
+    let mut charts = Vec::new();
+
+    // 1. Levels with the setpoint.
+    let mut c = time_chart(
+        "fig-levels",
+        "Levels H1 and H2 with the setpoint",
+        end_s,
+        "level (cm)",
+    );
+    for (r, name, col) in [
+        (Role::H1Cm, "H1", color::BLUE),
+        (Role::H2Cm, "H2", color::SKY),
+    ] {
+        if let Some(id) = sid(r) {
+            c.series.push(Series::new(name, col, line(env, id)));
+        }
+    }
+    if let Some(sc) = &rec.scenario
+        && (has(Role::H1Cm) || has(Role::H2Cm))
+    {
+        c.series.push(Series::new(
+            format!("setpoint {} cm", sc.controller.setpoint_cm),
+            color::BLACK,
+            hline(end_s, sc.controller.setpoint_cm),
+        ));
+    }
+    charts.push(with_onsets(c));
+
+    // 2. Pump command and inflow.
+    let mut c = time_chart(
+        "fig-pump",
+        "Pump command and inflow Qi",
+        end_s,
+        "pump command (%)",
+    );
+    c.y2_title = Some("inflow Qi (cm³/s)".into());
+    if let Some(id) = sid(Role::PumpCmdPct) {
+        c.series
+            .push(Series::new("pump command", color::ORANGE, line(env, id)));
+    }
+    if let Some(id) = sid(Role::QiCm3s) {
+        c.series
+            .push(Series::new("Qi", color::GREEN, line(env, id)).right());
+    }
+    charts.push(with_onsets(c));
+
+    // 3. Kalman residual and its LRT.
+    let t = &cal.thresholds;
+    let mut c = time_chart(
+        "fig-residual",
+        "Stage 3: Kalman residual and likelihood-ratio test",
+        end_s,
+        "normalised residual (σ)",
+    );
+    if let Some(id) = sid(Role::ResidualNorm) {
+        c.series.push(Series::new(
+            "residual e/σ (ResidualNorm)",
+            color::GREY,
+            line(env, id),
+        ));
+    }
+    if let Some((det, id)) = &ex.lrt {
+        if env.samples(*id) > 0 {
+            c.series.push(Series::new(
+                format!("LRT statistic, window of {}", t.lrt_window),
+                color::BLUE,
+                line(env, *id),
+            ));
+            c.series.push(Series::new(
+                format!("LRT threshold −{:.2} (p_fa {})", det.threshold(), t.lrt_pfa),
+                color::RED,
+                hline(end_s, -det.threshold()),
+            ));
+        }
+        c.notes.push(format!(
+            "The node raises kalman_lrt when the mean of the last N = {} normalised residuals times √N falls below −Φ⁻¹(1 − p_fa/2) = −{:.3} (eqs. 14-15). The bus carries the residual, not this statistic: it is recomputed here from DiagStatus.ResidualNorm (0.01 σ steps) with the node's own detector; it differs from the node's during the first window after the filter arms.",
+            t.lrt_window,
+            det.threshold()
+        ));
+    } else {
+        c.notes.push(
+            "The LRT statistic is not recomputed: the DiagStatus period differs from the sample period, so the residuals on the bus are not the node's samples.".into(),
+        );
+    }
+    charts.push(with_onsets(c));
+
+    // 4. CUSUM.
+    let mut c = time_chart(
+        "fig-cusum",
+        "Stage 3: CUSUM of the residual",
+        end_s,
+        "CUSUM g⁻ (σ)",
+    );
+    if let Some(id) = sid(Role::CusumStat)
+        && env.samples(id) > 0
+    {
+        c.series.push(Series::new(
+            "CUSUM statistic (CusumStat)",
+            color::PURPLE,
+            line(env, id),
+        ));
+        c.series.push(Series::new(
+            format!("threshold h = {}", t.cusum_h),
+            color::RED,
+            hline(end_s, t.cusum_h),
+        ));
+    }
+    c.notes.push(format!(
+        "One-sided CUSUM g⁻(k) = max(0, g⁻(k−1) − z(k) − ν), ν = {}; cusum raises when g⁻ > h.",
+        t.cusum_drift
+    ));
+    charts.push(with_onsets(c));
+
+    // 5. RLS.
+    let mut c = time_chart(
+        "fig-rls",
+        "Stage 4: RLS estimate a_hat against theta0",
+        end_s,
+        "a_hat (eq. 20)",
+    );
+    if let Some(id) = sid(Role::AHat)
+        && env.samples(id) > 0
+    {
+        c.series
+            .push(Series::new("a_hat (AHat)", color::BLUE, line(env, id)));
+        if let Some(a0) = cal.rls.height_theta0.first() {
+            c.series.push(Series::new(
+                format!("theta0: a = {a0:.5}"),
+                color::BLACK,
+                hline(end_s, *a0),
+            ));
+        }
+    }
+    c.notes.push(
+        "The pump gain ratio (the flow the pump delivers at the operating point over theta0's, stage 4's pump fingerprint) is not on the bus: not plotted.".into(),
+    );
+    charts.push(with_onsets(c));
+
+    // 6. EKF leak area.
+    let mut c = time_chart(
+        "fig-leak",
+        "Stage 5: EKF leak area with its 95 % band against the ground truth",
+        end_s,
+        "leak area C_dl (cm²)",
+    );
+    if env.samples(ex.area_hi) > 0 {
+        let upper = env.edge(ex.area_hi, true);
+        let lower = env.edge(ex.area_lo, false);
+        let polygons = upper
+            .into_iter()
+            .zip(lower)
+            .map(|(u, l)| {
+                u.into_iter()
+                    .chain(l.into_iter().rev())
+                    .map(|(t, v)| (s(t), v))
+                    .collect()
+            })
+            .collect();
+        c.series.push(Series::new(
+            "95 % band",
+            color::SKY,
+            Mark::Area { polygons },
+        ));
+    }
+    if let Some(id) = sid(Role::LeakAreaCm2) {
+        c.series.push(Series::new(
+            "EKF estimate (LeakArea_cm2)",
+            color::BLUE,
+            line(env, id),
+        ));
+    }
+    if let Some(id) = sid(Role::TrueLeakAreaCm2)
+        && env.samples(id) > 0
+    {
+        c.series.push(Series::new(
+            "ground truth (TrueLeakArea_cm2)",
+            color::BLACK,
+            line(env, id),
+        ));
+    }
+    c.notes.push(
+        "The band is the leak flow's 95 % half-width (LeakFlowCi95_cm3s) over sqrt(2 g H1) (eq. 2) at the measured H1: the area's own half-width is not on the bus, and this conversion leaves out the level's uncertainty.".into(),
+    );
+    charts.push(with_onsets(c));
+
+    // 7. Timeline.
+    let state_label = |code: u8| {
+        ex.roles
+            .get(Role::DiagState)
+            .and_then(|b| b.values.iter().find(|(v, _)| *v == code as i64))
+            .map(|(_, l)| l.clone())
+            .unwrap_or_else(|| format!("state {code}"))
+    };
+    let mut lanes: Vec<(String, LaneId, &'static str)> = Vec::new();
+    for (k, (_, name)) in FLAG_ROLES.iter().enumerate() {
+        lanes.push((name.to_string(), ex.flag_lanes[k], color::BLUE));
+    }
+    for (k, code) in STATE_CODES.iter().enumerate() {
+        let col = if *code == 4 {
+            color::PURPLE
+        } else {
+            color::VERMILLION
+        };
+        lanes.push((
+            format!("state {}", state_label(*code)),
+            ex.state_lanes[k],
+            col,
+        ));
+    }
+    lanes.push(("sensor timeout".into(), ex.timeout_lane, color::GREY));
+    lanes.push(("interlock".into(), ex.interlock_lane, color::GREY));
+    lanes.push(("truth: fault active".into(), ex.truth_lane, color::GREEN));
+    let mut c = time_chart(
+        "fig-timeline",
+        "Stage flags, diagnosis states and the ground truth",
+        end_s,
+        "flag / state",
+    );
+    c.lanes = Some(lanes.iter().map(|l| l.0.clone()).collect());
+    for (i, (name, id, col)) in lanes.iter().enumerate() {
+        let spans = env
+            .spans(*id)
+            .into_iter()
+            .map(|(a, b)| (s(a), s(b)))
+            .collect();
+        c.series.push(Series::new(
+            name.clone(),
+            col,
+            Mark::Spans { lane: i, spans },
+        ));
+    }
+    charts.push(with_onsets(c));
+
+    let mut figures = String::with_capacity(512 * 1024);
+    for c in &charts {
+        svg::render(c, &mut figures);
+    }
+
+    // Header.
+    let name = summary
+        .get("scenario")
+        .and_then(Value::as_str)
+        .filter(|s| !s.is_empty())
+        .unwrap_or(&rec.scenario_name);
+    let mut header = String::new();
+    let _ = write!(
+        header,
+        "<h1>tankbench session report: {}</h1><p>{} · mode {} · {:.1} s of session time · {} frames · DBC {} · tankbench {}</p>",
+        esc(name),
+        esc(&mcap.display().to_string()),
+        esc(summary
+            .get("mode")
+            .and_then(Value::as_str)
+            .unwrap_or(&rec.mode)),
+        end_s,
+        frames,
+        esc(&rec.dbc_name),
+        esc(&rec.version)
+    );
+    let mut warnings: Vec<String> = Vec::new();
+    if let Some(t) = truncated {
+        warnings.push(format!("The recording is incomplete: {t}."));
+    }
+    let aside = aside(rec, ex, summary, source);
+    html::page(
+        &format!("tankbench report: {name}"),
+        &header,
+        &warnings,
+        &figures,
+        &aside,
+        "",
+    )
+}
+
+fn fmt_v(v: Option<&Value>, d: usize, unit: &str) -> String {
+    match v {
+        Some(Value::Number(n)) => num(n.as_f64().unwrap_or(f64::NAN), d, unit),
+        Some(Value::String(s)) if !s.is_empty() => s.clone(),
+        Some(Value::Bool(b)) => b.to_string(),
+        _ => "–".into(),
+    }
+}
+
+fn aside(rec: &Recorded, ex: &Extract, summary: &Value, source: &str) -> String {
+    let mut o = String::new();
+    let _ = write!(o, "<p class=\"muted\">Summary {}.</p>", esc(source));
+    let g = |k: &str| summary.get(k);
+    // Verdicts (a list of {name, passed, detail}) when the summary carries them.
+    if let Some(Value::Array(vs)) = g("verdicts") {
+        o.push_str("<h2>Verdicts</h2>");
+        let rows: Vec<Vec<String>> = vs
+            .iter()
+            .map(|v| {
+                let passed = v.get("passed").and_then(Value::as_bool);
+                vec![
+                    esc(&fmt_v(v.get("name"), 3, "")),
+                    match passed {
+                        Some(true) => "<span class=\"pass\">PASS</span>".into(),
+                        Some(false) => "<span class=\"fail\">FAIL</span>".into(),
+                        None => "–".into(),
+                    },
+                    esc(&fmt_v(v.get("detail"), 3, "")),
+                ]
+            })
+            .collect();
+        html::raw_cell_table(
+            &mut o,
+            "verdicts",
+            &["expectation", "verdict", "detail"],
+            &rows,
+        );
+    }
+    // Detections.
+    o.push_str("<h2>Detections</h2>");
+    let det: Vec<Vec<String>> = g("detections")
+        .and_then(Value::as_array)
+        .map(|a| {
+            a.iter()
+                .map(|d| {
+                    vec![
+                        fmt_v(d.get("stage"), 0, ""),
+                        fmt_v(d.get("t_s"), 1, "s"),
+                        fmt_v(d.get("delay_s"), 1, "s"),
+                    ]
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    if det.is_empty() {
+        o.push_str("<p class=\"muted\">No stage flag or state rose at or after a fault onset.</p>");
+    } else {
+        table(
+            &mut o,
+            "detections",
+            &["stage / state", "at", "delay after onset"],
+            &det,
+        );
+    }
+    let fa = g("false_alarms").and_then(Value::as_array);
+    let n_fa = fa.map(Vec::len).unwrap_or(0);
+    let _ = write!(o, "<h2>False alarms ({n_fa})</h2>");
+    if let Some(fa) = fa.filter(|a| !a.is_empty()) {
+        let rows: Vec<Vec<String>> = fa
+            .iter()
+            .take(20)
+            .map(|d| vec![fmt_v(d.get("stage"), 0, ""), fmt_v(d.get("t_s"), 1, "s")])
+            .collect();
+        table(&mut o, "false-alarms", &["stage / state", "at"], &rows);
+        if n_fa > 20 {
+            let _ = write!(o, "<p class=\"muted\">… and {} more.</p>", n_fa - 20);
+        }
+    } else {
+        o.push_str("<p class=\"muted\">None before the first fault onset.</p>");
+    }
+    // Ground truth.
+    if let Some(f) = g("faults")
+        .and_then(Value::as_array)
+        .filter(|a| !a.is_empty())
+    {
+        o.push_str("<h2>Faults (ground truth)</h2>");
+        let rows: Vec<Vec<String>> = f
+            .iter()
+            .map(|x| {
+                vec![
+                    fmt_v(x.get("kind"), 0, ""),
+                    fmt_v(x.get("onset_s"), 1, "s"),
+                    fmt_v(x.get("magnitude"), 5, ""),
+                    fmt_v(x.get("ramp_s"), 1, "s"),
+                ]
+            })
+            .collect();
+        table(
+            &mut o,
+            "faults",
+            &["kind", "onset", "magnitude", "ramp"],
+            &rows,
+        );
+    }
+    // Estimate against the truth.
+    if let Some(e) = g("estimate") {
+        o.push_str("<h2>Estimate at the end against the truth</h2>");
+        let ge = |k: &str| e.get(k);
+        let rows = vec![
+            vec!["state".into(), fmt_v(ge("state"), 0, ""), "".into()],
+            vec![
+                "isolated fault".into(),
+                fmt_v(ge("isolated_fault"), 0, ""),
+                fmt_v(ge("true_fault_kind"), 0, ""),
+            ],
+            vec!["degree".into(), fmt_v(ge("degree"), 0, ""), "".into()],
+            vec![
+                "leak area".into(),
+                fmt_v(ge("leak_area_cm2"), 5, "cm²"),
+                fmt_v(ge("true_leak_area_cm2"), 5, "cm²"),
+            ],
+            vec![
+                "leak flow".into(),
+                format!(
+                    "{} ± {}",
+                    fmt_v(ge("leak_flow_cm3s"), 2, ""),
+                    fmt_v(ge("leak_flow_ci95_cm3s"), 2, "cm³/s")
+                ),
+                fmt_v(ge("true_leak_flow_cm3s"), 2, "cm³/s"),
+            ],
+            vec![
+                "a_hat".into(),
+                fmt_v(ge("a_hat"), 5, ""),
+                format!(
+                    "theta0 {:.5}",
+                    rec.calibration
+                        .rls
+                        .height_theta0
+                        .first()
+                        .copied()
+                        .unwrap_or(f64::NAN)
+                ),
+            ],
+        ];
+        table(&mut o, "estimate", &["", "diagnosis", "truth"], &rows);
+    }
+    // Control.
+    if let Some(c) = g("control") {
+        o.push_str("<h2>Control</h2>");
+        let sp = c.get("setpoint_cm").and_then(Value::as_f64);
+        if sp.is_none_or(|v| !v.is_finite()) {
+            o.push_str("<p class=\"muted\">No setpoint known (the recording has no scenario): no control figures.</p>");
+        } else {
+            let rows = vec![
+                vec!["setpoint".into(), fmt_v(c.get("setpoint_cm"), 2, "cm")],
+                vec![
+                    format!(
+                        "settled (±{} cm for 30 s)",
+                        fmt_v(c.get("settle_band_cm"), 1, "")
+                    ),
+                    match c.get("settled_at_s") {
+                        Some(Value::Null) | None => "never".into(),
+                        v => fmt_v(v, 1, "s"),
+                    },
+                ],
+                vec![
+                    "IAE after settling".into(),
+                    fmt_v(c.get("iae_cm_s"), 1, "cm s"),
+                ],
+                vec![
+                    "max |e| after settling".into(),
+                    fmt_v(c.get("max_abs_error_cm"), 3, "cm"),
+                ],
+                vec![
+                    "mean |e| after settling".into(),
+                    fmt_v(c.get("mean_abs_error_cm"), 3, "cm"),
+                ],
+            ];
+            table(&mut o, "control", &["", ""], &rows);
+        }
+    }
+    if let Some(l) =
+        g("latency").filter(|l| l.get("samples").and_then(Value::as_u64).unwrap_or(0) > 0)
+    {
+        o.push_str("<h2>Loop latency (sensor frame to pump command)</h2>");
+        let rows = vec![vec![
+            fmt_v(l.get("p50_ms"), 3, "ms"),
+            fmt_v(l.get("p99_ms"), 3, "ms"),
+            fmt_v(l.get("max_ms"), 3, "ms"),
+            fmt_v(l.get("samples"), 0, ""),
+        ]];
+        table(&mut o, "latency", &["p50", "p99", "max", "samples"], &rows);
+    }
+    // Signals and what the bus lacks.
+    o.push_str("<h2>Signals</h2>");
+    let rows: Vec<Vec<String>> = Role::ALL
+        .iter()
+        .map(|&r| {
+            let b = ex.roles.get(r);
+            vec![
+                r.name().to_string(),
+                b.map(|b| b.label.clone())
+                    .unwrap_or_else(|| "not bound".into()),
+                ex.seen[r.index()].to_string(),
+            ]
+        })
+        .collect();
+    table(&mut o, "signals", &["role", "signal", "values"], &rows);
+    o.push_str("<h2>Not on the bus</h2><ul class=\"missing\">");
+    for m in MISSING {
+        let _ = write!(o, "<li>{}</li>", esc(m));
+    }
+    for &r in &Role::ALL {
+        match ex.roles.get(r) {
+            None => {
+                let _ = write!(o, "<li>{}: not bound for this rig.</li>", esc(r.name()));
+            }
+            Some(b) if ex.seen[r.index()] == 0 => {
+                let _ = write!(
+                    o,
+                    "<li>{} ({}): no frames in this recording.</li>",
+                    esc(r.name()),
+                    esc(&b.label)
+                );
+            }
+            Some(_) => {}
+        }
+    }
+    o.push_str("</ul>");
+    if !rec.notes.is_empty() {
+        o.push_str("<h2>Notes</h2><ul class=\"missing\">");
+        for n in &rec.notes {
+            let _ = write!(o, "<li>{}</li>", esc(n));
+        }
+        o.push_str("</ul>");
+    }
+    o
+}
+
+/// What the figures would show but the bus does not carry.
+pub const MISSING: [&str; 4] = [
+    "Stage 3 LRT statistic (the diag node's KalmanOutput.lrt_stat): recomputed from ResidualNorm.",
+    "Stage 3 flow-channel residual and alarm (flow_residual_norm, flow_alarm): the isolation's pump/flow-sensor evidence.",
+    "Stage 4 pump gain ratio and its sigma (RlsOutput.pump_gain_ratio, pump_gain_sigma): not plotted.",
+    "Stage 5 leak-area 95 % half-width (EkfOutput.area_ci95_cm2): derived from LeakFlowCi95_cm3s.",
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::lockstep::{FrameSink, Lockstep, Sender};
+    use crate::report::{ReportInput, ReportOptions, write_report};
+    use tankbench_dbc::CanFrame;
+    use tankbench_dbc::msg::{
+        DiagEstimate, DiagStatus, PlantInflow, PlantLevels, PumpCmd, TruthLeak,
+    };
+
+    const LEAK_SCENARIO: &str = r#"
+name = "report-leak"
+duration_s = 700
+seed = 3
+[controller]
+kind = "pi"
+setpoint_cm = 30
+[[fault]]
+kind = "leak"
+at_s = 400
+area_cm2 = 0.02
+"#;
+
+    /// A temporary directory, removed when dropped unless the test failed.
+    struct TmpDir(PathBuf);
+    impl TmpDir {
+        fn new(tag: &str) -> TmpDir {
+            let d =
+                std::env::temp_dir().join(format!("tankbench-report-{tag}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&d);
+            std::fs::create_dir_all(&d).unwrap();
+            TmpDir(d)
+        }
+    }
+    impl std::ops::Deref for TmpDir {
+        type Target = Path;
+        fn deref(&self) -> &Path {
+            &self.0
+        }
+    }
+    impl Drop for TmpDir {
+        fn drop(&mut self) {
+            if !std::thread::panicking() {
+                let _ = std::fs::remove_dir_all(&self.0);
+            }
+        }
+    }
+
+    /// A recorded lockstep session: DIR/session.mcap and DIR/summary.json.
+    fn session_dir(tag: &str) -> TmpDir {
+        let dir = TmpDir::new(tag);
+        let path = dir.join("report-leak.toml");
+        std::fs::write(&path, LEAK_SCENARIO).unwrap();
+        let ls = crate::scenario::Scenario::load(&path).unwrap();
+        crate::session::run_lockstep_session(
+            &ls,
+            crate::session::LockstepOptions {
+                out_dir: &dir,
+                calibration: Calibration::bundled(),
+                progress: false,
+            },
+        )
+        .unwrap();
+        dir
+    }
+
+    fn parse(html: &str) -> roxmltree::Document<'_> {
+        roxmltree::Document::parse_with_options(
+            html,
+            roxmltree::ParsingOptions {
+                allow_dtd: true,
+                ..Default::default()
+            },
+        )
+        .unwrap_or_else(|e| panic!("the report is not well-formed: {e}"))
+    }
+
+    /// Rows of the table of class `class`, as cell texts.
+    fn table_rows(doc: &roxmltree::Document, class: &str) -> Vec<Vec<String>> {
+        doc.descendants()
+            .filter(|n| n.has_tag_name("table") && n.attribute("class") == Some(class))
+            .flat_map(|t| t.descendants().filter(|n| n.has_tag_name("tr")).skip(1))
+            .map(|tr| {
+                tr.children()
+                    .filter(|c| c.is_element())
+                    .map(|c| {
+                        c.descendants()
+                            .filter(|d| d.is_text())
+                            .filter_map(|d| d.text())
+                            .collect::<String>()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn series<'a>(doc: &'a roxmltree::Document, fig: &str) -> Vec<roxmltree::Node<'a, 'a>> {
+        let f = doc
+            .descendants()
+            .find(|n| n.attribute("id") == Some(fig))
+            .unwrap_or_else(|| panic!("no figure {fig}"));
+        f.descendants()
+            .filter(|n| n.attribute("class") == Some("series"))
+            .collect()
+    }
+
+    #[test]
+    fn session_report_is_well_formed_self_contained_and_draws_every_figure() {
+        let dir = session_dir("figures");
+        let w = write_report(&ReportOptions {
+            input: dir.to_path_buf(),
+            out: None,
+            summary: None,
+        })
+        .unwrap();
+        assert_eq!(w.path, dir.join("report.html"));
+        let html = std::fs::read_to_string(&w.path).unwrap();
+        assert!(
+            !html.contains("http://") && !html.contains("https://"),
+            "an external URL"
+        );
+        for tag in [
+            "<script", "<link", "<img", "<iframe", "<object", "@import", "url(http",
+        ] {
+            assert!(!html.contains(tag), "the page contains {tag}");
+        }
+        let doc = parse(&html);
+        for n in doc.descendants() {
+            for a in ["src", "href"] {
+                assert!(n.attribute(a).is_none(), "{a} on <{}>", n.tag_name().name());
+            }
+        }
+        let figs = [
+            "fig-levels",
+            "fig-pump",
+            "fig-residual",
+            "fig-cusum",
+            "fig-rls",
+            "fig-leak",
+            "fig-timeline",
+        ];
+        for fig in figs {
+            let ss = series(&doc, fig);
+            assert!(!ss.is_empty(), "{fig}: no series");
+            for s in &ss {
+                let name = s.attribute("data-name").unwrap();
+                let claimed: usize = s.attribute("data-points").unwrap().parse().unwrap();
+                let drawn: usize = s
+                    .descendants()
+                    .map(|n| match n.tag_name().name() {
+                        "polyline" | "polygon" => n.attribute("points").unwrap().split(' ').count(),
+                        "rect" | "circle" | "line" => 1,
+                        _ => 0,
+                    })
+                    .sum();
+                assert_eq!(claimed, drawn, "{fig}/{name}: data-points vs drawn");
+            }
+            // The data series of each figure have points (the timeline: the slope lane).
+            let first = &ss[0];
+            assert!(
+                first.attribute("data-points").unwrap() != "0" || fig == "fig-timeline",
+                "{fig}: {} drew nothing",
+                first.attribute("data-name").unwrap()
+            );
+        }
+        // The fault onset is marked on every figure, the threshold lines are drawn.
+        for fig in figs {
+            assert!(
+                series(&doc, fig)
+                    .iter()
+                    .any(|s| s.attribute("data-name") == Some("fault onset")),
+                "{fig}: no fault onset"
+            );
+        }
+        assert!(html.contains("LRT threshold −5.33"));
+        assert!(html.contains("threshold h = 25"));
+        let slope = series(&doc, "fig-timeline")
+            .into_iter()
+            .find(|s| s.attribute("data-name") == Some("stage 2 slope"))
+            .unwrap();
+        assert_ne!(
+            slope.attribute("data-points"),
+            Some("0"),
+            "the slope flag never rose"
+        );
+        // Beside the figures: the summary's detections, and no verdicts block without verdicts.
+        let det = table_rows(&doc, "detections");
+        assert!(det.iter().any(|r| r[0] == "leak_detected"), "{det:?}");
+        assert!(!html.contains("Verdicts"));
+    }
+
+    #[test]
+    fn a_bare_recording_gets_the_scorers_summary_and_a_summary_with_verdicts_shows_them() {
+        let dir = session_dir("bare");
+        let out = dir.join("r.html");
+        write_report(&ReportOptions {
+            input: dir.join("session.mcap"),
+            out: Some(out.clone()),
+            summary: None,
+        })
+        .unwrap();
+        let bare = std::fs::read_to_string(&out).unwrap();
+        let from_dir = session_report(
+            &dir.join("session.mcap"),
+            &SummarySource::File(dir.join("summary.json")),
+        )
+        .unwrap()
+        .html;
+        assert!(bare.contains("computed from the recording&#39;s frames"));
+        // The scorer over the recorded frames finds the same detections as the run.
+        let (a, b) = (parse(&bare), parse(&from_dir));
+        assert_eq!(table_rows(&a, "detections"), table_rows(&b, "detections"));
+        assert_eq!(table_rows(&a, "control"), table_rows(&b, "control"));
+        // Verdicts, when the summary carries them.
+        let mut v: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        v["verdicts"] = serde_json::json!([
+            {"name": "leak_detected within 60 s", "passed": true, "detail": "after 19.2 s"},
+            {"name": "no false alarm", "passed": false, "detail": "1 false alarm <cusum>"}
+        ]);
+        let sp = out.with_file_name("with-verdicts.json");
+        std::fs::write(&sp, v.to_string()).unwrap();
+        let html = session_report(&dir.join("session.mcap"), &SummarySource::File(sp))
+            .unwrap()
+            .html;
+        let doc = parse(&html);
+        let rows = table_rows(&doc, "verdicts");
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0][1], "PASS");
+        assert_eq!(rows[1][1], "FAIL");
+        assert_eq!(rows[1][2], "1 false alarm <cusum>");
+    }
+
+    struct StatusSink(Vec<(u64, DiagStatus)>);
+    impl FrameSink for StatusSink {
+        type Error = std::convert::Infallible;
+        fn on_frame(&mut self, t: u64, f: &CanFrame, _: Sender) -> Result<(), Self::Error> {
+            if f.id == DiagStatus::ID
+                && let Ok(s) = DiagStatus::decode(f)
+            {
+                self.0.push((t, s));
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn the_recomputed_lrt_statistic_crosses_the_threshold_where_the_node_raises_kalman_lrt() {
+        let sc = crate::scenario::Scenario::parse(LEAK_SCENARIO, Path::new("leak.toml")).unwrap();
+        let cal = Calibration::bundled();
+        let mut ls = Lockstep::new(&sc, cal.clone()).unwrap();
+        let mut sink = StatusSink(Vec::new());
+        ls.run(&mut sink).unwrap();
+        let mut recon = LrtRecon::new(&cal).unwrap();
+        let thr = recon.threshold();
+        let (mut agree, mut total, mut flagged) = (0, 0, 0);
+        for (t, s) in &sink.0 {
+            let stat = recon.update(s.residual_norm);
+            // From 300 s on the node's window is full (it arms about a minute after the fill).
+            if *t >= 300_000_000_000 {
+                total += 1;
+                flagged += s.kalman_lrt_flag as usize;
+                // The bus rounds the residual to 0.01 sigma: allow that much at the threshold.
+                let ours = stat <= -thr;
+                let near = (stat + thr).abs() < 0.01 * (cal.thresholds.lrt_window as f64).sqrt();
+                if ours == (s.kalman_lrt_flag == 1) || near {
+                    agree += 1;
+                }
+            }
+        }
+        assert!(
+            flagged > 100,
+            "the node's LRT flag rose on {flagged} frames only"
+        );
+        assert!(
+            agree as f64 >= 0.995 * total as f64,
+            "agree on {agree}/{total} frames"
+        );
+    }
+
+    fn frame_stream(hours: f64, mut f: impl FnMut(u64, &CanFrame)) {
+        let n = (hours * 36_000.0) as u64;
+        for k in 0..n {
+            let t = k * 100_000_000;
+            let x = k as f64;
+            let noise = ((x * 12.9898).sin() * 43_758.545).fract();
+            let h1 = 30.0 + 0.05 * noise + if k % 50_000 == 7 { 5.0 } else { 0.0 };
+            f(
+                t,
+                &PlantLevels {
+                    h1_cm: h1,
+                    h2_cm: 15.0 + 0.05 * noise,
+                    level_seq: (k % 256) as u8,
+                    level_status: 0,
+                }
+                .encode(),
+            );
+            f(
+                t,
+                &PlantInflow {
+                    qi_cm3s: 42.9 + 0.3 * noise,
+                    flow_seq: (k % 256) as u8,
+                    flow_status: 0,
+                }
+                .encode(),
+            );
+            f(
+                t,
+                &PumpCmd {
+                    pump_cmd_pct: 43.0 + noise,
+                    ctrl_mode: 3,
+                    ..Default::default()
+                }
+                .encode(),
+            );
+            f(
+                t,
+                &DiagStatus {
+                    diag_state: if k > n / 2 { 3 } else { 0 },
+                    slope_flag: (k > n / 2) as u8,
+                    // A flag that flaps every few samples: its lane must stay bounded.
+                    kalman_lrt_flag: (k > n / 2 && k % 3 == 0) as u8,
+                    residual_norm: 2.0 * noise - 1.0,
+                    cusum_stat: if k > n / 2 { 30.0 } else { 0.0 },
+                    ..Default::default()
+                }
+                .encode(),
+            );
+            if k % 10 == 0 {
+                f(
+                    t,
+                    &DiagEstimate {
+                        leak_area_cm2: 0.01,
+                        leak_flow_cm3s: 2.4,
+                        leak_flow_ci95_cm3s: 0.06,
+                        a_hat: 0.99,
+                    }
+                    .encode(),
+                );
+                f(
+                    t,
+                    &TruthLeak {
+                        true_leak_area_cm2: 0.01,
+                        true_fault_kind: 1,
+                        true_fault_active: (k > n / 2) as u8,
+                        ..Default::default()
+                    }
+                    .encode(),
+                );
+            }
+        }
+    }
+
+    fn synthetic_report(hours: f64) -> String {
+        let sc = crate::perf::perf_scenario(hours);
+        let rec = Recorded {
+            lockstep: true,
+            mode: "lockstep".into(),
+            version: String::new(),
+            scenario_name: sc.name.clone(),
+            scenario: Some(sc),
+            calibration: Calibration::bundled(),
+            speed: 1.0,
+            dbc_name: "tank.dbc".into(),
+            notes: vec![],
+        };
+        let env = Envelopes::new(100_000_000, MAX_BUCKETS);
+        let mut ex = Extract::new(RoleMap::bundled(), env, &rec.calibration, true).unwrap();
+        let mut frames = 0;
+        frame_stream(hours, |t, f| {
+            frames += 1;
+            ex.frame(t, f);
+        });
+        assert!(ex.env.buckets_in_use() <= MAX_BUCKETS);
+        render(
+            Path::new("synthetic.mcap"),
+            &rec,
+            &ex,
+            &serde_json::json!({}),
+            "test",
+            frames,
+            None,
+        )
+    }
+
+    #[test]
+    fn the_report_of_a_ten_hour_session_is_as_small_as_that_of_one_hour() {
+        let one = synthetic_report(1.0);
+        let ten = synthetic_report(10.0);
+        parse(&ten);
+        assert!(ten.len() < 1_500_000, "10 h: {} bytes", ten.len());
+        assert!(
+            (ten.len() as f64) < 1.25 * one.len() as f64,
+            "10 h: {} bytes against {} for 1 h",
+            ten.len(),
+            one.len()
+        );
+        // The one-sample level spikes (every 50,000 samples) survive the decimation.
+        let doc = parse(&ten);
+        let h1 = series(&doc, "fig-levels")
+            .into_iter()
+            .find(|s| s.attribute("data-name") == Some("H1"))
+            .unwrap();
+        let n: usize = h1.attribute("data-points").unwrap().parse().unwrap();
+        assert!(n <= 2 * MAX_BUCKETS, "{n} points");
+        let levels = doc
+            .descendants()
+            .find(|n| n.attribute("id") == Some("fig-levels"))
+            .unwrap();
+        let ys: Vec<f64> = h1
+            .descendants()
+            .filter_map(|p| p.attribute("points"))
+            .flat_map(|p| {
+                p.split(' ')
+                    .map(|xy| xy.split(',').nth(1).unwrap().parse::<f64>().unwrap())
+            })
+            .collect();
+        let top = ys.iter().copied().fold(f64::INFINITY, f64::min);
+        let typical = ys[ys.len() / 2];
+        assert!(
+            typical - top > 30.0,
+            "the 5 cm spikes are lost: top {top}, typical {typical}"
+        );
+        assert!(
+            levels.descendants().any(|n| n.text() == Some("10:00:00")),
+            "no 10 h tick"
+        );
+    }
+
+    #[test]
+    fn a_truncated_recording_is_reported_up_to_the_cut_with_a_warning() {
+        let dir = session_dir("cut");
+        let bytes = std::fs::read(dir.join("session.mcap")).unwrap();
+        let cut = dir.join("cut.mcap");
+        std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+        let r = session_report(&cut, &SummarySource::Frames).unwrap();
+        assert!(r.truncated.is_some());
+        assert!(r.frames > 1000);
+        assert!(r.html.contains("The recording is incomplete"));
+        parse(&r.html);
+    }
+
+    #[test]
+    fn bad_inputs_are_input_errors_that_name_the_file() {
+        let d = TmpDir::new("bad");
+        let session = session_dir("bad-session");
+        let check = |e: ReportError, what: &str| {
+            assert!(e.is_input(), "{e} is not an input error");
+            assert!(e.to_string().contains(what), "{e} does not name {what}");
+        };
+        let missing = d.join("missing.mcap");
+        check(ReportInput::of(&missing).unwrap_err(), "missing.mcap");
+        check(
+            ReportInput::of(&d).unwrap_err(),
+            "neither a session directory",
+        );
+        let txt = d.join("notes.mcap");
+        std::fs::write(&txt, "hello").unwrap();
+        check(
+            session_report(&txt, &SummarySource::Frames).unwrap_err(),
+            "notes.mcap",
+        );
+        let bad = d.join("summary.json");
+        std::fs::write(&bad, "{ not json").unwrap();
+        check(
+            session_report(
+                &session.join("session.mcap"),
+                &SummarySource::File(bad.clone()),
+            )
+            .unwrap_err(),
+            "summary.json",
+        );
+        // No half-written report on failure.
+        let out = d.join("r.html");
+        let e = write_report(&ReportOptions {
+            input: session.to_path_buf(),
+            out: Some(out.clone()),
+            summary: Some(bad),
+        })
+        .unwrap_err();
+        assert!(e.is_input());
+        assert!(!out.exists());
+    }
+}
