@@ -23,8 +23,9 @@
 //!
 //! ## Outputs
 //! `OUT/campaign.md` (settings, targets, one table per metric family, confusion table),
-//! `OUT/campaign.csv` (one row per run) and `OUT/runs.jsonl` (each run's full summary), each
-//! written atomically (temp file + rename).
+//! `OUT/campaign.csv` (one row per run), `OUT/runs.jsonl` (each run's full summary) and
+//! `OUT/campaign.html` (the figures, from the csv and jsonl: [`crate::report::campaign`]),
+//! each written atomically (temp file + rename).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -504,6 +505,7 @@ pub fn run_campaign_with(
     write_atomic(&opts.out_dir.join("campaign.csv"), csv.as_bytes())?;
     write_atomic(&opts.out_dir.join("runs.jsonl"), jsonl.as_bytes())?;
     write_atomic(&opts.out_dir.join("campaign.md"), markdown.as_bytes())?;
+    crate::report::campaign::write_campaign_html(&opts.out_dir, &csv, &jsonl)?;
     Ok(CampaignReport {
         runs,
         markdown,
