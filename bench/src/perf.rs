@@ -5,7 +5,9 @@
 //!   scoring, and full MCAP recording (raw + decoded channels, zstd chunks) to a file;
 //! - `record-bg`: the same with the zstd chunk compression on a second thread (same bytes);
 //! - `no-record`: the same without the recorder;
-//! - `plant-controller`: the plant model and a PI controller alone, no CAN, no diagnosis.
+//! - `plant-controller`: the plant model and a PI controller alone, no CAN, no diagnosis;
+//! - `report`: `bench report` of the recorded session (recorded first, untimed), run as a
+//!   child process: process start to the HTML file written, and the child's peak memory.
 //!
 //! Peak memory is the process's maximum resident set size (getrusage), measured for each
 //! case in a fresh child process (`bench perf --case NAME`), so the cases don't mask each
@@ -26,7 +28,13 @@ use crate::scenario::Scenario;
 use crate::session::RecordAndScore;
 
 /// The perf cases.
-pub const CASES: [&str; 4] = ["record", "record-bg", "no-record", "plant-controller"];
+pub const CASES: [&str; 5] = [
+    "record",
+    "record-bg",
+    "no-record",
+    "plant-controller",
+    "report",
+];
 
 /// One measured case.
 #[derive(Clone, Debug, Serialize)]
@@ -40,6 +48,9 @@ pub struct PerfResult {
     pub frames: u64,
     pub peak_rss_mb: f64,
     pub mcap_bytes: u64,
+    /// `report`: size of the HTML report, bytes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub report_bytes: Option<u64>,
 }
 
 /// The scenario of the benchmark: PID (the most expensive controller), a leak at half time.
@@ -90,9 +101,84 @@ pub fn process_cpu_s() -> f64 {
     }
 }
 
+/// The children's resource usage: (peak RSS of the largest child, MB; CPU time of all the
+/// children waited for, s).
+fn children_usage() -> (f64, f64) {
+    // SAFETY: getrusage only writes into the struct we pass.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) } != 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    (
+        ru.ru_maxrss as f64 / 1024.0,
+        tv(ru.ru_utime) + tv(ru.ru_stime),
+    )
+}
+
+/// `report`: record the session (untimed), then time `bench report` on it as a child
+/// process, best of `repeat`.
+fn report_case(s: &Scenario, repeat: usize, tmp: &Path) -> anyhow::Result<PerfResult> {
+    use anyhow::Context;
+    let path = tmp.join("perf-report.mcap");
+    let mut ls = Lockstep::new(s, Calibration::bundled())?;
+    let mut rec = SessionRecorder::create(
+        &path,
+        RecorderOptions::new(RecordingMode::Lockstep, "lockstep"),
+    )?;
+    let mut scorer = crate::session::scorer_for(s, "lockstep");
+    ls.run(&mut RecordAndScore {
+        recorder: Some(&mut rec),
+        scorer: &mut scorer,
+    })?;
+    let stats = rec.finish()?;
+    let html = tmp.join("perf-report.html");
+    let exe = std::env::current_exe()?;
+    let (mut best, mut best_cpu) = (f64::INFINITY, f64::NAN);
+    for _ in 0..repeat.max(1) {
+        let (_, c0) = children_usage();
+        let t0 = Instant::now();
+        let out = std::process::Command::new(&exe)
+            .arg("report")
+            .arg(&path)
+            .arg("--out")
+            .arg(&html)
+            .output()
+            .context("running bench report")?;
+        let wall = t0.elapsed().as_secs_f64();
+        if !out.status.success() {
+            anyhow::bail!(
+                "bench report failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        if wall < best {
+            best = wall;
+            best_cpu = children_usage().1 - c0;
+        }
+    }
+    let report_bytes = std::fs::metadata(&html).map(|m| m.len()).ok();
+    let _ = std::fs::remove_file(&path);
+    let _ = std::fs::remove_file(&html);
+    Ok(PerfResult {
+        case: "report".into(),
+        simulated_s: s.duration_s,
+        best_wall_s: best,
+        cpu_s: best_cpu,
+        realtime_factor: s.duration_s / best,
+        frames: stats.raw_frames,
+        peak_rss_mb: children_usage().0,
+        mcap_bytes: stats.file_bytes,
+        report_bytes,
+    })
+}
+
 /// Run one case `repeat` times in this process; `tmp` holds the recording.
 pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Result<PerfResult> {
     let s = perf_scenario(hours);
+    if case == "report" {
+        return report_case(&s, repeat, tmp);
+    }
     let cal = Calibration::bundled();
     let mut best = f64::INFINITY;
     let mut best_cpu = f64::NAN;
@@ -172,5 +258,6 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
         frames,
         peak_rss_mb: peak_rss_mb(),
         mcap_bytes,
+        report_bytes: None,
     })
 }
