@@ -1,6 +1,9 @@
 //! Helpers shared by the end-to-end tests: the workspace binaries (built once per test
 //! process, never stale), a temporary directory per test, commands with a timeout, MCAP files
-//! read with the `mcap` crate, frames decoded with `tankbench_dbc`, and the vcan gate.
+//! read with the `mcap` crate, frames decoded with `tankbench_dbc`, and the vcan gate;
+//! [`browser`]: headless Chromium over the DevTools protocol, for the report tests.
+
+pub mod browser;
 
 use std::collections::BTreeMap;
 use std::io::Read;
