@@ -72,6 +72,28 @@ fn bench_report_writes_one_self_contained_page_for_a_session_directory_and_for_i
     let bare = std::fs::read_to_string(&out).unwrap();
     assert_self_contained(&bare);
     assert!(bare.contains("computed from the recording"));
+    // A replay's summary beside the recorded figures.
+    let replay = tmp.join("replay.json");
+    run_timeout(
+        command("bench")
+            .arg("replay")
+            .arg(dir.join("session.mcap"))
+            .arg("--out")
+            .arg(&replay),
+        T,
+    )
+    .assert_success("bench replay");
+    let out = tmp.join("replayed.html");
+    let o = report(&[
+        dir.to_str().unwrap(),
+        "--summary",
+        replay.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    o.assert_success("bench report --summary");
+    let replayed = std::fs::read_to_string(&out).unwrap();
+    assert!(replayed.contains("replay.json") && replayed.contains("mode replay-lockstep"));
     // The default name beside a recording.
     let o = report(&[dir.join("session.mcap").to_str().unwrap()]);
     o.assert_success("bench report FILE.mcap");

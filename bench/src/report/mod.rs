@@ -178,7 +178,7 @@ pub fn write_report(opts: &ReportOptions) -> Result<Written, ReportError> {
                 Some(p) => session::SummarySource::File(p),
                 None => session::SummarySource::Frames,
             };
-            let r = session::session_report(mcap, &src)?;
+            let r = session::session_report(mcap, &src, None)?;
             (r.html, "session", r.frames, r.truncated)
         }
     };

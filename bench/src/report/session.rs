@@ -48,6 +48,8 @@ struct Recorded {
     calibration: Calibration,
     speed: f64,
     dbc_name: String,
+    /// The attached DBC's name when it is not the bundled tank.dbc.
+    foreign_dbc: Option<String>,
     notes: Vec<String>,
 }
 
@@ -110,14 +112,9 @@ fn recorded(reader: &SessionReader, path: &Path) -> Recorded {
     let dbc_name = dbc
         .map(|a| a.name.clone())
         .unwrap_or_else(|| "(none attached)".into());
-    if let Some(a) = dbc
-        && a.data != tankbench_dbc::TANK_DBC.as_bytes()
-    {
-        notes.push(format!(
-            "The recording attaches its own DBC ({}); no role bindings are recorded with it, so the figures read the signals of the bundled tank.dbc.",
-            a.name
-        ));
-    }
+    let foreign_dbc = dbc
+        .filter(|a| a.data != tankbench_dbc::TANK_DBC.as_bytes())
+        .map(|a| a.name.clone());
     Recorded {
         lockstep: mode == "lockstep",
         scenario_name: sc
@@ -135,6 +132,7 @@ fn recorded(reader: &SessionReader, path: &Path) -> Recorded {
         calibration,
         speed,
         dbc_name,
+        foreign_dbc,
         notes,
     }
 }
@@ -374,20 +372,32 @@ pub fn read_summary_file(path: &Path) -> Result<Value, ReportError> {
 }
 
 /// Build the report of the recording `mcap`; beside the figures the summary of `summary`.
+///
+/// `roles` binds the recording's signals to the figures; `None`: the bundled tank.dbc with the
+/// diag node's default bindings. (A rig profile recorded in the metadata resolves its own
+/// map with [`RoleMap::resolve`] from the rig's DBC and bindings.)
 pub fn session_report(
     mcap: &Path,
     summary_source: &SummarySource,
+    roles: Option<RoleMap>,
 ) -> Result<SessionReport, ReportError> {
     let summary_file = match summary_source {
         SummarySource::File(p) => Some(read_summary_file(p)?),
         SummarySource::Frames => None,
     };
     let reader = read_session(mcap).map_err(ReportError::Record)?;
-    let rec = recorded(&reader, mcap);
-    // The roles of the recording's signals: the bundled tank.dbc with the diag node's default
-    // bindings. (A rig profile recorded in the metadata binds its own here, through
-    // RoleMap::resolve with the rig's DBC and bindings.)
-    let roles = RoleMap::bundled();
+    let mut rec = recorded(&reader, mcap);
+    let roles = match roles {
+        Some(r) => r,
+        None => {
+            if let Some(a) = &rec.foreign_dbc {
+                rec.notes.push(format!(
+                    "The recording attaches its own DBC ({a}); no role bindings are recorded with it, so the figures read the signals of the bundled tank.dbc."
+                ));
+            }
+            RoleMap::bundled()
+        }
+    };
     let speed = if rec.lockstep { 1.0 } else { rec.speed };
     let mut tb = TimeBase {
         t0_ns: rec.lockstep.then_some(0),
@@ -1266,6 +1276,7 @@ area_cm2 = 0.02
         let from_dir = session_report(
             &dir.join("session.mcap"),
             &SummarySource::File(dir.join("summary.json")),
+            None,
         )
         .unwrap()
         .html;
@@ -1284,7 +1295,7 @@ area_cm2 = 0.02
         ]);
         let sp = out.with_file_name("with-verdicts.json");
         std::fs::write(&sp, v.to_string()).unwrap();
-        let html = session_report(&dir.join("session.mcap"), &SummarySource::File(sp))
+        let html = session_report(&dir.join("session.mcap"), &SummarySource::File(sp), None)
             .unwrap()
             .html;
         let doc = parse(&html);
@@ -1426,6 +1437,7 @@ area_cm2 = 0.02
             calibration: Calibration::bundled(),
             speed: 1.0,
             dbc_name: "tank.dbc".into(),
+            foreign_dbc: None,
             notes: vec![],
         };
         let env = Envelopes::new(100_000_000, MAX_BUCKETS);
@@ -1497,7 +1509,7 @@ area_cm2 = 0.02
         let bytes = std::fs::read(dir.join("session.mcap")).unwrap();
         let cut = dir.join("cut.mcap");
         std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
-        let r = session_report(&cut, &SummarySource::Frames).unwrap();
+        let r = session_report(&cut, &SummarySource::Frames, None).unwrap();
         assert!(r.truncated.is_some());
         assert!(r.frames > 1000);
         assert!(r.html.contains("The recording is incomplete"));
@@ -1521,7 +1533,7 @@ area_cm2 = 0.02
         let txt = d.join("notes.mcap");
         std::fs::write(&txt, "hello").unwrap();
         check(
-            session_report(&txt, &SummarySource::Frames).unwrap_err(),
+            session_report(&txt, &SummarySource::Frames, None).unwrap_err(),
             "notes.mcap",
         );
         let bad = d.join("summary.json");
@@ -1530,6 +1542,7 @@ area_cm2 = 0.02
             session_report(
                 &session.join("session.mcap"),
                 &SummarySource::File(bad.clone()),
+                None,
             )
             .unwrap_err(),
             "summary.json",
@@ -1544,5 +1557,167 @@ area_cm2 = 0.02
         .unwrap_err();
         assert!(e.is_input());
         assert!(!out.exists());
+    }
+    /// A rig with its own DBC: levels in mm on extended IDs, flow in l/min, no H2.
+    const RIG_DBC: &str = "VERSION \"\"\nNS_ :\nBS_:\nBU_: Rig Ctrl\n\
+BO_ 2147488000 TankLevel: 2 Rig\n SG_ Level1_mm : 0|16@1+ (0.1,0) [0|6553.5] \"mm\" Ctrl\n\
+BO_ 1281 FlowMeter: 2 Rig\n SG_ Flow_lpm : 0|16@1+ (0.001,0) [0|65.535] \"l/min\" Ctrl\n\
+BO_ 1536 PumpDrive: 2 Ctrl\n SG_ Speed_pct : 0|16@1+ (0.01,0) [0|100] \"%\" Rig\n";
+
+    #[test]
+    fn a_rig_recording_with_its_own_dbc_is_plotted_through_the_role_bindings() {
+        use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+        use diag_node::config::{Bindings, SignalRef};
+        use tankbench_dbc::generic::Database;
+        let dir = TmpDir::new("rig");
+        let db = Database::parse(RIG_DBC, "rig.dbc").unwrap();
+        let mut opts = RecorderOptions::new(RecordingMode::SocketCan, "can0");
+        opts.dbc_name = "rig.dbc".into();
+        opts.dbc_text = RIG_DBC.into();
+        let path = dir.join("rig.mcap");
+        let mut rec = SessionRecorder::create(&path, opts).unwrap();
+        let msg = |n: &str| db.message_by_name(n).unwrap();
+        let t0 = 1_700_000_000_000_000_000u64; // kernel (epoch) timestamps
+        for k in 0..3000u64 {
+            let t = t0 + k * 100_000_000;
+            let level_mm = 250.0 + 50.0 * (k as f64 / 3000.0); // 25 cm rising to 30 cm
+            rec.record(t, &msg("TankLevel").encode(&[level_mm]))
+                .unwrap();
+            rec.record(t, &msg("FlowMeter").encode(&[2.4])).unwrap(); // 40 cm^3/s
+            rec.record(t, &msg("PumpDrive").encode(&[41.0])).unwrap();
+            // The diag node publishes its status with the tank.dbc codecs.
+            rec.record(
+                t,
+                &DiagStatus {
+                    residual_norm: 0.5,
+                    ..Default::default()
+                }
+                .encode(),
+            )
+            .unwrap();
+        }
+        rec.finish().unwrap();
+        let bindings = Bindings {
+            h1_cm: SignalRef {
+                scale: 0.1,
+                ..SignalRef::new("TankLevel", "Level1_mm")
+            },
+            h2_cm: None,
+            qi_cm3s: Some(SignalRef {
+                scale: 1000.0 / 60.0,
+                ..SignalRef::new("FlowMeter", "Flow_lpm")
+            }),
+            pump_cmd_pct: SignalRef::new("PumpDrive", "Speed_pct"),
+            ctrl_mode: None,
+            interlock: None,
+            sensor_timeout: None,
+            cmd_seq: None,
+        };
+        let roles = RoleMap::resolve(&db, &bindings).unwrap();
+        let r = session_report(&path, &SummarySource::Frames, Some(roles)).unwrap();
+        let doc = parse(&r.html);
+        let pts = |fig: &str, name: &str| -> usize {
+            series(&doc, fig)
+                .into_iter()
+                .find(|s| s.attribute("data-name") == Some(name))
+                .map(|s| s.attribute("data-points").unwrap().parse().unwrap())
+                .unwrap_or(0)
+        };
+        assert!(pts("fig-levels", "H1") > 100);
+        assert!(pts("fig-pump", "Qi") > 0 && pts("fig-pump", "pump command") > 0);
+        assert!(pts("fig-residual", "residual e/σ (ResidualNorm)") > 0);
+        // H1 in cm: the y axis of the levels spans 25-30 cm.
+        let levels = doc
+            .descendants()
+            .find(|n| n.attribute("id") == Some("fig-levels"))
+            .unwrap();
+        let ticks: Vec<&str> = levels
+            .descendants()
+            .filter(|n| n.has_tag_name("g") && n.attribute("class") == Some("axis y"))
+            .flat_map(|a| a.descendants().filter_map(|t| t.text()))
+            .collect();
+        assert!(ticks.contains(&"26") && ticks.contains(&"30"), "{ticks:?}");
+        // Kernel (epoch) timestamps become session time from the first frame: 0 to 299.9 s.
+        assert!(r.html.contains(">270<") && r.html.contains("session time (s)"));
+        let rows = table_rows(&doc, "signals");
+        assert!(
+            rows.iter()
+                .any(|r| r[0] == "h1_cm" && r[1] == "TankLevel.Level1_mm" && r[2] == "3000"),
+            "{rows:?}"
+        );
+        assert!(
+            rows.iter().any(|r| r[0] == "h2_cm" && r[1] == "not bound"),
+            "{rows:?}"
+        );
+        assert!(r.html.contains("h2_cm: not bound for this rig."));
+        // Without the bindings the report says why the sensor figures are empty.
+        let r = session_report(&path, &SummarySource::Frames, None).unwrap();
+        assert!(r.html.contains("attaches its own DBC (rig.dbc)"));
+        assert!(
+            r.html
+                .contains("h1_cm (PlantLevels.H1_cm): no frames in this recording.")
+        );
+    }
+    #[test]
+    fn a_socketcan_recording_at_speed_five_is_drawn_in_session_time() {
+        use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+        let dir = TmpDir::new("speed");
+        let sc_path = dir.join("fast.toml");
+        std::fs::write(
+            &sc_path,
+            "name = \"fast\"\nduration_s = 60\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[[fault]]\nkind = \"leak\"\nat_s = 40\narea_cm2 = 0.01\n",
+        )
+        .unwrap();
+        let ls = crate::scenario::Scenario::load(&sc_path).unwrap();
+        let mut opts = RecorderOptions::new(RecordingMode::SocketCan, "vcan0");
+        opts.metadata = crate::session::session_metadata(&ls, &Calibration::bundled(), Some(5.0));
+        let path = dir.join("session.mcap");
+        let mut rec = SessionRecorder::create(&path, opts).unwrap();
+        let t0 = 1_700_000_000_000_000_000u64;
+        // 100 ms of bench time are 20 ms of kernel time at --speed 5: 600 samples in 12 s.
+        for k in 0..600u64 {
+            let f = PlantLevels {
+                h1_cm: 30.0,
+                h2_cm: 15.0,
+                level_seq: (k % 256) as u8,
+                level_status: 0,
+            };
+            rec.record(t0 + k * 20_000_000, &f.encode()).unwrap();
+        }
+        rec.finish().unwrap();
+        let r = session_report(&path, &SummarySource::Frames, None).unwrap();
+        assert!(
+            r.html.contains("60.0 s of session time"),
+            "not in bench time"
+        );
+        let doc = parse(&r.html);
+        let onset = series(&doc, "fig-levels")
+            .into_iter()
+            .find(|s| s.attribute("data-name") == Some("fault onset"))
+            .unwrap();
+        let line = onset
+            .descendants()
+            .find(|n| n.has_tag_name("line"))
+            .unwrap();
+        let x: f64 = line.attribute("x1").unwrap().parse().unwrap();
+        let want = svg::LEFT + (svg::WIDTH - svg::LEFT - svg::RIGHT) * 40.0 / 60.0;
+        assert!((x - want).abs() < 0.2, "onset at x = {x}, want {want}");
+        let h1 = series(&doc, "fig-levels")
+            .into_iter()
+            .find(|s| s.attribute("data-name") == Some("H1"))
+            .unwrap();
+        let last_x: f64 = h1
+            .descendants()
+            .filter_map(|p| p.attribute("points"))
+            .flat_map(|p| {
+                p.split(' ')
+                    .map(|xy| xy.split(',').next().unwrap().parse::<f64>().unwrap())
+            })
+            .fold(0.0, f64::max);
+        let end = svg::LEFT + (svg::WIDTH - svg::LEFT - svg::RIGHT) * 59.9 / 60.0;
+        assert!(
+            (last_x - end).abs() < 0.2,
+            "last sample at x = {last_x}, want {end}"
+        );
     }
 }
