@@ -708,11 +708,8 @@ fn render(
                     .collect()
             })
             .collect();
-        c.series.push(Series::new(
-            "95 % band",
-            color::SKY,
-            Mark::Area { polygons },
-        ));
+        c.series
+            .push(Series::new("95 % band", color::SKY, Mark::Area { polygons }).clipped());
     }
     if let Some(id) = sid(Role::LeakAreaCm2) {
         c.series.push(Series::new(
@@ -731,7 +728,7 @@ fn render(
         ));
     }
     c.notes.push(
-        "The band is the leak flow's 95 % half-width (LeakFlowCi95_cm3s) over sqrt(2 g H1) (eq. 2) at the measured H1: the area's own half-width is not on the bus, and this conversion leaves out the level's uncertainty.".into(),
+        "The band is the leak flow's 95 % half-width (LeakFlowCi95_cm3s) over sqrt(2 g H1) (eq. 2) at the measured H1: the area's own half-width is not on the bus, and this conversion leaves out the level's uncertainty. The y axis fits the estimate and the truth; the band (wide while the filter forgets its initial covariance) is clipped to it.".into(),
     );
     charts.push(with_onsets(c));
 

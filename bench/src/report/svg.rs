@@ -117,6 +117,8 @@ pub struct Series {
     pub color: &'static str,
     pub side: Side,
     pub mark: Mark,
+    /// The y range covers this series (false: it is clipped to the others' range).
+    pub fit: bool,
 }
 
 impl Series {
@@ -127,7 +129,14 @@ impl Series {
             color,
             side: Side::Left,
             mark,
+            fit: true,
         }
+    }
+
+    /// The y range ignores this series: it is clipped to the plotting area.
+    pub fn clipped(mut self) -> Self {
+        self.fit = false;
+        self
     }
 
     /// The same series on the right axis.
@@ -388,7 +397,7 @@ pub fn render(chart: &Chart, out: &mut String) {
         chart
             .series
             .iter()
-            .filter(move |s| s.side == side)
+            .filter(move |s| s.side == side && s.fit)
             .flat_map(|s| s.y_values())
     };
     let mut y_left = YMap::from_values(side_values(Side::Left), chart.y_range);
