@@ -349,7 +349,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 summary,
             })?;
             if let Some(t) = &w.truncated {
-                eprintln!("warning: {t}");
+                eprintln!("warning: {t}; the report shows the frames before the cut");
             }
             println!(
                 "{}: {} report, {} {}, {} bytes",

@@ -422,16 +422,23 @@ pub fn session_report(
         &rec.calibration,
         lrt_on,
     )?;
-    let mut scorer = match (&summary_file, &rec.scenario) {
-        (Some(_), _) => None,
-        (None, Some(sc)) => Some(crate::session::scorer_for(sc, &rec.mode).with_speed(speed)),
-        (None, None) => Some(Scorer::new(
+    // Beside the figures: the summary file, or the scorer's summary over the same frames.
+    enum Beside {
+        File(Value),
+        Scorer(Box<Scorer>),
+    }
+    let mut beside = match (summary_file, &rec.scenario) {
+        (Some(v), _) => Beside::File(v),
+        (None, Some(sc)) => Beside::Scorer(Box::new(
+            crate::session::scorer_for(sc, &rec.mode).with_speed(speed),
+        )),
+        (None, None) => Beside::Scorer(Box::new(Scorer::new(
             &rec.scenario_name,
             &rec.mode,
             vec![],
             f64::NAN,
             false,
-        )),
+        ))),
     };
     let mut frames = 0u64;
     let mut truncated = None;
@@ -440,15 +447,13 @@ pub fn session_report(
             Ok(tf) => {
                 frames += 1;
                 let t = tb.session_ns(tf.t_ns);
-                if let Some(sc) = scorer.as_mut() {
+                if let Beside::Scorer(sc) = &mut beside {
                     sc.observe(t, &tf.frame);
                 }
                 ex.frame(t, &tf.frame);
             }
-            Err(e @ RecordError::Truncated { .. }) => {
-                tracing::warn!("{e}; the report shows the frames before it");
-                truncated = Some(e.to_string());
-            }
+            // The caller says so (SessionReport::truncated); the page shows a warning.
+            Err(e @ RecordError::Truncated { .. }) => truncated = Some(e.to_string()),
             Err(e) => return Err(ReportError::Record(e)),
         }
     }
@@ -458,20 +463,16 @@ pub fn session_report(
             mcap.display()
         )));
     }
-    let end_ns = ex.env.end_ns();
-    let summary = match summary_file {
-        Some(v) => v,
-        None => {
+    let summary = match beside {
+        Beside::File(v) => v,
+        Beside::Scorer(sc) => {
             let dur = rec
                 .scenario
                 .as_ref()
                 .map(|s| s.duration_s)
-                .unwrap_or(s(end_ns));
-            let sc = scorer
-                .as_ref()
-                .expect("a scorer when there is no summary file");
-            serde_json::to_value(sc.finish(dur))
-                .map_err(|e| ReportError::Input(format!("summary: {e}")))?
+                .unwrap_or(s(ex.env.end_ns()));
+            // A Summary always serialises (non-finite numbers become null).
+            serde_json::to_value(sc.finish(dur)).unwrap_or(Value::Null)
         }
     };
     let source = match summary_source {
