@@ -8,6 +8,7 @@
 //! - [`recording`]: the MCAP writer and reader.
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
 //! - [`live`]: SocketCAN sessions (the nodes as processes) and `bench record`.
+//! - [`report`]: the HTML reports of a session and of a campaign.
 //! - [`calibrate`], [`replay`], [`candump`], [`campaign`], [`perf`]: the other commands.
 
 pub mod calibrate;
@@ -19,6 +20,7 @@ pub mod perf;
 pub mod recorded;
 pub mod recording;
 pub mod replay;
+pub mod report;
 pub mod score;
 pub mod session;
 #[cfg(any(test, feature = "test-support"))]
