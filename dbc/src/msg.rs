@@ -413,7 +413,7 @@ mod tests {
             e.contains("\"leaky\"") && e.contains("DiagState") && e.contains("leak_detected"),
             "{e}"
         );
-        assert_eq!(DiagState::ALL.len(), 5);
+        assert_eq!(DiagState::ALL.len(), 6);
         for (i, v) in DiagState::ALL.iter().enumerate() {
             assert_eq!(usize::from(v.raw()), i);
             assert_eq!(DiagState::from_label(v.label()), Some(*v));
@@ -514,6 +514,17 @@ mod tests {
                 NodeState::LABELS.to_vec()
             }
             ("TruthLeak", "TrueFaultActive") => TrueFaultActive::LABELS.to_vec(),
+            ("DiagTrust", "RigCheck") => RigCheck::LABELS.to_vec(),
+            ("DiagTrust", "RigReason") => RigReason::LABELS.to_vec(),
+            (
+                "DiagTrust",
+                "RigPeriodMismatch" | "RigConfigMismatch" | "RigModelMismatch" | "RigLevelNoise"
+                | "RigFlowNoise" | "RigOutOfRange",
+            ) => RigFlag::LABELS.to_vec(),
+            (
+                "DiagTrust",
+                "FaultTankLeak" | "FaultPump" | "FaultLevelSensor" | "FaultFlowSensor",
+            ) => FaultFlag::LABELS.to_vec(),
             _ => return None,
         })
     }
@@ -528,7 +539,7 @@ mod tests {
         assert_eq!(DiagEstimate::CYCLE_TIME_MS, 1000);
         assert_eq!(BenchFaultCmd::CYCLE_TIME_MS, 0);
         assert_eq!(PlantHeartbeat::DLC, 1);
-        assert_eq!(MESSAGES.len(), 11);
+        assert_eq!(MESSAGES.len(), 12);
         for m in MESSAGES {
             assert_eq!(meta_by_id(m.id, m.extended).map(|x| x.name), Some(m.name));
         }

@@ -437,13 +437,15 @@ pub enum DiagState {
     LeakIsolatedSized = 3,
     /// `other_fault` (raw 4).
     OtherFault = 4,
+    /// `rig_mismatch` (raw 5).
+    RigMismatch = 5,
 }
 
 impl DiagState {
     /// Every value, in DBC order.
-    pub const ALL: [DiagState; 5] = [DiagState::Normal, DiagState::PossibleLeak, DiagState::LeakDetected, DiagState::LeakIsolatedSized, DiagState::OtherFault];
+    pub const ALL: [DiagState; 6] = [DiagState::Normal, DiagState::PossibleLeak, DiagState::LeakDetected, DiagState::LeakIsolatedSized, DiagState::OtherFault, DiagState::RigMismatch];
     /// Every label, in DBC order.
-    pub const LABELS: [&'static str; 5] = ["normal", "possible_leak", "leak_detected", "leak_isolated_sized", "other_fault"];
+    pub const LABELS: [&'static str; 6] = ["normal", "possible_leak", "leak_detected", "leak_isolated_sized", "other_fault", "rig_mismatch"];
 
     /// The value with this raw code; `None` for a code outside the table.
     #[inline]
@@ -454,6 +456,7 @@ impl DiagState {
             2 => Some(DiagState::LeakDetected),
             3 => Some(DiagState::LeakIsolatedSized),
             4 => Some(DiagState::OtherFault),
+            5 => Some(DiagState::RigMismatch),
             _ => None,
         }
     }
@@ -472,6 +475,7 @@ impl DiagState {
             DiagState::LeakDetected => "leak_detected",
             DiagState::LeakIsolatedSized => "leak_isolated_sized",
             DiagState::OtherFault => "other_fault",
+            DiagState::RigMismatch => "rig_mismatch",
         }
     }
 
@@ -483,6 +487,7 @@ impl DiagState {
             "leak_detected" => Some(DiagState::LeakDetected),
             "leak_isolated_sized" => Some(DiagState::LeakIsolatedSized),
             "other_fault" => Some(DiagState::OtherFault),
+            "rig_mismatch" => Some(DiagState::RigMismatch),
             _ => None,
         }
     }
@@ -774,6 +779,349 @@ impl core::str::FromStr for LeakDegree {
 }
 
 impl serde::Serialize for LeakDegree {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.label())
+    }
+}
+
+/// Value table (DBC `VAL_`) of DiagTrust.RigCheck.
+///
+/// `Display`, `FromStr` and serde `Serialize` use the DBC label; `raw()` is the value on the bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum RigCheck {
+    /// `starting` (raw 0).
+    Starting = 0,
+    /// `ok` (raw 1).
+    Ok = 1,
+    /// `mismatch` (raw 2).
+    Mismatch = 2,
+    /// `refused` (raw 3).
+    Refused = 3,
+}
+
+impl RigCheck {
+    /// Every value, in DBC order.
+    pub const ALL: [RigCheck; 4] = [RigCheck::Starting, RigCheck::Ok, RigCheck::Mismatch, RigCheck::Refused];
+    /// Every label, in DBC order.
+    pub const LABELS: [&'static str; 4] = ["starting", "ok", "mismatch", "refused"];
+
+    /// The value with this raw code; `None` for a code outside the table.
+    #[inline]
+    pub const fn from_raw(raw: u8) -> Option<RigCheck> {
+        match raw {
+            0 => Some(RigCheck::Starting),
+            1 => Some(RigCheck::Ok),
+            2 => Some(RigCheck::Mismatch),
+            3 => Some(RigCheck::Refused),
+            _ => None,
+        }
+    }
+
+    /// The raw code on the bus.
+    #[inline]
+    pub const fn raw(self) -> u8 {
+        self as u8
+    }
+
+    /// The DBC label.
+    pub const fn label(self) -> &'static str {
+        match self {
+            RigCheck::Starting => "starting",
+            RigCheck::Ok => "ok",
+            RigCheck::Mismatch => "mismatch",
+            RigCheck::Refused => "refused",
+        }
+    }
+
+    /// The value with this DBC label (exact match).
+    pub fn from_label(label: &str) -> Option<RigCheck> {
+        match label {
+            "starting" => Some(RigCheck::Starting),
+            "ok" => Some(RigCheck::Ok),
+            "mismatch" => Some(RigCheck::Mismatch),
+            "refused" => Some(RigCheck::Refused),
+            _ => None,
+        }
+    }
+}
+
+impl From<RigCheck> for u8 {
+    fn from(v: RigCheck) -> u8 {
+        v.raw()
+    }
+}
+
+impl core::fmt::Display for RigCheck {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
+impl core::str::FromStr for RigCheck {
+    type Err = UnknownLabel;
+    fn from_str(s: &str) -> Result<RigCheck, UnknownLabel> {
+        RigCheck::from_label(s).ok_or_else(|| UnknownLabel::new("RigCheck", s, &RigCheck::LABELS))
+    }
+}
+
+impl serde::Serialize for RigCheck {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.label())
+    }
+}
+
+/// Value table (DBC `VAL_`) of DiagTrust.RigReason.
+///
+/// `Display`, `FromStr` and serde `Serialize` use the DBC label; `raw()` is the value on the bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum RigReason {
+    /// `none` (raw 0).
+    None = 0,
+    /// `period_mismatch` (raw 1).
+    PeriodMismatch = 1,
+    /// `config_mismatch` (raw 2).
+    ConfigMismatch = 2,
+    /// `model_mismatch` (raw 3).
+    ModelMismatch = 3,
+    /// `level_noise` (raw 4).
+    LevelNoise = 4,
+    /// `flow_noise` (raw 5).
+    FlowNoise = 5,
+    /// `out_of_range` (raw 6).
+    OutOfRange = 6,
+}
+
+impl RigReason {
+    /// Every value, in DBC order.
+    pub const ALL: [RigReason; 7] = [RigReason::None, RigReason::PeriodMismatch, RigReason::ConfigMismatch, RigReason::ModelMismatch, RigReason::LevelNoise, RigReason::FlowNoise, RigReason::OutOfRange];
+    /// Every label, in DBC order.
+    pub const LABELS: [&'static str; 7] = ["none", "period_mismatch", "config_mismatch", "model_mismatch", "level_noise", "flow_noise", "out_of_range"];
+
+    /// The value with this raw code; `None` for a code outside the table.
+    #[inline]
+    pub const fn from_raw(raw: u8) -> Option<RigReason> {
+        match raw {
+            0 => Some(RigReason::None),
+            1 => Some(RigReason::PeriodMismatch),
+            2 => Some(RigReason::ConfigMismatch),
+            3 => Some(RigReason::ModelMismatch),
+            4 => Some(RigReason::LevelNoise),
+            5 => Some(RigReason::FlowNoise),
+            6 => Some(RigReason::OutOfRange),
+            _ => None,
+        }
+    }
+
+    /// The raw code on the bus.
+    #[inline]
+    pub const fn raw(self) -> u8 {
+        self as u8
+    }
+
+    /// The DBC label.
+    pub const fn label(self) -> &'static str {
+        match self {
+            RigReason::None => "none",
+            RigReason::PeriodMismatch => "period_mismatch",
+            RigReason::ConfigMismatch => "config_mismatch",
+            RigReason::ModelMismatch => "model_mismatch",
+            RigReason::LevelNoise => "level_noise",
+            RigReason::FlowNoise => "flow_noise",
+            RigReason::OutOfRange => "out_of_range",
+        }
+    }
+
+    /// The value with this DBC label (exact match).
+    pub fn from_label(label: &str) -> Option<RigReason> {
+        match label {
+            "none" => Some(RigReason::None),
+            "period_mismatch" => Some(RigReason::PeriodMismatch),
+            "config_mismatch" => Some(RigReason::ConfigMismatch),
+            "model_mismatch" => Some(RigReason::ModelMismatch),
+            "level_noise" => Some(RigReason::LevelNoise),
+            "flow_noise" => Some(RigReason::FlowNoise),
+            "out_of_range" => Some(RigReason::OutOfRange),
+            _ => None,
+        }
+    }
+}
+
+impl From<RigReason> for u8 {
+    fn from(v: RigReason) -> u8 {
+        v.raw()
+    }
+}
+
+impl core::fmt::Display for RigReason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
+impl core::str::FromStr for RigReason {
+    type Err = UnknownLabel;
+    fn from_str(s: &str) -> Result<RigReason, UnknownLabel> {
+        RigReason::from_label(s).ok_or_else(|| UnknownLabel::new("RigReason", s, &RigReason::LABELS))
+    }
+}
+
+impl serde::Serialize for RigReason {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.label())
+    }
+}
+
+/// Value table `RigFlag` (DBC `VAL_TABLE_`) of DiagTrust.RigPeriodMismatch, DiagTrust.RigConfigMismatch, DiagTrust.RigModelMismatch, DiagTrust.RigLevelNoise, DiagTrust.RigFlowNoise, DiagTrust.RigOutOfRange.
+///
+/// `Display`, `FromStr` and serde `Serialize` use the DBC label; `raw()` is the value on the bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum RigFlag {
+    /// `ok` (raw 0).
+    Ok = 0,
+    /// `mismatch` (raw 1).
+    Mismatch = 1,
+}
+
+impl RigFlag {
+    /// Every value, in DBC order.
+    pub const ALL: [RigFlag; 2] = [RigFlag::Ok, RigFlag::Mismatch];
+    /// Every label, in DBC order.
+    pub const LABELS: [&'static str; 2] = ["ok", "mismatch"];
+
+    /// The value with this raw code; `None` for a code outside the table.
+    #[inline]
+    pub const fn from_raw(raw: u8) -> Option<RigFlag> {
+        match raw {
+            0 => Some(RigFlag::Ok),
+            1 => Some(RigFlag::Mismatch),
+            _ => None,
+        }
+    }
+
+    /// The raw code on the bus.
+    #[inline]
+    pub const fn raw(self) -> u8 {
+        self as u8
+    }
+
+    /// The DBC label.
+    pub const fn label(self) -> &'static str {
+        match self {
+            RigFlag::Ok => "ok",
+            RigFlag::Mismatch => "mismatch",
+        }
+    }
+
+    /// The value with this DBC label (exact match).
+    pub fn from_label(label: &str) -> Option<RigFlag> {
+        match label {
+            "ok" => Some(RigFlag::Ok),
+            "mismatch" => Some(RigFlag::Mismatch),
+            _ => None,
+        }
+    }
+}
+
+impl From<RigFlag> for u8 {
+    fn from(v: RigFlag) -> u8 {
+        v.raw()
+    }
+}
+
+impl core::fmt::Display for RigFlag {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
+impl core::str::FromStr for RigFlag {
+    type Err = UnknownLabel;
+    fn from_str(s: &str) -> Result<RigFlag, UnknownLabel> {
+        RigFlag::from_label(s).ok_or_else(|| UnknownLabel::new("RigFlag", s, &RigFlag::LABELS))
+    }
+}
+
+impl serde::Serialize for RigFlag {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.label())
+    }
+}
+
+/// Value table `FaultFlag` (DBC `VAL_TABLE_`) of DiagTrust.FaultTankLeak, DiagTrust.FaultPump, DiagTrust.FaultLevelSensor, DiagTrust.FaultFlowSensor.
+///
+/// `Display`, `FromStr` and serde `Serialize` use the DBC label; `raw()` is the value on the bus.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum FaultFlag {
+    /// `no` (raw 0).
+    No = 0,
+    /// `isolated` (raw 1).
+    Isolated = 1,
+}
+
+impl FaultFlag {
+    /// Every value, in DBC order.
+    pub const ALL: [FaultFlag; 2] = [FaultFlag::No, FaultFlag::Isolated];
+    /// Every label, in DBC order.
+    pub const LABELS: [&'static str; 2] = ["no", "isolated"];
+
+    /// The value with this raw code; `None` for a code outside the table.
+    #[inline]
+    pub const fn from_raw(raw: u8) -> Option<FaultFlag> {
+        match raw {
+            0 => Some(FaultFlag::No),
+            1 => Some(FaultFlag::Isolated),
+            _ => None,
+        }
+    }
+
+    /// The raw code on the bus.
+    #[inline]
+    pub const fn raw(self) -> u8 {
+        self as u8
+    }
+
+    /// The DBC label.
+    pub const fn label(self) -> &'static str {
+        match self {
+            FaultFlag::No => "no",
+            FaultFlag::Isolated => "isolated",
+        }
+    }
+
+    /// The value with this DBC label (exact match).
+    pub fn from_label(label: &str) -> Option<FaultFlag> {
+        match label {
+            "no" => Some(FaultFlag::No),
+            "isolated" => Some(FaultFlag::Isolated),
+            _ => None,
+        }
+    }
+}
+
+impl From<FaultFlag> for u8 {
+    fn from(v: FaultFlag) -> u8 {
+        v.raw()
+    }
+}
+
+impl core::fmt::Display for FaultFlag {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.label())
+    }
+}
+
+impl core::str::FromStr for FaultFlag {
+    type Err = UnknownLabel;
+    fn from_str(s: &str) -> Result<FaultFlag, UnknownLabel> {
+        FaultFlag::from_label(s).ok_or_else(|| UnknownLabel::new("FaultFlag", s, &FaultFlag::LABELS))
+    }
+}
+
+impl serde::Serialize for FaultFlag {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         s.serialize_str(self.label())
     }
@@ -1467,7 +1815,7 @@ impl From<PumpCmd> for Message {
 /// DBC message `DiagStatus`: ID 0x210, DLC 8, sent by DiagNode, cycle 100 ms.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct DiagStatus {
-    /// DBC `DiagState`, range [0, 4], values: 0 = normal, 1 = possible_leak, 2 = leak_detected, 3 = leak_isolated_sized, 4 = other_fault (see [`DiagState`]).
+    /// Diagnosis state. rig_mismatch: the rig check (DiagTrust) reports a mismatch and no fault is latched; a latched leak or other fault is shown over it. DBC `DiagState`, range [0, 5], values: 0 = normal, 1 = possible_leak, 2 = leak_detected, 3 = leak_isolated_sized, 4 = other_fault, 5 = rig_mismatch (see [`DiagState`]).
     pub diag_state: u8,
     /// DBC `LimitFlag`, range [0, 1], values: 0 = ok, 1 = alarm (see [`StageFlag`]).
     pub limit_flag: u8,
@@ -1520,7 +1868,7 @@ impl DiagStatus {
     #[inline]
     pub fn encode(&self) -> CanFrame {
         let mut le: u64 = 0;
-        let raw_diag_state: u64 = (self.diag_state as u64).clamp(0, 4);
+        let raw_diag_state: u64 = (self.diag_state as u64).clamp(0, 5);
         le |= (raw_diag_state & 0x7);
         let raw_limit_flag: u64 = (self.limit_flag as u64).clamp(0, 1);
         le |= (raw_limit_flag & 0x1) << 3;
@@ -1723,7 +2071,7 @@ impl From<DiagStatus> for Message {
     }
 }
 
-/// Leak estimates: EKF leak area and flow with a 95% half-width, RLS pole a_hat (eq. 20).
+/// Leak estimates: leak area and flow with a 95% half-width (calibration uncertainty included), and a_hat, the leak's pole of eq. 20 (1 without a leak).
 ///
 /// DBC message `DiagEstimate`: ID 0x211, DLC 8, sent by DiagNode, cycle 1000 ms.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
@@ -1734,7 +2082,7 @@ pub struct DiagEstimate {
     pub leak_flow_cm3s: f64,
     /// DBC `LeakFlowCi95_cm3s`, unit cm3/s, range [0, 655.35], factor 0.01 offset 0.
     pub leak_flow_ci95_cm3s: f64,
-    /// DBC `AHat`, range [0.4, 1.05535], factor 0.00001 offset 0.4.
+    /// The pole of eq. 20 that the leak adds to tank 1, exp(-T g C_dl / (A1 sqrt(2 g H1))): 1 without a leak at any operating point, below 1 with one. DBC `AHat`, range [0.4, 1.05535], factor 0.00001 offset 0.4.
     pub a_hat: f64,
 }
 
@@ -1935,6 +2283,287 @@ impl From<DiagCounters> for Message {
     }
 }
 
+/// Diagnosis trust: the rig check (does the rig still match its calibration) with its reasons, and every isolated fault. Sent every second and at once on a change of RigCheck, a Rig* flag or a Fault* flag.
+///
+/// DBC message `DiagTrust`: ID 0x213, DLC 8, sent by DiagNode, cycle 1000 ms.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct DiagTrust {
+    /// starting: not armed yet or inside the baseline; ok: the rig matches its calibration; mismatch: a running check failed (Rig* flags); refused: the calibration does not fit the node (period or configuration) and only stage 1 runs. DBC `RigCheck`, range [0, 3], values: 0 = starting, 1 = ok, 2 = mismatch, 3 = refused (see [`RigCheck`]).
+    pub rig_check: u8,
+    /// The first of the set Rig* flags, in their bit order (0 when none). DBC `RigReason`, range [0, 6], values: 0 = none, 1 = period_mismatch, 2 = config_mismatch, 3 = model_mismatch, 4 = level_noise, 5 = flow_noise, 6 = out_of_range (see [`RigReason`]).
+    pub rig_reason: u8,
+    /// 1: the node's sample period is not the calibration's; the diagnosis is refused (recalibrate at this period). DBC `RigPeriodMismatch`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_period_mismatch: u8,
+    /// 1: the node's tank configuration or bound sensors differ from the calibration's; the diagnosis is refused. DBC `RigConfigMismatch`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_config_mismatch: u8,
+    /// 1: the mass balances were already off when the diagnosis started (the calibration does not describe this rig, or a leak predates the start); leak decisions are suspended. Latches. DBC `RigModelMismatch`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_model_mismatch: u8,
+    /// 1: the measured level noise is outside [1/r, r] times the calibrated (r = noise_ratio_max); thresholds use the measured noise. DBC `RigLevelNoise`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_level_noise: u8,
+    /// 1: the measured flow noise (residual of the calibrated pump model) is outside [1/r, r] times the calibrated. DBC `RigFlowNoise`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_flow_noise: u8,
+    /// 1: the level is outside the range the calibration covered (widened by max(2 cm, 10 %)) while the mass balance shows no fault. DBC `RigOutOfRange`, range [0, 1], values: 0 = ok, 1 = mismatch (see [`RigFlag`]).
+    pub rig_out_of_range: u8,
+    /// 1: a tank leak is isolated (latched). DBC `FaultTankLeak`, range [0, 1], values: 0 = no, 1 = isolated (see [`FaultFlag`]).
+    pub fault_tank_leak: u8,
+    /// 1: a pump fault is isolated (latched). DBC `FaultPump`, range [0, 1], values: 0 = no, 1 = isolated (see [`FaultFlag`]).
+    pub fault_pump: u8,
+    /// 1: a level-sensor fault (H1 gain or offset) is isolated (latched). DBC `FaultLevelSensor`, range [0, 1], values: 0 = no, 1 = isolated (see [`FaultFlag`]).
+    pub fault_level_sensor: u8,
+    /// 1: a flow-sensor fault (Qi offset) is isolated (latched). DBC `FaultFlowSensor`, range [0, 1], values: 0 = no, 1 = isolated (see [`FaultFlag`]).
+    pub fault_flow_sensor: u8,
+    /// Measured over calibrated level noise (0 until measured). DBC `LevelNoiseRatio`, range [0, 5.1], factor 0.02 offset 0.
+    pub level_noise_ratio: f64,
+    /// Measured over calibrated flow noise (0 until measured). DBC `FlowNoiseRatio`, range [0, 5.1], factor 0.02 offset 0.
+    pub flow_noise_ratio: f64,
+    /// Stage 4: the flow the pump delivers at the present operating point over the calibration's (theta_hat over theta0, eq. 21). DBC `PumpGainRatio`, range [0, 6.5535], factor 0.0001 offset 0.
+    pub pump_gain_ratio: f64,
+    /// The inflow the leak degree refers to: the leak-free inflow at the present level (single tank: the calibration's nominal inflow). DBC `ReferenceInflow_cm3s`, unit cm3/s, range [0, 655.35], factor 0.01 offset 0.
+    pub reference_inflow_cm3s: f64,
+}
+
+impl DiagTrust {
+    /// CAN identifier (without flag bits).
+    pub const ID: u32 = 0x213;
+    /// True for a 29-bit identifier.
+    pub const EXTENDED: bool = false;
+    /// The DBC message name.
+    pub const NAME: &'static str = "DiagTrust";
+    /// Data length code.
+    pub const DLC: u8 = 8;
+    /// `GenMsgCycleTime` in ms, 0 if none (event message).
+    pub const CYCLE_TIME_MS: u32 = 1000;
+    /// The message's metadata in [`MESSAGES`].
+    pub fn meta() -> &'static MessageMeta {
+        &MESSAGES[6]
+    }
+
+    /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
+    /// to the DBC `[min|max]`; NaN encodes as raw 0 (clamped into that range).
+    #[inline]
+    pub fn encode(&self) -> CanFrame {
+        let mut le: u64 = 0;
+        let raw_rig_check: u64 = (self.rig_check as u64).clamp(0, 3);
+        le |= (raw_rig_check & 0x3);
+        let raw_rig_reason: u64 = (self.rig_reason as u64).clamp(0, 6);
+        le |= (raw_rig_reason & 0xF) << 2;
+        let raw_rig_period_mismatch: u64 = (self.rig_period_mismatch as u64).clamp(0, 1);
+        le |= (raw_rig_period_mismatch & 0x1) << 6;
+        let raw_rig_config_mismatch: u64 = (self.rig_config_mismatch as u64).clamp(0, 1);
+        le |= (raw_rig_config_mismatch & 0x1) << 7;
+        let raw_rig_model_mismatch: u64 = (self.rig_model_mismatch as u64).clamp(0, 1);
+        le |= (raw_rig_model_mismatch & 0x1) << 8;
+        let raw_rig_level_noise: u64 = (self.rig_level_noise as u64).clamp(0, 1);
+        le |= (raw_rig_level_noise & 0x1) << 9;
+        let raw_rig_flow_noise: u64 = (self.rig_flow_noise as u64).clamp(0, 1);
+        le |= (raw_rig_flow_noise & 0x1) << 10;
+        let raw_rig_out_of_range: u64 = (self.rig_out_of_range as u64).clamp(0, 1);
+        le |= (raw_rig_out_of_range & 0x1) << 11;
+        let raw_fault_tank_leak: u64 = (self.fault_tank_leak as u64).clamp(0, 1);
+        le |= (raw_fault_tank_leak & 0x1) << 12;
+        let raw_fault_pump: u64 = (self.fault_pump as u64).clamp(0, 1);
+        le |= (raw_fault_pump & 0x1) << 13;
+        let raw_fault_level_sensor: u64 = (self.fault_level_sensor as u64).clamp(0, 1);
+        le |= (raw_fault_level_sensor & 0x1) << 14;
+        let raw_fault_flow_sensor: u64 = (self.fault_flow_sensor as u64).clamp(0, 1);
+        le |= (raw_fault_flow_sensor & 0x1) << 15;
+        let raw_level_noise_ratio: u64 = {
+            let v = self.level_noise_ratio;
+            if v.is_nan() { 0 } else { (v / 0.02).round().clamp(0.0, 255.0) as u64 }
+        };
+        le |= (raw_level_noise_ratio & 0xFF) << 16;
+        let raw_flow_noise_ratio: u64 = {
+            let v = self.flow_noise_ratio;
+            if v.is_nan() { 0 } else { (v / 0.02).round().clamp(0.0, 255.0) as u64 }
+        };
+        le |= (raw_flow_noise_ratio & 0xFF) << 24;
+        let raw_pump_gain_ratio: u64 = {
+            let v = self.pump_gain_ratio;
+            if v.is_nan() { 0 } else { (v / 0.0001).round().clamp(0.0, 65535.0) as u64 }
+        };
+        le |= (raw_pump_gain_ratio & 0xFFFF) << 32;
+        let raw_reference_inflow_cm3s: u64 = {
+            let v = self.reference_inflow_cm3s;
+            if v.is_nan() { 0 } else { (v / 0.01).round().clamp(0.0, 65535.0) as u64 }
+        };
+        le |= (raw_reference_inflow_cm3s & 0xFFFF) << 48;
+        CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
+    }
+
+    /// Frame -> physical. Checks the ID, the extended flag, RTR/error flags and the DLC.
+    #[inline]
+    pub fn decode(frame: &CanFrame) -> Result<Self, DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        Ok(Self {
+            rig_check: (le & 0x3) as u8,
+            rig_reason: ((le >> 2) & 0xF) as u8,
+            rig_period_mismatch: ((le >> 6) & 0x1) as u8,
+            rig_config_mismatch: ((le >> 7) & 0x1) as u8,
+            rig_model_mismatch: ((le >> 8) & 0x1) as u8,
+            rig_level_noise: ((le >> 9) & 0x1) as u8,
+            rig_flow_noise: ((le >> 10) & 0x1) as u8,
+            rig_out_of_range: ((le >> 11) & 0x1) as u8,
+            fault_tank_leak: ((le >> 12) & 0x1) as u8,
+            fault_pump: ((le >> 13) & 0x1) as u8,
+            fault_level_sensor: ((le >> 14) & 0x1) as u8,
+            fault_flow_sensor: ((le >> 15) & 0x1) as u8,
+            level_noise_ratio: ((le >> 16) & 0xFF) as f64 * 0.02,
+            flow_noise_ratio: ((le >> 24) & 0xFF) as f64 * 0.02,
+            pump_gain_ratio: ((le >> 32) & 0xFFFF) as f64 * 0.0001,
+            reference_inflow_cm3s: ((le >> 48) & 0xFFFF) as f64 * 0.01,
+        })
+    }
+
+    /// Appends the physical values of `frame` as one compact JSON object (keys = DBC signal
+    /// names). Nothing is appended on error.
+    #[inline]
+    pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        out.reserve(670);
+        out.extend_from_slice(b"{\"RigCheck\":");
+        out.push(b'0' + (le & 0x3) as u8);
+        out.extend_from_slice(b",\"RigReason\":");
+        push_u64(out, ((le >> 2) & 0xF));
+        out.extend_from_slice(b",\"RigPeriodMismatch\":");
+        out.push(b'0' + ((le >> 6) & 0x1) as u8);
+        out.extend_from_slice(b",\"RigConfigMismatch\":");
+        out.push(b'0' + ((le >> 7) & 0x1) as u8);
+        out.extend_from_slice(b",\"RigModelMismatch\":");
+        out.push(b'0' + ((le >> 8) & 0x1) as u8);
+        out.extend_from_slice(b",\"RigLevelNoise\":");
+        out.push(b'0' + ((le >> 9) & 0x1) as u8);
+        out.extend_from_slice(b",\"RigFlowNoise\":");
+        out.push(b'0' + ((le >> 10) & 0x1) as u8);
+        out.extend_from_slice(b",\"RigOutOfRange\":");
+        out.push(b'0' + ((le >> 11) & 0x1) as u8);
+        out.extend_from_slice(b",\"FaultTankLeak\":");
+        out.push(b'0' + ((le >> 12) & 0x1) as u8);
+        out.extend_from_slice(b",\"FaultPump\":");
+        out.push(b'0' + ((le >> 13) & 0x1) as u8);
+        out.extend_from_slice(b",\"FaultLevelSensor\":");
+        out.push(b'0' + ((le >> 14) & 0x1) as u8);
+        out.extend_from_slice(b",\"FaultFlowSensor\":");
+        out.push(b'0' + ((le >> 15) & 0x1) as u8);
+        out.extend_from_slice(b",\"LevelNoiseRatio\":");
+        push_f64(out, ((le >> 16) & 0xFF) as f64 * 0.02 + 0.0);
+        out.extend_from_slice(b",\"FlowNoiseRatio\":");
+        push_f64(out, ((le >> 24) & 0xFF) as f64 * 0.02 + 0.0);
+        out.extend_from_slice(b",\"PumpGainRatio\":");
+        push_fixed(out, ((le >> 32) & 0xFFFF) as i64, 4);
+        out.extend_from_slice(b",\"ReferenceInflow_cm3s\":");
+        push_fixed(out, ((le >> 48) & 0xFFFF) as i64, 2);
+        out.push(b'}');
+        Ok(())
+    }
+
+    /// `RigCheck` as [`RigCheck`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_check_enum(&self) -> Option<RigCheck> {
+        RigCheck::from_raw(self.rig_check)
+    }
+
+    /// `RigReason` as [`RigReason`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_reason_enum(&self) -> Option<RigReason> {
+        RigReason::from_raw(self.rig_reason)
+    }
+
+    /// `RigPeriodMismatch` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_period_mismatch_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_period_mismatch)
+    }
+
+    /// `RigConfigMismatch` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_config_mismatch_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_config_mismatch)
+    }
+
+    /// `RigModelMismatch` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_model_mismatch_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_model_mismatch)
+    }
+
+    /// `RigLevelNoise` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_level_noise_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_level_noise)
+    }
+
+    /// `RigFlowNoise` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_flow_noise_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_flow_noise)
+    }
+
+    /// `RigOutOfRange` as [`RigFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn rig_out_of_range_enum(&self) -> Option<RigFlag> {
+        RigFlag::from_raw(self.rig_out_of_range)
+    }
+
+    /// `FaultTankLeak` as [`FaultFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn fault_tank_leak_enum(&self) -> Option<FaultFlag> {
+        FaultFlag::from_raw(self.fault_tank_leak)
+    }
+
+    /// `FaultPump` as [`FaultFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn fault_pump_enum(&self) -> Option<FaultFlag> {
+        FaultFlag::from_raw(self.fault_pump)
+    }
+
+    /// `FaultLevelSensor` as [`FaultFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn fault_level_sensor_enum(&self) -> Option<FaultFlag> {
+        FaultFlag::from_raw(self.fault_level_sensor)
+    }
+
+    /// `FaultFlowSensor` as [`FaultFlag`]; `None` for a raw value outside the DBC value table.
+    #[inline]
+    pub fn fault_flow_sensor_enum(&self) -> Option<FaultFlag> {
+        FaultFlag::from_raw(self.fault_flow_sensor)
+    }
+
+    #[cfg(test)]
+    pub(crate) fn from_f64s(v: &[f64]) -> Self {
+        Self {
+            rig_check: v[0] as u8,
+            rig_reason: v[1] as u8,
+            rig_period_mismatch: v[2] as u8,
+            rig_config_mismatch: v[3] as u8,
+            rig_model_mismatch: v[4] as u8,
+            rig_level_noise: v[5] as u8,
+            rig_flow_noise: v[6] as u8,
+            rig_out_of_range: v[7] as u8,
+            fault_tank_leak: v[8] as u8,
+            fault_pump: v[9] as u8,
+            fault_level_sensor: v[10] as u8,
+            fault_flow_sensor: v[11] as u8,
+            level_noise_ratio: v[12],
+            flow_noise_ratio: v[13],
+            pump_gain_ratio: v[14],
+            reference_inflow_cm3s: v[15],
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn values_f64(&self) -> Vec<f64> {
+        vec![self.rig_check as f64, self.rig_reason as f64, self.rig_period_mismatch as f64, self.rig_config_mismatch as f64, self.rig_model_mismatch as f64, self.rig_level_noise as f64, self.rig_flow_noise as f64, self.rig_out_of_range as f64, self.fault_tank_leak as f64, self.fault_pump as f64, self.fault_level_sensor as f64, self.fault_flow_sensor as f64, self.level_noise_ratio, self.flow_noise_ratio, self.pump_gain_ratio, self.reference_inflow_cm3s]
+    }
+}
+
+impl From<DiagTrust> for Message {
+    fn from(m: DiagTrust) -> Message {
+        Message::DiagTrust(m)
+    }
+}
+
 /// Bench control: inject or clear a fault in the emulator. FaultMagnitude is the leak area in cm2, the pump or level gain factor, the level bias in cm, or the flow bias in cm3/s.
 ///
 /// DBC message `BenchFaultCmd`: ID 0x300, DLC 8, sent by Bench, cycle none (event).
@@ -1963,7 +2592,7 @@ impl BenchFaultCmd {
     pub const CYCLE_TIME_MS: u32 = 0;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[6]
+        &MESSAGES[7]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2076,7 +2705,7 @@ impl PlantHeartbeat {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[7]
+        &MESSAGES[8]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2165,7 +2794,7 @@ impl DiagHeartbeat {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[8]
+        &MESSAGES[9]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2262,7 +2891,7 @@ impl TruthLeak {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[9]
+        &MESSAGES[10]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2390,7 +3019,7 @@ impl TruthState {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[10]
+        &MESSAGES[11]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2490,6 +3119,8 @@ pub enum Message {
     DiagEstimate(DiagEstimate),
     /// `DiagCounters` (0x212).
     DiagCounters(DiagCounters),
+    /// `DiagTrust` (0x213).
+    DiagTrust(DiagTrust),
     /// `BenchFaultCmd` (0x300).
     BenchFaultCmd(BenchFaultCmd),
     /// `PlantHeartbeat` (0x601).
@@ -2516,6 +3147,7 @@ impl Message {
             (0x210, false) => DiagStatus::decode(frame).map(Message::DiagStatus),
             (0x211, false) => DiagEstimate::decode(frame).map(Message::DiagEstimate),
             (0x212, false) => DiagCounters::decode(frame).map(Message::DiagCounters),
+            (0x213, false) => DiagTrust::decode(frame).map(Message::DiagTrust),
             (0x300, false) => BenchFaultCmd::decode(frame).map(Message::BenchFaultCmd),
             (0x601, false) => PlantHeartbeat::decode(frame).map(Message::PlantHeartbeat),
             (0x602, false) => DiagHeartbeat::decode(frame).map(Message::DiagHeartbeat),
@@ -2534,6 +3166,7 @@ impl Message {
             Message::DiagStatus(_) => DiagStatus::NAME,
             Message::DiagEstimate(_) => DiagEstimate::NAME,
             Message::DiagCounters(_) => DiagCounters::NAME,
+            Message::DiagTrust(_) => DiagTrust::NAME,
             Message::BenchFaultCmd(_) => BenchFaultCmd::NAME,
             Message::PlantHeartbeat(_) => PlantHeartbeat::NAME,
             Message::DiagHeartbeat(_) => DiagHeartbeat::NAME,
@@ -2551,6 +3184,7 @@ impl Message {
             Message::DiagStatus(_) => DiagStatus::ID,
             Message::DiagEstimate(_) => DiagEstimate::ID,
             Message::DiagCounters(_) => DiagCounters::ID,
+            Message::DiagTrust(_) => DiagTrust::ID,
             Message::BenchFaultCmd(_) => BenchFaultCmd::ID,
             Message::PlantHeartbeat(_) => PlantHeartbeat::ID,
             Message::DiagHeartbeat(_) => DiagHeartbeat::ID,
@@ -2569,6 +3203,7 @@ impl Message {
             Message::DiagStatus(m) => m.encode(),
             Message::DiagEstimate(m) => m.encode(),
             Message::DiagCounters(m) => m.encode(),
+            Message::DiagTrust(m) => m.encode(),
             Message::BenchFaultCmd(m) => m.encode(),
             Message::PlantHeartbeat(m) => m.encode(),
             Message::DiagHeartbeat(m) => m.encode(),
@@ -2594,6 +3229,7 @@ pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<&'static str, D
         (0x210, false) => DiagStatus::write_json(frame, out).map(|()| DiagStatus::NAME),
         (0x211, false) => DiagEstimate::write_json(frame, out).map(|()| DiagEstimate::NAME),
         (0x212, false) => DiagCounters::write_json(frame, out).map(|()| DiagCounters::NAME),
+        (0x213, false) => DiagTrust::write_json(frame, out).map(|()| DiagTrust::NAME),
         (0x300, false) => BenchFaultCmd::write_json(frame, out).map(|()| BenchFaultCmd::NAME),
         (0x601, false) => PlantHeartbeat::write_json(frame, out).map(|()| PlantHeartbeat::NAME),
         (0x602, false) => DiagHeartbeat::write_json(frame, out).map(|()| DiagHeartbeat::NAME),
@@ -2659,7 +3295,7 @@ pub static MESSAGES: &[MessageMeta] = &[
         senders: &["DiagNode"],
         comment: "Diagnosis status: state machine, stage flags (stages 1-5), normalised Kalman residual and CUSUM statistic.",
         signals: &[
-            SignalMeta { name: "DiagState", start_bit: 0, size: 3, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 4.0, unit: "", receivers: &["Bench"], values: &[(0, "normal"), (1, "possible_leak"), (2, "leak_detected"), (3, "leak_isolated_sized"), (4, "other_fault")], comment: "" },
+            SignalMeta { name: "DiagState", start_bit: 0, size: 3, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 5.0, unit: "", receivers: &["Bench"], values: &[(0, "normal"), (1, "possible_leak"), (2, "leak_detected"), (3, "leak_isolated_sized"), (4, "other_fault"), (5, "rig_mismatch")], comment: "Diagnosis state. rig_mismatch: the rig check (DiagTrust) reports a mismatch and no fault is latched; a latched leak or other fault is shown over it." },
             SignalMeta { name: "LimitFlag", start_bit: 3, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "alarm")], comment: "" },
             SignalMeta { name: "SlopeFlag", start_bit: 4, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "alarm")], comment: "" },
             SignalMeta { name: "KalmanLrtFlag", start_bit: 5, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "alarm")], comment: "" },
@@ -2683,12 +3319,12 @@ pub static MESSAGES: &[MessageMeta] = &[
         dlc: 8,
         cycle_time_ms: 1000,
         senders: &["DiagNode"],
-        comment: "Leak estimates: EKF leak area and flow with a 95% half-width, RLS pole a_hat (eq. 20).",
+        comment: "Leak estimates: leak area and flow with a 95% half-width (calibration uncertainty included), and a_hat, the leak's pole of eq. 20 (1 without a leak).",
         signals: &[
             SignalMeta { name: "LeakArea_cm2", start_bit: 0, size: 16, little_endian: true, signed: false, factor: 1e-5, offset: 0.0, min: 0.0, max: 0.65535, unit: "cm2", receivers: &["Bench"], values: &[], comment: "" },
             SignalMeta { name: "LeakFlow_cm3s", start_bit: 16, size: 16, little_endian: true, signed: false, factor: 0.01, offset: 0.0, min: 0.0, max: 655.35, unit: "cm3/s", receivers: &["Bench"], values: &[], comment: "" },
             SignalMeta { name: "LeakFlowCi95_cm3s", start_bit: 32, size: 16, little_endian: true, signed: false, factor: 0.01, offset: 0.0, min: 0.0, max: 655.35, unit: "cm3/s", receivers: &["Bench"], values: &[], comment: "" },
-            SignalMeta { name: "AHat", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 1e-5, offset: 0.4, min: 0.4, max: 1.05535, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "AHat", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 1e-5, offset: 0.4, min: 0.4, max: 1.05535, unit: "", receivers: &["Bench"], values: &[], comment: "The pole of eq. 20 that the leak adds to tank 1, exp(-T g C_dl / (A1 sqrt(2 g H1))): 1 without a leak at any operating point, below 1 with one." },
         ],
     },
     MessageMeta {
@@ -2704,6 +3340,33 @@ pub static MESSAGES: &[MessageMeta] = &[
             SignalMeta { name: "BadDlcFrames", start_bit: 16, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
             SignalMeta { name: "SensorTimeouts", start_bit: 32, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
             SignalMeta { name: "StaleSamples", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+        ],
+    },
+    MessageMeta {
+        name: "DiagTrust",
+        id: 0x213,
+        extended: false,
+        dlc: 8,
+        cycle_time_ms: 1000,
+        senders: &["DiagNode"],
+        comment: "Diagnosis trust: the rig check (does the rig still match its calibration) with its reasons, and every isolated fault. Sent every second and at once on a change of RigCheck, a Rig* flag or a Fault* flag.",
+        signals: &[
+            SignalMeta { name: "RigCheck", start_bit: 0, size: 2, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 3.0, unit: "", receivers: &["Bench"], values: &[(0, "starting"), (1, "ok"), (2, "mismatch"), (3, "refused")], comment: "starting: not armed yet or inside the baseline; ok: the rig matches its calibration; mismatch: a running check failed (Rig* flags); refused: the calibration does not fit the node (period or configuration) and only stage 1 runs." },
+            SignalMeta { name: "RigReason", start_bit: 2, size: 4, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 6.0, unit: "", receivers: &["Bench"], values: &[(0, "none"), (1, "period_mismatch"), (2, "config_mismatch"), (3, "model_mismatch"), (4, "level_noise"), (5, "flow_noise"), (6, "out_of_range")], comment: "The first of the set Rig* flags, in their bit order (0 when none)." },
+            SignalMeta { name: "RigPeriodMismatch", start_bit: 6, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the node's sample period is not the calibration's; the diagnosis is refused (recalibrate at this period)." },
+            SignalMeta { name: "RigConfigMismatch", start_bit: 7, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the node's tank configuration or bound sensors differ from the calibration's; the diagnosis is refused." },
+            SignalMeta { name: "RigModelMismatch", start_bit: 8, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the mass balances were already off when the diagnosis started (the calibration does not describe this rig, or a leak predates the start); leak decisions are suspended. Latches." },
+            SignalMeta { name: "RigLevelNoise", start_bit: 9, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the measured level noise is outside [1/r, r] times the calibrated (r = noise_ratio_max); thresholds use the measured noise." },
+            SignalMeta { name: "RigFlowNoise", start_bit: 10, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the measured flow noise (residual of the calibrated pump model) is outside [1/r, r] times the calibrated." },
+            SignalMeta { name: "RigOutOfRange", start_bit: 11, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "ok"), (1, "mismatch")], comment: "1: the level is outside the range the calibration covered (widened by max(2 cm, 10 %)) while the mass balance shows no fault." },
+            SignalMeta { name: "FaultTankLeak", start_bit: 12, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "no"), (1, "isolated")], comment: "1: a tank leak is isolated (latched)." },
+            SignalMeta { name: "FaultPump", start_bit: 13, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "no"), (1, "isolated")], comment: "1: a pump fault is isolated (latched)." },
+            SignalMeta { name: "FaultLevelSensor", start_bit: 14, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "no"), (1, "isolated")], comment: "1: a level-sensor fault (H1 gain or offset) is isolated (latched)." },
+            SignalMeta { name: "FaultFlowSensor", start_bit: 15, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["Bench"], values: &[(0, "no"), (1, "isolated")], comment: "1: a flow-sensor fault (Qi offset) is isolated (latched)." },
+            SignalMeta { name: "LevelNoiseRatio", start_bit: 16, size: 8, little_endian: true, signed: false, factor: 0.02, offset: 0.0, min: 0.0, max: 5.1, unit: "", receivers: &["Bench"], values: &[], comment: "Measured over calibrated level noise (0 until measured)." },
+            SignalMeta { name: "FlowNoiseRatio", start_bit: 24, size: 8, little_endian: true, signed: false, factor: 0.02, offset: 0.0, min: 0.0, max: 5.1, unit: "", receivers: &["Bench"], values: &[], comment: "Measured over calibrated flow noise (0 until measured)." },
+            SignalMeta { name: "PumpGainRatio", start_bit: 32, size: 16, little_endian: true, signed: false, factor: 0.0001, offset: 0.0, min: 0.0, max: 6.5535, unit: "", receivers: &["Bench"], values: &[], comment: "Stage 4: the flow the pump delivers at the present operating point over the calibration's (theta_hat over theta0, eq. 21)." },
+            SignalMeta { name: "ReferenceInflow_cm3s", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 0.01, offset: 0.0, min: 0.0, max: 655.35, unit: "cm3/s", receivers: &["Bench"], values: &[], comment: "The inflow the leak degree refers to: the leak-free inflow at the present level (single tank: the calibration's nominal inflow)." },
         ],
     },
     MessageMeta {
@@ -2789,11 +3452,12 @@ pub fn meta_by_id(id: u32, extended: bool) -> Option<&'static MessageMeta> {
         (0x210, false) => Some(&MESSAGES[3]),
         (0x211, false) => Some(&MESSAGES[4]),
         (0x212, false) => Some(&MESSAGES[5]),
-        (0x300, false) => Some(&MESSAGES[6]),
-        (0x601, false) => Some(&MESSAGES[7]),
-        (0x602, false) => Some(&MESSAGES[8]),
-        (0x780, false) => Some(&MESSAGES[9]),
-        (0x781, false) => Some(&MESSAGES[10]),
+        (0x213, false) => Some(&MESSAGES[6]),
+        (0x300, false) => Some(&MESSAGES[7]),
+        (0x601, false) => Some(&MESSAGES[8]),
+        (0x602, false) => Some(&MESSAGES[9]),
+        (0x780, false) => Some(&MESSAGES[10]),
+        (0x781, false) => Some(&MESSAGES[11]),
         _ => None,
     }
 }
@@ -2807,11 +3471,12 @@ pub(crate) fn test_encode(i: usize, v: &[f64]) -> Option<CanFrame> {
         3 => Some(DiagStatus::from_f64s(v).encode()),
         4 => Some(DiagEstimate::from_f64s(v).encode()),
         5 => Some(DiagCounters::from_f64s(v).encode()),
-        6 => Some(BenchFaultCmd::from_f64s(v).encode()),
-        7 => Some(PlantHeartbeat::from_f64s(v).encode()),
-        8 => Some(DiagHeartbeat::from_f64s(v).encode()),
-        9 => Some(TruthLeak::from_f64s(v).encode()),
-        10 => Some(TruthState::from_f64s(v).encode()),
+        6 => Some(DiagTrust::from_f64s(v).encode()),
+        7 => Some(BenchFaultCmd::from_f64s(v).encode()),
+        8 => Some(PlantHeartbeat::from_f64s(v).encode()),
+        9 => Some(DiagHeartbeat::from_f64s(v).encode()),
+        10 => Some(TruthLeak::from_f64s(v).encode()),
+        11 => Some(TruthState::from_f64s(v).encode()),
         _ => None,
     }
 }
@@ -2826,6 +3491,7 @@ pub(crate) fn test_decode(frame: &CanFrame) -> Result<Vec<f64>, DecodeError> {
         Message::DiagStatus(m) => m.values_f64(),
         Message::DiagEstimate(m) => m.values_f64(),
         Message::DiagCounters(m) => m.values_f64(),
+        Message::DiagTrust(m) => m.values_f64(),
         Message::BenchFaultCmd(m) => m.values_f64(),
         Message::PlantHeartbeat(m) => m.values_f64(),
         Message::DiagHeartbeat(m) => m.values_f64(),

@@ -6,7 +6,7 @@
 //! `tankbench_rig::DiagSetup` from a rig profile and a scenario (one typed path for every
 //! mode); it is not a file format of its own.
 
-use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus};
+use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust};
 use tankbench_dbc::roles::RoleBindings;
 
 use crate::control::ControllerConfig;
@@ -24,15 +24,18 @@ pub struct DiagPublish {
     pub counters: bool,
     /// DiagHeartbeat, every `slow_period_ms`.
     pub heartbeat: bool,
+    /// DiagTrust (rig check, faults, noise ratios), every `slow_period_ms` and on a change.
+    pub trust: bool,
 }
 
 impl DiagPublish {
     /// The message names, in the order of the fields.
-    pub const ALL_NAMES: [&'static str; 4] = [
+    pub const ALL_NAMES: [&'static str; 5] = [
         DiagStatus::NAME,
         DiagEstimate::NAME,
         DiagCounters::NAME,
         DiagHeartbeat::NAME,
+        DiagTrust::NAME,
     ];
 
     /// Every status message.
@@ -42,6 +45,7 @@ impl DiagPublish {
             estimate: true,
             counters: true,
             heartbeat: true,
+            trust: true,
         }
     }
 
@@ -54,6 +58,7 @@ impl DiagPublish {
                 n if n == DiagEstimate::NAME => p.estimate = true,
                 n if n == DiagCounters::NAME => p.counters = true,
                 n if n == DiagHeartbeat::NAME => p.heartbeat = true,
+                n if n == DiagTrust::NAME => p.trust = true,
                 other => {
                     return Err(format!(
                         "{other:?} is not a diag node message; the diag node can send {}",
@@ -67,16 +72,22 @@ impl DiagPublish {
 
     /// The names of the messages sent.
     pub fn names(&self) -> Vec<&'static str> {
-        [self.status, self.estimate, self.counters, self.heartbeat]
-            .iter()
-            .zip(DiagPublish::ALL_NAMES)
-            .filter_map(|(on, n)| on.then_some(n))
-            .collect()
+        [
+            self.status,
+            self.estimate,
+            self.counters,
+            self.heartbeat,
+            self.trust,
+        ]
+        .iter()
+        .zip(DiagPublish::ALL_NAMES)
+        .filter_map(|(on, n)| on.then_some(n))
+        .collect()
     }
 
     /// True when any message of the slow timer is sent.
     pub fn any_slow(&self) -> bool {
-        self.estimate || self.counters || self.heartbeat
+        self.estimate || self.counters || self.heartbeat || self.trust
     }
 }
 
@@ -101,6 +112,17 @@ pub struct DiagNodeConfig {
     pub publish: DiagPublish,
     /// The signals the node reads and writes.
     pub roles: RoleBindings,
+    /// The rig's tank configuration, checked against the calibration's at start (a mismatch
+    /// refuses the diagnosis); `None` = not checked.
+    pub tank_config: Option<TankConfig>,
+}
+
+/// The rig's tank configuration as the node is told it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TankConfig {
+    TwoTank,
+    SingleTank,
 }
 
 impl DiagNodeConfig {
@@ -116,6 +138,7 @@ impl DiagNodeConfig {
             slow_period_ms: 1000,
             publish: DiagPublish::all(),
             roles: RoleBindings::default(),
+            tank_config: None,
         }
     }
 

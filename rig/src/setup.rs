@@ -84,6 +84,17 @@ pub struct DiagSetup {
     /// False for a calibration run: the node closes the loop but runs no diagnosis (and the
     /// calibration above is not used).
     pub diagnosis: bool,
+    /// The rig's tank configuration (the scenario's `[plant] config`, else the profile's),
+    /// checked by the diag node against the calibration's.
+    pub tank_config: diag_node::config::TankConfig,
+}
+
+/// The diag node's view of a plant's configuration.
+fn tank_config(p: &plant_emulator::model::PlantParams) -> diag_node::config::TankConfig {
+    match p.config {
+        plant_emulator::model::TankConfig::TwoTank => diag_node::config::TankConfig::TwoTank,
+        plant_emulator::model::TankConfig::SingleTank => diag_node::config::TankConfig::SingleTank,
+    }
 }
 
 impl DiagSetup {
@@ -102,6 +113,7 @@ impl DiagSetup {
             None => (Calibration::bundled(), CalibrationSource::Bundled),
         };
         let d = DiagSetup {
+            tank_config: tank_config(&rig.plant),
             node: rig.node.clone(),
             period_ms: rig.sensors.period_ms,
             rig,
@@ -146,6 +158,7 @@ impl DiagSetup {
         c.slow_period_ms = self.node.slow_period_ms;
         c.publish = self.rig.publish;
         c.roles = self.rig.roles.clone();
+        c.tank_config = Some(self.tank_config);
         c
     }
 
@@ -257,6 +270,7 @@ impl Setup {
     ) -> Result<Setup, InputError> {
         let diag = DiagSetup {
             diagnosis,
+            tank_config: tank_config(&scenario.plant),
             node: scenario.node.clone(),
             period_ms: scenario.sensors.period_ms,
             controller: scenario.controller.clone(),

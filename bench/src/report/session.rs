@@ -667,13 +667,12 @@ fn render(
     {
         c.series
             .push(Series::new("a_hat (AHat)", color::BLUE, line(env, id)));
-        if let Some(a0) = cal.rls.height_theta0.first() {
-            c.series.push(Series::new(
-                format!("theta0: a = {a0:.5}"),
-                color::BLACK,
-                hline(end_s, *a0),
-            ));
-        }
+        // eq. 20's pole of the leak-free tank is 1 at any operating point (DiagEstimate.AHat).
+        c.series.push(Series::new(
+            "leak-free: a = 1",
+            color::BLACK,
+            hline(end_s, 1.0),
+        ));
     }
     c.notes.push(
         "The pump gain ratio (the flow the pump delivers at the operating point over theta0's, stage 4's pump fingerprint) is not on the bus: not plotted.".into(),
@@ -946,15 +945,7 @@ fn aside(rec: &Recorded, ex: &Extract, summary: &Value, source: &str) -> String 
             vec![
                 "a_hat".into(),
                 fmt_v(ge("a_hat"), 5, ""),
-                format!(
-                    "theta0 {:.5}",
-                    rec.calibration
-                        .rls
-                        .height_theta0
-                        .first()
-                        .copied()
-                        .unwrap_or(f64::NAN)
-                ),
+                "leak-free 1".to_string(),
             ],
         ];
         table(&mut o, "estimate", &["", "diagnosis", "truth"], &rows);

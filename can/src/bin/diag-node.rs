@@ -114,6 +114,11 @@ fn setup(args: &Args) -> anyhow::Result<DiagSetup> {
 fn run(args: Args) -> anyhow::Result<()> {
     let d = setup(&args)?;
     let mut node = d.node(0).map_err(|e| InputError(e.to_string()))?;
+    if let Some(why) = node.diagnosis().and_then(|d| d.refused()) {
+        tracing::warn!(
+            "diagnosis refused: {why}; the loop runs, only stage 1 diagnoses (DiagTrust.RigCheck = refused)"
+        );
+    }
     let mut stats = DriveStats::default();
     let result = shell::run_on_bus(
         &mut node,
