@@ -14,6 +14,7 @@
 //!   the steady-state error at the nominal operating point; PI and PID integrate it away anyway.
 
 use serde::{Deserialize, Serialize};
+use tankbench_dbc::msg::CtrlMode;
 
 /// Which control law closes the loop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -30,14 +31,20 @@ pub enum ControllerKind {
 }
 
 impl ControllerKind {
-    /// The value of the DBC signal `PumpCmd.CtrlMode` (value table: 1 onoff, 2 p, 3 pi, 4 pid).
-    pub fn dbc_code(self) -> u8 {
+    /// This kind in the DBC value table `PumpCmd.CtrlMode` (generated from tank.dbc; its
+    /// "manual" is not a control law).
+    pub fn ctrl_mode(self) -> CtrlMode {
         match self {
-            ControllerKind::Onoff => 1,
-            ControllerKind::P => 2,
-            ControllerKind::Pi => 3,
-            ControllerKind::Pid => 4,
+            ControllerKind::Onoff => CtrlMode::Onoff,
+            ControllerKind::P => CtrlMode::P,
+            ControllerKind::Pi => CtrlMode::Pi,
+            ControllerKind::Pid => CtrlMode::Pid,
         }
+    }
+
+    /// The value of the DBC signal `PumpCmd.CtrlMode`.
+    pub fn dbc_code(self) -> u8 {
+        self.ctrl_mode().raw()
     }
 
     /// All four kinds, in the order of the paper (Figs. 6-9).
@@ -48,29 +55,19 @@ impl ControllerKind {
         ControllerKind::Pid,
     ];
 
-    /// Lower-case name as used in scenario files and on the command line.
+    /// Lower-case name as used in scenario files and on the command line: the DBC label.
     pub fn as_str(self) -> &'static str {
-        match self {
-            ControllerKind::Onoff => "onoff",
-            ControllerKind::P => "p",
-            ControllerKind::Pi => "pi",
-            ControllerKind::Pid => "pid",
-        }
+        self.ctrl_mode().label()
     }
 }
 
 impl std::str::FromStr for ControllerKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "onoff" => Ok(ControllerKind::Onoff),
-            "p" => Ok(ControllerKind::P),
-            "pi" => Ok(ControllerKind::Pi),
-            "pid" => Ok(ControllerKind::Pid),
-            other => Err(format!(
-                "unknown controller kind {other:?}: expected onoff, p, pi or pid"
-            )),
-        }
+        ControllerKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown controller kind {s:?}: expected onoff, p, pi or pid"))
     }
 }
 

@@ -17,7 +17,8 @@ use std::collections::BTreeMap;
 
 use tankbench_dbc::generic::Database;
 use tankbench_dbc::msg::{
-    DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust, TruthLeak, TruthState,
+    DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust, NodeState, TruthLeak,
+    TruthState,
 };
 use tankbench_dbc::roles::ResolvedRoles;
 use tankbench_dbc::{CanFrame, Node};
@@ -412,7 +413,12 @@ impl DiagNode {
             stale_samples: sat(c.stale_samples),
         }
         .encode();
-        let state = if self.timed_out { 2 } else { 1 };
+        let state = if self.timed_out {
+            NodeState::SafeState
+        } else {
+            NodeState::Running
+        }
+        .raw();
         let hb = DiagHeartbeat {
             diag_alive: self.alive,
             diag_node_state: state,

@@ -20,6 +20,7 @@
 //! ```
 
 use serde::{Deserialize, Serialize};
+use tankbench_dbc::msg;
 use thiserror::Error;
 
 /// Largest accepted fault time (s): about 31.7 years of simulated time. Larger values are
@@ -52,15 +53,21 @@ impl FaultKind {
         FaultKind::FlowBias,
     ];
 
-    /// Code of this kind in the DBC value table `FaultKind` (0 is "none", not a kind).
-    pub fn dbc_code(self) -> u8 {
+    /// This kind in the DBC value table `FaultKind` (generated from tank.dbc; its "none" is
+    /// not a kind).
+    pub fn dbc(self) -> msg::FaultKind {
         match self {
-            FaultKind::Leak => 1,
-            FaultKind::Pump => 2,
-            FaultKind::LevelGain => 3,
-            FaultKind::LevelBias => 4,
-            FaultKind::FlowBias => 5,
+            FaultKind::Leak => msg::FaultKind::Leak,
+            FaultKind::Pump => msg::FaultKind::Pump,
+            FaultKind::LevelGain => msg::FaultKind::LevelGain,
+            FaultKind::LevelBias => msg::FaultKind::LevelBias,
+            FaultKind::FlowBias => msg::FaultKind::FlowBias,
         }
+    }
+
+    /// Code of this kind in the DBC value table `FaultKind`.
+    pub fn dbc_code(self) -> u8 {
+        self.dbc().raw()
     }
 
     /// Kind for a DBC `FaultKind` code; `None` for 0 ("none") and unknown codes.
@@ -68,15 +75,9 @@ impl FaultKind {
         FaultKind::ALL.into_iter().find(|k| k.dbc_code() == code)
     }
 
-    /// The snake_case name used in scenario files and the DBC value table.
+    /// The name used in scenario files: the DBC value table's label.
     pub fn name(self) -> &'static str {
-        match self {
-            FaultKind::Leak => "leak",
-            FaultKind::Pump => "pump",
-            FaultKind::LevelGain => "level_gain",
-            FaultKind::LevelBias => "level_bias",
-            FaultKind::FlowBias => "flow_bias",
-        }
+        self.dbc().label()
     }
 
     /// The neutral (fault-free) value: 1 for gains, 0 for areas and biases.

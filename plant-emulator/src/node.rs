@@ -12,7 +12,10 @@
 //! 0x780-0x7FF, and obeys `BenchFaultCmd`.
 
 use serde::{Deserialize, Serialize};
-use tankbench_dbc::msg::{BenchFaultCmd, PlantHeartbeat, TruthLeak, TruthState};
+use tankbench_dbc::msg::{
+    BenchFaultCmd, FaultAction, FlowStatus, LevelStatus, NodeState, PlantHeartbeat, TruthLeak,
+    TruthState,
+};
 use tankbench_dbc::roles::{Bound, ResolvedRoles};
 use tankbench_dbc::{CanFrame, Node};
 
@@ -245,27 +248,30 @@ impl Node for EmulatorNode {
         self.advance(now_ns);
         let t = self.plant.time_s();
         let kind = FaultKind::from_dbc_code(cmd.fault_kind);
-        match (cmd.fault_action, kind) {
-            (0, Some(kind)) => {
+        let none = tankbench_dbc::msg::FaultKind::None.raw();
+        match (FaultAction::from_raw(cmd.fault_action), kind) {
+            (Some(FaultAction::Clear), Some(kind)) => {
                 self.plant.clear(kind, t);
                 self.counters.fault_cmds += 1;
             }
-            (0, None) if cmd.fault_kind == 0 => {
+            (Some(FaultAction::Clear), None) if cmd.fault_kind == none => {
                 for k in FaultKind::ALL {
                     self.plant.clear(k, t);
                 }
                 self.counters.fault_cmds += 1;
             }
-            (1, Some(kind)) => match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
-                Ok(f) => {
-                    self.plant.inject(f, t);
-                    self.counters.fault_cmds += 1;
+            (Some(FaultAction::Inject), Some(kind)) => {
+                match Fault::new(kind, cmd.fault_magnitude, cmd.fault_ramp_s) {
+                    Ok(f) => {
+                        self.plant.inject(f, t);
+                        self.counters.fault_cmds += 1;
+                    }
+                    Err(e) => {
+                        tracing::warn!("BenchFaultCmd refused: {e}");
+                        self.counters.rejected_fault_cmds += 1;
+                    }
                 }
-                Err(e) => {
-                    tracing::warn!("BenchFaultCmd refused: {e}");
-                    self.counters.rejected_fault_cmds += 1;
-                }
-            },
+            }
             _ => self.counters.rejected_fault_cmds += 1,
         }
         // Ground truth changes are published at once.
@@ -293,7 +299,14 @@ impl Node for EmulatorNode {
             let st = self.plant.state();
             let t = self.t_s(now_ns);
             let r = self.sensors.sample(&st, self.plant.faults(), t);
-            let status = if st.overflow { 1.0 } else { 0.0 };
+            let status = f64::from(
+                if st.overflow {
+                    LevelStatus::Overflow
+                } else {
+                    LevelStatus::Ok
+                }
+                .raw(),
+            );
             let seq = f64::from(self.seq);
             for sf in &self.sensor_frames {
                 let mut f = sf.template;
@@ -304,7 +317,7 @@ impl Node for EmulatorNode {
                         Quantity::Qi => r.qi_cm3s,
                         Quantity::Seq => seq,
                         Quantity::LevelStatus => status,
-                        Quantity::FlowStatus => 0.0,
+                        Quantity::FlowStatus => f64::from(FlowStatus::Ok.raw()),
                     };
                     b.write(v, &mut f.data);
                 }
@@ -321,10 +334,11 @@ impl Node for EmulatorNode {
         if self.extras && now_ns >= self.next_slow_ns {
             self.advance(now_ns);
             let state = if self.tripped && self.counters.pump_cmds > 0 {
-                2
+                NodeState::SafeState
             } else {
-                1
-            };
+                NodeState::Running
+            }
+            .raw();
             tx.push(
                 PlantHeartbeat {
                     plant_alive: self.alive,

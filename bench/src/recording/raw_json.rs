@@ -1,5 +1,5 @@
-//! The `/can/raw` JSON message: written by hand (itoa + a table base64) into a reused buffer,
-//! parsed back with serde_json.
+//! The `/can/raw` JSON message: written by hand (itoa, the base64 crate into a stack buffer)
+//! into a reused buffer, parsed back with serde_json.
 //!
 //! Shape (keys in this order, no whitespace):
 //! `{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}`
@@ -13,41 +13,15 @@ pub const RAW_SCHEMA_NAME: &str = "tankbench.CanFrame";
 /// JSON Schema (draft 2020-12) of the `/can/raw` message.
 pub const RAW_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tankbench.CanFrame","description":"One classic CAN frame as it crossed the bus.","type":"object","properties":{"id":{"type":"integer","minimum":0,"maximum":536870911,"description":"Identifier without flag bits (11-bit, or 29-bit when extended); for an error frame, the error class bits."},"extended":{"type":"boolean","description":"29-bit identifier."},"rtr":{"type":"boolean","description":"Remote transmission request."},"error":{"type":"boolean","description":"Error frame (CAN_ERR_FLAG)."},"dlc":{"type":"integer","minimum":0,"maximum":8,"description":"Data length code."},"data":{"type":"string","contentEncoding":"base64","description":"The dlc payload bytes, base64 (standard alphabet, padded)."},"interface":{"type":"string","description":"CAN interface the frame was seen on."}},"required":["id","extended","rtr","error","dlc","data","interface"]}"#;
 
-const B64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-
-/// Append the standard, padded base64 of `bytes` (at most 8 bytes: one CAN payload).
+/// Append the standard, padded base64 of `bytes` (at most 8 bytes: one CAN payload) through
+/// the base64 crate, into a stack buffer (no allocation per frame).
 #[inline]
 pub fn push_base64(out: &mut Vec<u8>, bytes: &[u8]) {
     let mut tmp = [0u8; 12];
-    let mut n = 0;
-    let mut chunks = bytes.chunks_exact(3);
-    for c in &mut chunks {
-        let v = (u32::from(c[0]) << 16) | (u32::from(c[1]) << 8) | u32::from(c[2]);
-        tmp[n] = B64[(v >> 18) as usize & 63];
-        tmp[n + 1] = B64[(v >> 12) as usize & 63];
-        tmp[n + 2] = B64[(v >> 6) as usize & 63];
-        tmp[n + 3] = B64[v as usize & 63];
-        n += 4;
-    }
-    match *chunks.remainder() {
-        [a] => {
-            let v = u32::from(a) << 16;
-            tmp[n] = B64[(v >> 18) as usize & 63];
-            tmp[n + 1] = B64[(v >> 12) as usize & 63];
-            tmp[n + 2] = b'=';
-            tmp[n + 3] = b'=';
-            n += 4;
-        }
-        [a, b] => {
-            let v = (u32::from(a) << 16) | (u32::from(b) << 8);
-            tmp[n] = B64[(v >> 18) as usize & 63];
-            tmp[n + 1] = B64[(v >> 12) as usize & 63];
-            tmp[n + 2] = B64[(v >> 6) as usize & 63];
-            tmp[n + 3] = b'=';
-            n += 4;
-        }
-        _ => {}
-    }
+    // 8 bytes encode to 12 characters: the buffer always suffices.
+    let n = base64::engine::general_purpose::STANDARD
+        .encode_slice(&bytes[..bytes.len().min(8)], &mut tmp)
+        .unwrap_or(0);
     out.extend_from_slice(&tmp[..n]);
 }
 
@@ -179,16 +153,6 @@ mod tests {
     }
 
     proptest! {
-        #[test]
-        fn push_base64_equals_base64_crate_standard(bytes in proptest::collection::vec(any::<u8>(), 0..=8)) {
-            let mut out = Vec::new();
-            push_base64(&mut out, &bytes);
-            prop_assert_eq!(
-                String::from_utf8(out).unwrap(),
-                base64::engine::general_purpose::STANDARD.encode(&bytes)
-            );
-        }
-
         #[test]
         fn raw_json_round_trips_every_frame(frame in arb_frame(), iface in "[a-z0-9\"\\\\]{0,12}") {
             let mut out = Vec::new();
