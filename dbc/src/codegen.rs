@@ -31,7 +31,8 @@
 
 use std::fmt::Write as _;
 
-use crate::generic::{Database, MessageDef, SignalDef};
+use crate::codegen_shared::NumFmt;
+use crate::generic::{Database, MessageDef, Mux, SignalDef, ValueType};
 
 /// Why a database cannot be turned into Rust code.
 #[derive(Debug, thiserror::Error)]
@@ -176,19 +177,6 @@ fn raw_expr(s: &SignalDef) -> Option<String> {
     })
 }
 
-fn power_of_ten_exponent(factor: f64) -> Option<i32> {
-    let s = format!("{factor:e}");
-    let rest = s.strip_prefix("1e")?;
-    rest.parse::<i32>().ok()
-}
-
-/// Offset in raw steps when it is (within 1e-6) a whole number of factors.
-fn offset_steps(s: &SignalDef) -> Option<i64> {
-    let r = s.offset / s.factor;
-    let rr = r.round();
-    ((r - rr).abs() <= 1e-6 && rr.abs() < (1u64 << 52) as f64).then_some(rr as i64)
-}
-
 /// One doc line for a signal field; `enum_name` is its value-table enum, if it has one.
 fn signal_doc(s: &SignalDef, enum_name: Option<&str>) -> String {
     let mut d = String::new();
@@ -250,6 +238,35 @@ pub fn generate(db: &Database) -> Result<String, CodegenError> {
     );
     let mut type_names: Vec<String> = Vec::new();
     for m in messages {
+        if m.is_fd() {
+            return Err(err(
+                origin,
+                format!("message {}", m.name),
+                "CAN FD messages are not generated (the typed codecs use the classic CanFrame)",
+            ));
+        }
+        if let Some(s) = m
+            .signals
+            .iter()
+            .find(|s| s.mux != Mux::Always || s.is_multiplexor)
+        {
+            return Err(err(
+                origin,
+                format!("signal {}.{}", m.name, s.name),
+                "multiplexed messages are not generated (use the generic decoder)",
+            ));
+        }
+        if let Some(s) = m
+            .signals
+            .iter()
+            .find(|s| s.value_type != ValueType::Integer)
+        {
+            return Err(err(
+                origin,
+                format!("signal {}.{}", m.name, s.name),
+                "IEEE float signals are not generated (use the generic decoder)",
+            ));
+        }
         let t = type_name(&m.name);
         if !is_ident(&m.name) || RESERVED_TYPE_NAMES.contains(&t.as_str()) || t.is_empty() {
             return Err(err(
@@ -814,49 +831,51 @@ fn gen_message(
         let key = format!("{}\\\"{}\\\":", if i == 0 { "{" } else { "," }, s.name);
         let _ = writeln!(o, "        out.extend_from_slice(b\"{key}\");");
         let r = raws[i].clone();
-        let exp = power_of_ten_exponent(s.factor);
-        let steps = offset_steps(s);
-        let small = s.size <= 62;
-        let line = match (exp, steps) {
-            (Some(0), Some(0)) if !s.signed && s.size <= 3 => {
-                // 0..=7: one digit.
-                format!("out.push(b'0' + {r} as u8)")
-            }
-            (Some(0), Some(0)) => {
+        let ri = if s.signed {
+            r.clone()
+        } else {
+            format!("{r} as i64")
+        };
+        // One decision for the generated and the generic writer (codegen_shared::num_fmt).
+        let line = match s.num_fmt() {
+            // 0..=7: one digit.
+            NumFmt::Digit => format!("out.push(b'0' + {r} as u8)"),
+            NumFmt::Raw => {
                 if s.signed {
                     format!("push_i64(out, {r})")
                 } else {
                     format!("push_u64(out, {r})")
                 }
             }
-            (Some(e), Some(k)) if (-18..=0).contains(&e) && small => {
-                let ri = if s.signed {
-                    r.clone()
+            NumFmt::Fixed { add, decimals } => {
+                let val = if add == 0 {
+                    ri
                 } else {
-                    format!("{r} as i64")
+                    format!("{ri} + {add}")
                 };
-                let val = if k == 0 { ri } else { format!("{ri} + {k}") };
-                if e == 0 {
+                if decimals == 0 {
                     format!("push_i64(out, {val})")
                 } else {
-                    format!("push_fixed(out, {val}, {})", -e)
+                    format!("push_fixed(out, {val}, {decimals})")
                 }
             }
-            (Some(e), Some(k)) if e > 0 && e <= 6 && s.size <= 40 => {
-                let ri = if s.signed {
-                    r.clone()
-                } else {
-                    format!("{r} as i64")
-                };
-                let val = if k == 0 { ri } else { format!("({ri} + {k})") };
-                format!("push_i64(out, {val} * {})", 10i64.pow(e as u32))
-            }
-            _ => {
-                format!(
-                    "push_f64(out, {r} as f64 * {} + {})",
-                    f64_lit(s.factor),
-                    f64_lit(s.offset)
-                )
+            NumFmt::IntLinear {
+                factor,
+                offset,
+                wide: false,
+            } => format!("push_i64(out, {ri} * {factor} + {offset})"),
+            NumFmt::IntLinear {
+                factor,
+                offset,
+                wide: true,
+            } => format!("push_i128(out, ({r} as i128) * {factor} + {offset})"),
+            NumFmt::Float { factor, offset } => format!(
+                "push_f64(out, {r} as f64 * {} + {})",
+                f64_lit(factor),
+                f64_lit(offset)
+            ),
+            NumFmt::Float32 { .. } | NumFmt::Float64 { .. } => {
+                return Err(err(origin, what(s), "IEEE float signals are not generated"));
             }
         };
         let _ = writeln!(o, "        {line};");

@@ -169,64 +169,7 @@ fn check_frame(
     Ok(())
 }
 
-#[inline(always)]
-fn push_i64(out: &mut Vec<u8>, v: i64) {
-    let mut b = itoa::Buffer::new();
-    out.extend_from_slice(b.format(v).as_bytes());
-}
-
-#[inline(always)]
-fn push_u64(out: &mut Vec<u8>, v: u64) {
-    let mut b = itoa::Buffer::new();
-    out.extend_from_slice(b.format(v).as_bytes());
-}
-
-/// Appends `n / 10^decimals` exactly, in its shortest form: trailing fractional zeros and a
-/// bare point are dropped (3012, 2 -> `30.12`; -5, 2 -> `-0.05`; 1200, 2 -> `12`).
-#[inline]
-fn push_fixed(out: &mut Vec<u8>, n: i64, decimals: u32) {
-    let mut n = n;
-    let mut d = decimals;
-    while d > 0 && n % 10 == 0 {
-        n /= 10;
-        d -= 1;
-    }
-    if d == 0 {
-        push_i64(out, n);
-        return;
-    }
-    if n < 0 {
-        out.push(b'-');
-    }
-    let mut b = itoa::Buffer::new();
-    let digits = b.format(n.unsigned_abs()).as_bytes();
-    let d = d as usize;
-    if digits.len() <= d {
-        out.extend_from_slice(b"0.");
-        for _ in digits.len()..d {
-            out.push(b'0');
-        }
-        out.extend_from_slice(digits);
-    } else {
-        let (int, frac) = digits.split_at(digits.len() - d);
-        out.extend_from_slice(int);
-        out.push(b'.');
-        out.extend_from_slice(frac);
-    }
-}
-
-/// Appends an f64 (ryu's shortest round-trip form); non-finite values become `null` so the
-/// output stays valid JSON.
-#[inline]
-#[allow(dead_code)] // used only when a DBC factor is not a power of ten
-fn push_f64(out: &mut Vec<u8>, v: f64) {
-    if v.is_finite() {
-        let mut b = ryu::Buffer::new();
-        out.extend_from_slice(b.format_finite(v).as_bytes());
-    } else {
-        out.extend_from_slice(b"null");
-    }
-}
+use crate::json::{push_f64, push_fixed, push_i64, push_i128, push_u64};
 
 /// The generated code (`src/msg_generated.rs`), re-exported below. Its bit expressions are
 /// fully parenthesised on purpose (one template for every shift/mask case). `include!` rather
@@ -236,7 +179,7 @@ mod generated {
     #[allow(unused_imports)] // which helpers are used depends on the DBC
     use super::{
         CanFrame, DecodeError, MessageMeta, SignalMeta, UnknownLabel, check_frame, push_f64,
-        push_fixed, push_i64, push_u64,
+        push_fixed, push_i64, push_i128, push_u64,
     };
     include!("msg_generated.rs");
 }
@@ -250,7 +193,7 @@ mod moto_generated {
     #[allow(unused_imports)]
     use super::{
         CanFrame, DecodeError, MessageMeta, SignalMeta, UnknownLabel, check_frame, push_f64,
-        push_fixed, push_i64, push_u64,
+        push_fixed, push_i64, push_i128, push_u64,
     };
     include!("testdata/moto_generated.rs");
 }
@@ -929,7 +872,7 @@ mod tests {
                 let f = f.unwrap_or(CanFrame::new(0, &[]));
                 let generated = moto_generated::test_decode(&f).unwrap_or_default();
                 let generic: Vec<f64> =
-                    db.decode(&f).map(|d| d.values.iter().map(|v| v.1).collect()).unwrap_or_default();
+                    db.decode(&f).map(|d| d.values.iter().map(|v| v.value.as_f64()).collect()).unwrap_or_default();
                 prop_assert_eq!(&generated, &generic, "{}", m.name);
                 let x: Vec<f64> = m.signals.iter().enumerate().map(|(k, s)| pick(s, u[k])).collect();
                 let def = db.message_by_name(m.name);

@@ -442,7 +442,7 @@ pub fn decode_signals(frame: &CanFrame) -> Option<BTreeMap<String, f64>> {
     Some(
         d.values
             .iter()
-            .map(|(n, v)| ((*n).to_string(), *v))
+            .map(|v| (v.name().to_string(), v.value.as_f64()))
             .collect(),
     )
 }
