@@ -1213,9 +1213,10 @@ pub fn parse_dbc(text: &str, origin: &str, options: ParseOptions) -> Result<Pars
         }
         if m.name == INDEPENDENT_SIGNALS_MESSAGE {
             report.ignored.push(format!(
-                "{} (line {line}): Vector's holder of {} signals not assigned to any message",
+                "{} (line {line}): Vector's holder of signals not assigned to any message ({} signal{})",
                 m.name,
-                m.signals.len()
+                m.signals.len(),
+                if m.signals.len() == 1 { "" } else { "s" }
             ));
             continue;
         }

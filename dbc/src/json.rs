@@ -48,7 +48,6 @@ pub(crate) fn push_u64(out: &mut Vec<u8>, v: u64) {
 }
 
 #[inline(always)]
-#[allow(dead_code)] // used by the generated code only for wide integer-scaled signals
 pub(crate) fn push_i128(out: &mut Vec<u8>, v: i128) {
     let mut b = itoa::Buffer::new();
     out.extend_from_slice(b.format(v).as_bytes());
@@ -91,13 +90,58 @@ pub(crate) fn push_fixed(out: &mut Vec<u8>, n: i64, decimals: u32) {
 /// Appends an f64 (ryu's shortest round-trip form); non-finite values become `null` so the
 /// output stays valid JSON.
 #[inline]
-#[allow(dead_code)] // used by the generated code only when a DBC factor is not a power of ten
 pub(crate) fn push_f64(out: &mut Vec<u8>, v: f64) {
     if v.is_finite() {
         let mut b = ryu::Buffer::new();
         out.extend_from_slice(b.format_finite(v).as_bytes());
     } else {
         out.extend_from_slice(b"null");
+    }
+}
+
+/// Appends the number [`crate::generic::Database::write_json`] prints for raw `bits` of `s`
+/// (e.g. a CSV cell): exact decimals for power-of-ten factors, integers as integers.
+pub fn write_number(s: &SignalDef, bits: u64, out: &mut Vec<u8>) {
+    let raw_i64 = s.sign_extend(bits);
+    match s.num_fmt() {
+        NumFmt::Digit => out.push(b'0' + bits as u8),
+        NumFmt::Raw => {
+            if s.signed {
+                push_i64(out, raw_i64);
+            } else {
+                push_u64(out, bits);
+            }
+        }
+        // num_fmt guarantees size <= 62 and |add| < 2^61: no overflow.
+        NumFmt::Fixed { add, decimals } => push_fixed(out, raw_i64 + add, decimals),
+        NumFmt::IntLinear {
+            factor,
+            offset,
+            wide: false,
+        } => push_i64(out, raw_i64 * factor + offset),
+        NumFmt::IntLinear {
+            factor,
+            offset,
+            wide: true,
+        } => push_i128(
+            out,
+            s.raw_i128(bits) * i128::from(factor) + i128::from(offset),
+        ),
+        NumFmt::Float { factor, offset } => {
+            let raw = if s.signed {
+                raw_i64 as f64
+            } else {
+                bits as f64
+            };
+            push_f64(out, raw * factor + offset);
+        }
+        NumFmt::Float32 { factor, offset } => push_f64(
+            out,
+            scale_float(f64::from(f32::from_bits(bits as u32)), factor, offset),
+        ),
+        NumFmt::Float64 { factor, offset } => {
+            push_f64(out, scale_float(f64::from_bits(bits), factor, offset))
+        }
     }
 }
 
@@ -1245,6 +1289,47 @@ mod tests {
             b".12"
         );
         assert_eq!(&FRACTIONS_1[7].0[..usize::from(FRACTIONS_1[7].1)], b".7");
+    }
+
+    #[test]
+    fn write_number_prints_what_write_json_prints() {
+        let db = crate::generic::Database::parse(
+            include_str!("../tests/fixtures/features.dbc"),
+            "features.dbc",
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let data: Vec<u8> = (0..64u8)
+            .map(|i| i.wrapping_mul(37).wrapping_add(11))
+            .collect();
+        for m in db.messages() {
+            let mut json = Vec::new();
+            let d = &data[..usize::from(m.dlc)];
+            db.write_json_data(m.id, m.extended, d, &mut json, JsonStyle::Numbers)
+                .unwrap_or_else(|e| panic!("{e}"));
+            let decoded = db
+                .decode_data(m.id, m.extended, d)
+                .unwrap_or_else(|e| panic!("{e}"));
+            let mut want = vec![b'{'];
+            for (k, v) in decoded.values.iter().enumerate() {
+                if k > 0 {
+                    want.push(b',');
+                }
+                want.extend_from_slice(
+                    serde_json::to_string(v.name())
+                        .unwrap_or_default()
+                        .as_bytes(),
+                );
+                want.push(b':');
+                write_number(v.signal, v.bits, &mut want);
+            }
+            want.push(b'}');
+            assert_eq!(
+                String::from_utf8_lossy(&json),
+                String::from_utf8_lossy(&want),
+                "{}",
+                m.name
+            );
+        }
     }
 
     proptest! {
