@@ -185,7 +185,7 @@ fn hex_val(c: u8) -> Option<u8> {
 }
 
 /// Parse `(seconds.fraction)` to nanoseconds.
-fn parse_timestamp(tok: &str) -> Result<u64, LineError> {
+pub fn parse_timestamp(tok: &str) -> Result<u64, LineError> {
     let bad = |reason| LineError::Timestamp {
         text: tok.to_owned(),
         reason,

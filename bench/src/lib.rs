@@ -9,6 +9,7 @@
 pub mod calibrate;
 pub mod campaign;
 pub mod candump;
+pub mod dbc_tool;
 pub mod live;
 pub mod lockstep;
 pub mod perf;

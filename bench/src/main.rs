@@ -132,6 +132,11 @@ enum Cmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
+    /// Check, print or decode with a DBC file, like cantools: `bench dbc check|dump|decode`.
+    Dbc {
+        #[command(subcommand)]
+        cmd: tankbench::dbc_tool::DbcCmd,
+    },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
     /// recording, without recording, and the plant + controller alone; and peak memory.
     Perf {
@@ -167,6 +172,8 @@ fn main() -> ExitCode {
                     || c.is::<tankbench::scenario::ScenarioError>()
                     || c.is::<diag_node::diagnosis::CalibrationError>()
                     || c.is::<diag_node::config::ConfigError>()
+                    || c.downcast_ref::<tankbench::dbc_tool::DbcToolError>()
+                        .is_some_and(|e| e.is_input())
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
@@ -317,6 +324,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             })?;
             println!("{table}");
             Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Dbc { cmd } => {
+            let stdout = std::io::stdout();
+            let mut lock = stdout.lock();
+            match tankbench::dbc_tool::run(&cmd, &mut lock) {
+                Ok(()) => Ok(ExitCode::SUCCESS),
+                // `bench dbc decode ... | head`: the reader went away, not an error of ours.
+                Err(tankbench::dbc_tool::DbcToolError::Output(e))
+                    if e.kind() == std::io::ErrorKind::BrokenPipe =>
+                {
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => Err(e.into()),
+            }
         }
         Cmd::Perf {
             hours,
