@@ -558,7 +558,11 @@ pub fn describe(bus: &Database, tf: Option<&TimedFrame>) -> String {
     };
     let body = match bus.decode(&tf.frame) {
         Ok(d) => {
-            let values: Vec<String> = d.values.iter().map(|(n, v)| format!("{n}={v}")).collect();
+            let values: Vec<String> = d
+                .values
+                .iter()
+                .map(|v| format!("{}={}", v.name(), v.value))
+                .collect();
             format!("{} {{{}}}", d.message.name, values.join(", "))
         }
         Err(_) => format!("0x{:X} {:02X?}", tf.frame.id, tf.frame.payload()),

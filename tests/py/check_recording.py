@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
 """Opens a tankbench recording with the Python tools a user would reach for.
 
-    check_recording.py full FILE.mcap DBC      seeking reader (make_reader) + cantools: every
-                                               /can/raw frame that tank.dbc decodes must equal
-                                               the decoded /can/<Message> message after it.
+    check_recording.py full FILE.mcap DBC...   seeking reader (make_reader) + cantools: every
+                                               /can/raw frame that the DBCs decode (standard or
+                                               extended IDs) must equal the decoded
+                                               /can/<Message> message after it, value-table
+                                               labels (<Signal>_label) included.
     check_recording.py stream FILE.mcap        non-seeking StreamReader (works on a crashed,
                                                truncated file): counts /can/raw messages up to
                                                the end or the first incomplete record.
@@ -31,8 +33,11 @@ def fail(msg):
     sys.exit(1)
 
 
-def full(path, dbc_path):
-    db = cantools.database.load_file(dbc_path, strict=True)
+def full(path, dbc_paths):
+    db = cantools.database.Database(strict=True)
+    for p in dbc_paths:
+        db.add_dbc_file(p)
+    by_id = {(m.frame_id, m.is_extended_frame): m for m in db.messages}
     counts = {}
     raw = 0
     decoded_checked = 0
@@ -56,22 +61,25 @@ def full(path, dbc_path):
                 data = base64.b64decode(r["data"])
                 if len(data) != r["dlc"]:
                     fail(f"{path}: /can/raw at {message.log_time}: dlc {r['dlc']} but {len(data)} bytes")
-                if r["extended"] or r["rtr"] or r["error"]:
+                if r["rtr"] or r["error"]:
                     continue
-                try:
-                    m = db.get_message_by_frame_id(r["id"])
-                except KeyError:
+                m = by_id.get((r["id"], r["extended"]))
+                if m is None or m.length != len(data):
                     continue
-                if m.length != len(data):
-                    continue
-                values = db.decode_message(r["id"], data, decode_choices=False, scaling=True)
-                pending = (message.log_time, m.name, values)
+                values = m.decode(data, decode_choices=False, scaling=True)
+                labels = m.decode(data, decode_choices=True, scaling=True)
+                pending = (message.log_time, m.name, values, labels)
             else:
                 name = channel.topic[len("/can/"):]
                 if pending is None or pending[1] != name or pending[0] != message.log_time:
                     fail(f"{path}: decoded {channel.topic} at {message.log_time} does not follow its raw frame (last: {pending and pending[:2]})")
                 ours = json.loads(message.data)
                 theirs = pending[2]
+                for k in [k for k in ours if k.endswith("_label") and k[:-6] in theirs]:
+                    label = ours.pop(k)
+                    want = pending[3][k[:-6]]
+                    if str(want) != label:
+                        fail(f"{path}: {name}.{k} at {message.log_time}: recorded {label!r}, cantools {str(want)!r}")
                 if set(ours) != set(theirs):
                     fail(f"{path}: {name} at {message.log_time}: signals {sorted(ours)} vs cantools {sorted(theirs)}")
                 for k, v in theirs.items():
@@ -111,8 +119,8 @@ def stream(path):
 
 
 def main(argv):
-    if len(argv) == 4 and argv[1] == "full":
-        full(argv[2], argv[3])
+    if len(argv) >= 4 and argv[1] == "full":
+        full(argv[2], argv[3:])
     elif len(argv) == 3 and argv[1] == "stream":
         stream(argv[2])
     else:

@@ -32,6 +32,7 @@ use std::path::{Path, PathBuf};
 
 use tankbench_dbc::CanFrame;
 use tankbench_dbc::generic::{Database, DecodeError, MessageDef};
+use tankbench_dbc::json::JsonStyle;
 
 use mcap_writer::{McapWriteError, McapWriter};
 
@@ -233,53 +234,21 @@ impl RecordStats {
     }
 }
 
-/// Appends the decoded values of `frame` as one JSON object (keys = DBC signal names) and
-/// returns its message; nothing is appended on error.
+/// Appends the decoded values of `frame` as one JSON object (keys = DBC signal names, value
+/// table labels as `<Signal>_label` beside the numbers, integers exact; shape in
+/// [`tankbench_dbc::json`]) and returns its message; nothing is appended on error.
 #[inline]
 fn decoded_json<'a>(
     bus: &'a Database,
     frame: &CanFrame,
     out: &mut Vec<u8>,
 ) -> Result<&'a MessageDef, DecodeError> {
-    let d = bus.decode(frame)?;
-    out.push(b'{');
-    for (i, (name, v)) in d.values.iter().enumerate() {
-        if i > 0 {
-            out.push(b',');
-        }
-        out.push(b'"');
-        out.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(b"\":");
-        if v.is_finite() {
-            let mut b = ryu::Buffer::new();
-            out.extend_from_slice(b.format(*v).as_bytes());
-        } else {
-            out.extend_from_slice(b"null");
-        }
-    }
-    out.push(b'}');
-    Ok(d.message)
+    bus.write_json(frame, out, JsonStyle::Labels)
 }
 
-/// The JSON Schema of the channel of `m`.
+/// The JSON Schema of the channel of `m` (what [`decoded_json`] writes).
 fn decoded_schema(m: &MessageDef) -> String {
-    let props: serde_json::Map<String, serde_json::Value> = m
-        .signals
-        .iter()
-        .map(|s| {
-            (
-                s.name.clone(),
-                serde_json::json!({"type": "number", "description": s.unit}),
-            )
-        })
-        .collect();
-    serde_json::json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": m.name,
-        "type": "object",
-        "properties": props,
-    })
-    .to_string()
+    m.json_schema(JsonStyle::Labels)
 }
 
 /// Records a session to an MCAP file, frame by frame.
