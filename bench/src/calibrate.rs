@@ -589,8 +589,9 @@ impl Pass1 {
     }
 
     fn sample(&mut self, s: &CalSample) {
+        // A single-tank rig needs no H2 (tank 2 only drains): a rig without its sensor is fine.
         let finite = s.h1_cm.is_finite()
-            && s.h2_cm.is_finite()
+            && (self.decl.single_tank || s.h2_cm.is_finite())
             && s.qi_cm3s.is_finite()
             && s.u_pct.is_finite();
         if !finite {
@@ -977,7 +978,12 @@ pub fn identify(
             reached_setpoint_s: reached,
             pump_steps: p1.pump_steps,
             h1_range_cm: p1.ranges[0],
-            h2_range_cm: p1.ranges[1],
+            // A single-tank rig without an H2 sensor covered no H2 range: recorded as [0, 0].
+            h2_range_cm: if p1.ranges[1][0] <= p1.ranges[1][1] {
+                p1.ranges[1]
+            } else {
+                [0.0, 0.0]
+            },
             qi_range_cm3s: p1.ranges[2],
             u_range_pct: p1.ranges[3],
         },

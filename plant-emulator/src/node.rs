@@ -307,7 +307,6 @@ impl Node for EmulatorNode {
                 }
                 .raw(),
             );
-            let seq = f64::from(self.seq);
             for sf in &self.sensor_frames {
                 let mut f = sf.template;
                 for (q, b) in &sf.fields {
@@ -315,7 +314,9 @@ impl Node for EmulatorNode {
                         Quantity::H1 => r.h1_cm,
                         Quantity::H2 => r.h2_cm,
                         Quantity::Qi => r.qi_cm3s,
-                        Quantity::Seq => seq,
+                        // A counter wraps at its signal's width (a 4-bit alive counter counts
+                        // 0..15), not saturates.
+                        Quantity::Seq => (u64::from(self.seq) & b.binding.signal().mask()) as f64,
                         Quantity::LevelStatus => status,
                         Quantity::FlowStatus => f64::from(FlowStatus::Ok.raw()),
                     };

@@ -126,7 +126,16 @@ fn recording_reads_back_through_mcap_crate_with_same_frames_values_and_counts() 
             assert_eq!(m.channel.topic, format!("/can/{name}"));
             assert_eq!(schema.name, format!("tankbench.{name}"));
             let obj = v.as_object().unwrap();
-            assert_eq!(obj.len(), want.len());
+            // Value-table labels ride beside their numbers: `<Signal>_label`.
+            let meta = msg::meta_by_id(prev.frame.id, prev.frame.extended).unwrap();
+            for (k, label) in obj.iter().filter(|(k, _)| k.ends_with("_label")) {
+                let sig = meta.signal(&k[..k.len() - 6]).expect("a label of a signal");
+                let raw = want[sig.name].round() as i64;
+                let expected = sig.values.iter().find(|(r, _)| *r == raw).map(|(_, l)| *l);
+                assert_eq!(label.as_str(), expected, "{name}.{k}");
+            }
+            let numbers = obj.keys().filter(|k| !k.ends_with("_label")).count();
+            assert_eq!(numbers, want.len());
             for (k, x) in &want {
                 let got = obj[k].as_f64().unwrap();
                 assert!(
