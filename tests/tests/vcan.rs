@@ -710,3 +710,123 @@ fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
     let meta = s.metadata_record("tankbench").expect("tankbench metadata");
     assert_eq!(meta.get("interface").map(String::as_str), Some(IFACE));
 }
+
+/// The lab rig's scenario, shortened, with its paths made absolute (it is copied to a temp dir).
+fn lab_rig_scenario(tmp: &TempDir, duration_s: u32, leak_at_s: u32) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(ws_path("rigs/lab-rig/pi-leak.toml"))
+        .expect("rigs/lab-rig/pi-leak.toml")
+        .replace("duration_s = 1800", &format!("duration_s = {duration_s}"))
+        .replace("at_s = 900", &format!("at_s = {leak_at_s}"))
+        .replace(
+            "rig = \"lab-rig.toml\"",
+            &format!("rig = {:?}", ws_path("rigs/lab-rig/lab-rig.toml")),
+        )
+        .replace(
+            "calibration = \"lab-rig.cal.toml\"",
+            &format!(
+                "calibration = {:?}",
+                ws_path("rigs/lab-rig/lab-rig.cal.toml")
+            ),
+        );
+    write_scenario(tmp, "lab-rig.toml", &text)
+}
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_a_rig_with_its_own_dbc_runs_as_processes_on_its_own_bus() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-lab-rig");
+    let sc = lab_rig_scenario(&tmp, 300, 200);
+    let out = tmp.join("out");
+    run_on_vcan(&sc, &out, 300.0);
+    let s = read_summary(&out);
+    assert_eq!(s["rig"], "lab-rig");
+    let frames = &s["frames"];
+    for name in ["TankLevels", "PumpFlow", "PumpDrive", "DiagStatus"] {
+        assert!(
+            frames[name]["recorded"].as_u64().is_some_and(|n| n > 100),
+            "{name}: {}",
+            frames[name]
+        );
+    }
+    assert!(
+        frames.get("PlantLevels").is_none() && frames.get("PumpCmd").is_none(),
+        "tank.dbc sensor/command frames on the lab rig's bus: {frames}"
+    );
+    assert_eq!(s["control"]["setpoint_reached"], true, "{}", s["control"]);
+    // The recording decodes the rig's own messages.
+    let mcap = read_mcap(&out.join("session.mcap")).expect("recording");
+    assert!(
+        mcap.stats_per_topic.contains_key("/can/TankLevels"),
+        "{:?}",
+        mcap.stats_per_topic
+    );
+}
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_python_can_peer_in_place_of_the_emulator_is_controlled_on_the_rigs_bus() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-rig-peer");
+    let rec_path = tmp.join("rec.mcap");
+    // The recorder speaks the rig's bus too: decoded channels for the rig's messages.
+    let before = receivers(IFACE);
+    let mut c = command("bench");
+    c.args(["record", "--iface", IFACE, "--rig"])
+        .arg(ws_path("rigs/lab-rig/lab-rig.toml"))
+        .arg("--out")
+        .arg(&rec_path);
+    let rec = spawn_captured(&mut c).expect("start bench record --rig");
+    wait_for_receiver(IFACE, before, "bench record");
+    let ready = tmp.join("ready");
+    let log = tmp.join("rig-peer.json");
+    let py_speed = 2.0;
+    let mut py = tankbench_tests::python().command();
+    py.arg(ws_path("tests/py/vcan_rig_plant.py"))
+        .arg(IFACE)
+        .arg(py_speed.to_string())
+        .arg(ws_path("rigs/lab-rig/lab-rig.dbc"))
+        .arg(&ready)
+        .arg(&log);
+    let py = spawn_captured(&mut py).expect("tests/py/vcan_rig_plant.py");
+    let t0 = Instant::now();
+    while !ready.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "vcan_rig_plant.py not ready after 120 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = receivers(IFACE);
+    let mut c = command("diag-node");
+    c.args(["--iface", IFACE, "--speed", &py_speed.to_string()])
+        .arg("--rig")
+        .arg(ws_path("rigs/lab-rig/lab-rig.toml"))
+        .arg("--calibration")
+        .arg(ws_path("rigs/lab-rig/lab-rig.cal.toml"))
+        .args(["--controller", "pi", "--setpoint-cm", "35"]);
+    let diag = spawn_captured(&mut c).expect("start diag-node --rig");
+    wait_for_receiver(IFACE, before, "diag-node");
+    let o = py
+        .wait(wall(150.0) * 2 + Duration::from_secs(120))
+        .expect("vcan_rig_plant.py ends");
+    stop(diag);
+    stop_record(rec);
+    o.assert_success("vcan_rig_plant.py (the diag node's PI loop on the rig's bus)");
+    let mcap = read_mcap(&rec_path).expect("recording");
+    for topic in ["/can/TankLevels", "/can/PumpFlow", "/can/PumpDrive"] {
+        assert!(
+            mcap.stats_per_topic.get(topic).is_some_and(|n| *n > 100),
+            "{topic}: {:?}",
+            mcap.stats_per_topic
+        );
+    }
+    let names: Vec<&str> = mcap.attachments.iter().map(|a| a.0.as_str()).collect();
+    assert!(names.contains(&"lab-rig.dbc"), "{names:?}");
+}
