@@ -188,6 +188,19 @@ enum Cmd {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// Compare `bench run` of the simulated hours, process start to summary, with this
+        /// Python peer bench (../shared/peer/peer_bench.py), in turn, on this machine.
+        #[arg(long)]
+        peer: Option<PathBuf>,
+        /// With --peer: the interpreter that has python-can, cantools, mcap and numpy.
+        #[arg(long, default_value = "python3")]
+        python: PathBuf,
+        /// With --peer: pairs of runs (medians of the pairwise ratios are reported).
+        #[arg(long, default_value_t = 5)]
+        pairs: usize,
+        /// With --peer: also time this scenario on the tankbench side (e.g. a rig's own bus).
+        #[arg(long)]
+        peer_scenario: Option<PathBuf>,
     },
 }
 
@@ -397,9 +410,54 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             repeat,
             case,
             json,
+            peer,
+            python,
+            pairs,
+            peer_scenario,
         } => {
             let tmp = std::env::temp_dir().join(format!("tankbench-perf-{}", std::process::id()));
             std::fs::create_dir_all(&tmp)?;
+            if let Some(peer) = peer {
+                let rows = tankbench::perf::vs_peer(
+                    &tankbench::perf::PeerOptions {
+                        peer,
+                        python,
+                        pairs,
+                        hours,
+                        extra_scenario: peer_scenario,
+                    },
+                    &tmp,
+                );
+                let _ = std::fs::remove_dir_all(&tmp);
+                let rows = rows?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&rows)?);
+                } else {
+                    println!(
+                        "| scenario | tankbench wall / CPU (median) | peer wall / CPU (median) | wall ratio | CPU ratio | B/frame |"
+                    );
+                    println!("|---|---|---|---|---|---|");
+                    for r in &rows {
+                        let med = |v: &[tankbench::perf::ProcessRun], f: fn(&tankbench::perf::ProcessRun) -> f64| {
+                            let mut x: Vec<f64> = v.iter().map(f).collect();
+                            x.sort_by(|a, b| a.total_cmp(b));
+                            x[x.len() / 2]
+                        };
+                        println!(
+                            "| {} | {:.3} s / {:.3} s | {:.2} s / {:.2} s | {:.0}x | {:.0}x | {:.1} |",
+                            r.scenario,
+                            med(&r.tankbench, |p| p.wall_s),
+                            med(&r.tankbench, |p| p.cpu_s),
+                            med(&r.peer, |p| p.wall_s),
+                            med(&r.peer, |p| p.cpu_s),
+                            r.wall_ratio_median,
+                            r.cpu_ratio_median,
+                            r.bytes_per_frame
+                        );
+                    }
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
             let results = match case {
                 Some(c) => vec![tankbench::perf::run_case(&c, hours, repeat, &tmp)?],
                 None => {

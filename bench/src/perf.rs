@@ -264,3 +264,144 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
         report_bytes: None,
     })
 }
+
+/// What `bench perf --peer` compares.
+#[derive(Clone, Debug)]
+pub struct PeerOptions {
+    /// The Python peer bench (`../shared/peer/peer_bench.py`).
+    pub peer: std::path::PathBuf,
+    /// The interpreter with python-can, cantools, mcap and numpy.
+    pub python: std::path::PathBuf,
+    /// Pairs of runs (tankbench, peer), alternated.
+    pub pairs: usize,
+    /// Simulated hours per run.
+    pub hours: f64,
+    /// Also run the tankbench side on this scenario (e.g. a rig with its own DBC).
+    pub extra_scenario: Option<std::path::PathBuf>,
+}
+
+/// One process run: wall and CPU (user + system, all threads) seconds.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct ProcessRun {
+    pub wall_s: f64,
+    pub cpu_s: f64,
+}
+
+/// Runs `cmd` to completion; its wall time, and its CPU time from the children's rusage.
+fn time_process(cmd: &mut std::process::Command) -> anyhow::Result<ProcessRun> {
+    use anyhow::Context;
+    let (_, c0) = children_usage();
+    let t0 = Instant::now();
+    let out = cmd
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .with_context(|| format!("running {cmd:?}"))?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    if !out.status.success() {
+        anyhow::bail!(
+            "{cmd:?} failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let (_, c1) = children_usage();
+    Ok(ProcessRun {
+        wall_s,
+        cpu_s: c1 - c0,
+    })
+}
+
+/// One row of the comparison: a tankbench scenario against the peer.
+#[derive(Clone, Debug, Serialize)]
+pub struct PeerComparison {
+    pub scenario: String,
+    pub tankbench: Vec<ProcessRun>,
+    pub peer: Vec<ProcessRun>,
+    /// Medians of the pairwise ratios peer / tankbench.
+    pub wall_ratio_median: f64,
+    pub cpu_ratio_median: f64,
+    /// MCAP bytes per recorded frame of the tankbench run.
+    pub bytes_per_frame: f64,
+    pub frames: u64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n == 0 {
+        f64::NAN
+    } else if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// `bench perf --peer`: `bench run` of a simulated hour with full recording, process start to
+/// summary, against the Python peer bench (`peer_bench.py --sim-seconds N --mcap ...`) on the
+/// same machine, in turn (A B A B ...), as its README asks; medians of the pairwise ratios.
+pub fn vs_peer(o: &PeerOptions, tmp: &Path) -> anyhow::Result<Vec<PeerComparison>> {
+    use anyhow::Context;
+    let exe = std::env::current_exe().context("locating the bench executable")?;
+    let setup = perf_setup(o.hours);
+    let bundled = tmp.join("perf.toml");
+    std::fs::write(&bundled, &setup.source.text)
+        .with_context(|| format!("writing {}", bundled.display()))?;
+    let mut scenarios = vec![bundled];
+    if let Some(p) = &o.extra_scenario {
+        scenarios.push(p.clone());
+    }
+    let sim_s = (o.hours * 3600.0).round().to_string();
+    let mut out = Vec::new();
+    for sc in &scenarios {
+        let (mut tb, mut py) = (Vec::new(), Vec::new());
+        let mut frames = 0;
+        let mut bytes = 0;
+        for k in 0..o.pairs.max(1) {
+            let dir = tmp.join(format!("run-{k}"));
+            let _ = std::fs::remove_dir_all(&dir);
+            tb.push(time_process(
+                std::process::Command::new(&exe)
+                    .arg("run")
+                    .arg(sc)
+                    .arg("--out")
+                    .arg(&dir),
+            )?);
+            let summary: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(dir.join("summary.json"))
+                    .with_context(|| format!("reading the summary of {}", sc.display()))?,
+            )?;
+            frames = summary["frames"].as_object().map_or(0, |m| {
+                m.values().filter_map(|c| c["recorded"].as_u64()).sum()
+            });
+            bytes = std::fs::metadata(dir.join("session.mcap")).map_or(0, |m| m.len());
+            let _ = std::fs::remove_dir_all(&dir);
+            let peer_mcap = tmp.join("peer.mcap");
+            py.push(time_process(
+                std::process::Command::new(&o.python)
+                    .arg(&o.peer)
+                    .args(["--sim-seconds", &sim_s, "--mcap"])
+                    .arg(&peer_mcap),
+            )?);
+            let _ = std::fs::remove_file(&peer_mcap);
+        }
+        let mut wr: Vec<f64> = tb
+            .iter()
+            .zip(&py)
+            .map(|(a, b)| b.wall_s / a.wall_s)
+            .collect();
+        let mut cr: Vec<f64> = tb.iter().zip(&py).map(|(a, b)| b.cpu_s / a.cpu_s).collect();
+        out.push(PeerComparison {
+            scenario: sc.display().to_string(),
+            wall_ratio_median: median(&mut wr),
+            cpu_ratio_median: median(&mut cr),
+            bytes_per_frame: bytes as f64 / frames.max(1) as f64,
+            frames,
+            tankbench: tb,
+            peer: py,
+        });
+    }
+    Ok(out)
+}
