@@ -350,11 +350,17 @@ impl Database {
 
     /// The bundled tank.dbc ([`crate::TANK_DBC`]).
     pub fn bundled() -> Database {
+        // Parsed once per process (a few ms), then cloned.
+        static BUNDLED: std::sync::OnceLock<Database> = std::sync::OnceLock::new();
         // The committed generated code was produced from this very text by the same parser, and
         // the test `generated_code_is_up_to_date` parses it on every test run, so a DBC that
         // does not parse cannot be committed.
-        Database::parse(crate::TANK_DBC, "dbc/tank.dbc")
-            .expect("tank.dbc parses (checked by generated_code_is_up_to_date)")
+        BUNDLED
+            .get_or_init(|| {
+                Database::parse(crate::TANK_DBC, "dbc/tank.dbc")
+                    .expect("tank.dbc parses (checked by generated_code_is_up_to_date)")
+            })
+            .clone()
     }
 
     /// Where the DBC came from (file name), as named in errors.
@@ -422,8 +428,13 @@ impl Database {
     }
 
     /// The message with this identifier, classic or FD (the last one of a duplicated ID).
+    #[inline]
     pub fn message_by_id(&self, id: u32, extended: bool) -> Option<&MessageDef> {
-        self.by_id.get(&(id, extended)).map(|&i| &self.messages[i])
+        // The classic index first (no hashing: the nodes look up every frame), then FD ones.
+        match self.classic_index(id, extended) {
+            Some(i) => Some(&self.messages[i]),
+            None => self.by_id.get(&(id, extended)).map(|&i| &self.messages[i]),
+        }
     }
 
     /// Index of the classic message a classic frame with this ID is.
@@ -698,6 +709,17 @@ pub struct SignalBinding {
     /// The whole message, for a multiplexed signal's condition.
     muxed: Option<Box<MessageDef>>,
     index: usize,
+    /// Encoding of an integer signal of at most 52 bits (every raw value and bound exact in
+    /// f64): the saturation bounds and NaN's raw value precomputed, so [`Self::encode_into`]
+    /// costs a division, a round and a clamp (the emulator encodes every sensor sample).
+    fast: Option<FastEncode>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct FastEncode {
+    lo: f64,
+    hi: f64,
+    nan_raw: f64,
 }
 
 impl SignalBinding {
@@ -714,6 +736,18 @@ impl SignalBinding {
             mask: s.mask(),
             muxed: (s.mux != Mux::Always).then(|| Box::new(m.clone())),
             index,
+            fast: (s.value_type == ValueType::Integer
+                && s.size <= 52
+                && s.factor != 0.0
+                && s.shift().is_some())
+            .then(|| {
+                let b = s.raw_bounds();
+                FastEncode {
+                    lo: b.lo as f64,
+                    hi: b.hi as f64,
+                    nan_raw: 0i128.clamp(b.lo, b.hi) as f64,
+                }
+            }),
         }
     }
 
@@ -805,9 +839,29 @@ impl SignalBinding {
     }
 
     /// Writes `physical` into `data` (round to nearest, saturate, NaN as raw 0).
+    #[inline]
     pub fn encode_into(&self, physical: f64, data: &mut [u8; 8]) {
-        self.signal
-            .encode(physical, &mut data[..(self.dlc as usize).min(8)]);
+        let Some(f) = &self.fast else {
+            self.signal
+                .encode(physical, &mut data[..(self.dlc as usize).min(8)]);
+            return;
+        };
+        // The same arithmetic as SignalDef::physical_to_raw, in f64 (exact for <= 52 bits).
+        let raw = if physical.is_nan() {
+            f.nan_raw
+        } else {
+            ((physical - self.signal.offset) / self.signal.factor)
+                .round()
+                .clamp(f.lo, f.hi)
+        };
+        let bits = ((raw as i64) as u64 & self.mask) << self.shift;
+        let clear = !(self.mask << self.shift);
+        // Bytes past the DLC stay zero: the signal lies within it (validated at load).
+        *data = if self.signal.little_endian {
+            ((u64::from_le_bytes(*data) & clear) | bits).to_le_bytes()
+        } else {
+            ((u64::from_be_bytes(*data) & clear) | bits).to_be_bytes()
+        };
     }
 
     /// The message name.
@@ -1111,6 +1165,37 @@ mod tests {
     }
 
     proptest! {
+        /// The binding's fast encoder writes the bits SignalDef::encode writes, whatever the
+        /// width (up to 52 bits), byte order, sign, scaling, range and value (NaN, huge).
+        #[test]
+        fn binding_fast_encode_equals_the_signal_encoder(
+            size in 1u32..=52,
+            start in 0u32..64,
+            intel in any::<bool>(),
+            signed in any::<bool>(),
+            factor in prop_oneof![Just(1.0), Just(0.01), Just(0.1), Just(-0.5), 1e-4f64..10.0],
+            offset in prop_oneof![Just(0.0), -100.0f64..100.0],
+            range in prop_oneof![Just((0.0, 0.0)), (-1e4f64..0.0, 0.0f64..1e4)],
+            value in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), Just(-1e300), -1e7f64..1e7],
+            fill in any::<u64>(),
+        ) {
+            let order = if intel { 1 } else { 0 };
+            let sign = if signed { "-" } else { "+" };
+            let text = format!(
+                "VERSION \"\"\nNS_ :\nBS_:\nBU_: A\nBO_ 100 M: 8 A\n SG_ S : {start}|{size}@{order}{sign} ({factor:?},{offset:?}) [{:?}|{:?}] \"\" A\n",
+                range.0, range.1
+            );
+            // Layouts that do not fit 8 bytes are refused at load: nothing to compare.
+            if let Ok(db) = Database::parse(&text, "p.dbc") {
+                let b = db.signal("M", "S").expect("the one signal");
+                let mut fast = fill.to_le_bytes();
+                let mut slow = fast;
+                b.encode_into(value, &mut fast);
+                b.signal().encode(value, &mut slow);
+                prop_assert_eq!(fast, slow, "{}", text);
+            }
+        }
+
         #[test]
         fn generic_and_generated_codecs_agree_on_every_tank_dbc_message(
             bytes in prop::array::uniform8(any::<u8>()),

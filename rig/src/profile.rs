@@ -143,6 +143,12 @@ const EMULATOR_EXTRAS: [&str; 4] = [
 impl RigProfile {
     /// The bundled profile: the default rig on dbc/tank.dbc.
     pub fn bundled() -> RigProfile {
+        // Loaded once per process, then cloned (campaigns build thousands of setups).
+        static BUNDLED: std::sync::OnceLock<RigProfile> = std::sync::OnceLock::new();
+        BUNDLED.get_or_init(RigProfile::load_bundled).clone()
+    }
+
+    fn load_bundled() -> RigProfile {
         let source = SourceFile {
             path: PathBuf::from(BUNDLED_PROFILE_PATH),
             text: BUNDLED_PROFILE_TOML.to_string(),
