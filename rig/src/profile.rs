@@ -308,6 +308,7 @@ fn compose_bus(rig: &Database, publish: &[String], extras: bool) -> Result<Datab
         wanted.extend(EMULATOR_EXTRAS);
     }
     let mut messages: Vec<MessageDef> = rig.messages().to_vec();
+    let mut added = false;
     for name in wanted {
         let Some(m) = bundled.message_by_name(name) else {
             return Err(format!("{name} is not a message of tank.dbc"));
@@ -336,8 +337,16 @@ fn compose_bus(rig: &Database, publish: &[String], extras: bool) -> Result<Datab
                     other.name, other.id, m.id
                 ));
             }
-            (None, None) => messages.push(m.clone()),
+            (None, None) => {
+                messages.push(m.clone());
+                added = true;
+            }
         }
+    }
+    if !added {
+        // Every message wanted is the rig's own already (the bundled bus): the rig's DBC is the
+        // bus, its decoding plans built once.
+        return Ok(rig.clone());
     }
     Database::from_messages(messages, &format!("{} + tank.dbc", rig.origin()))
         .map_err(|e| e.to_string())
