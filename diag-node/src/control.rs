@@ -218,17 +218,26 @@ impl ControllerConfig {
             p.setpoint_cm > 0.0,
             "must be > 0",
         )?;
-        check("kp", p.kp, p.kp >= 0.0, "must be >= 0")?;
-        check("ki", p.ki, p.ki >= 0.0, "must be >= 0")?;
-        check("kd", p.kd, p.kd >= 0.0, "must be >= 0")?;
-        check("tf_s", p.tf_s, p.tf_s > 0.0, "must be > 0")?;
-        check("tt_s", p.tt_s, p.tt_s > 0.0, "must be > 0")?;
-        check("bias_pct", p.bias_pct, true, "must be finite")?;
+        // Gains beyond MAX_GAIN turn a 0.01 cm quantisation step into a full-scale command:
+        // no loop on a real rig runs there, and the integrator would overflow to inf.
+        let gain = |v: f64| (0.0..=MAX_GAIN).contains(&v);
+        check("kp", p.kp, gain(p.kp), "must be in [0, 1e4]")?;
+        check("ki", p.ki, gain(p.ki), "must be in [0, 1e4]")?;
+        check("kd", p.kd, gain(p.kd), "must be in [0, 1e4]")?;
+        let time = |v: f64| v > 0.0 && v <= MAX_TIME_S;
+        check("tf_s", p.tf_s, time(p.tf_s), "must be in (0, 1e5] s")?;
+        check("tt_s", p.tt_s, time(p.tt_s), "must be in (0, 1e5] s")?;
+        check(
+            "bias_pct",
+            p.bias_pct,
+            (-100.0..=100.0).contains(&p.bias_pct),
+            "must be in [-100, 100] %",
+        )?;
         check(
             "hysteresis_cm",
             p.hysteresis_cm,
-            p.hysteresis_cm >= 0.0,
-            "must be >= 0",
+            (0.0..=1e4).contains(&p.hysteresis_cm),
+            "must be in [0, 1e4] cm",
         )?;
         check(
             "out_min_pct",
@@ -257,6 +266,11 @@ impl ControllerConfig {
         Ok(p)
     }
 }
+
+/// Largest controller gain accepted (kp %/cm, ki %/(cm s), kd % s/cm).
+pub const MAX_GAIN: f64 = 1e4;
+/// Largest controller time constant accepted (tf_s, tt_s), s.
+pub const MAX_TIME_S: f64 = 1e5;
 
 /// A level controller with its internal state.
 #[derive(Clone, Debug)]

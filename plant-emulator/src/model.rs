@@ -44,6 +44,17 @@ pub const TIME_EPS_S: f64 = 1e-9;
 /// Largest accepted pump delay T_d (s).
 pub const MAX_PUMP_DELAY_S: f64 = 3600.0;
 
+/// Smallest accepted RK4 sub-step (s): 10,000 sub-steps per simulated second bound the work
+/// of a run (a 30-day scenario at this step is about 2.6e10 sub-steps, not days of work; the
+/// default 0.02 s is already far below the rig's fastest time constant).
+pub const MIN_RK4_STEP_S: f64 = 1e-4;
+
+/// Largest tank cross-section accepted (cm^2): 100 m^2.
+pub const MAX_AREA_CM2: f64 = 1e6;
+
+/// Largest tank height accepted (cm): 100 m.
+pub const MAX_HEIGHT_CM: f64 = 1e4;
+
 /// Rig configuration.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Deserialize, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -157,26 +168,69 @@ impl PlantParams {
                 })
             }
         };
-        check("area1_cm2", "> 0", self.area1_cm2, self.area1_cm2 > 0.0)?;
-        check("area2_cm2", "> 0", self.area2_cm2, self.area2_cm2 > 0.0)?;
-        check("height1_cm", "> 0", self.height1_cm, self.height1_cm > 0.0)?;
-        check("height2_cm", "> 0", self.height2_cm, self.height2_cm > 0.0)?;
-        check("c_db_cm2", ">= 0", self.c_db_cm2, self.c_db_cm2 >= 0.0)?;
-        check("c_do_cm2", ">= 0", self.c_do_cm2, self.c_do_cm2 >= 0.0)?;
-        check("g_cm_s2", "> 0", self.g_cm_s2, self.g_cm_s2 > 0.0)?;
+        let within = |v: f64, lo: f64, hi: f64| (lo..=hi).contains(&v);
+        check(
+            "area1_cm2",
+            "in [1, 1e6] cm^2",
+            self.area1_cm2,
+            within(self.area1_cm2, 1.0, MAX_AREA_CM2),
+        )?;
+        check(
+            "area2_cm2",
+            "in [1, 1e6] cm^2",
+            self.area2_cm2,
+            within(self.area2_cm2, 1.0, MAX_AREA_CM2),
+        )?;
+        check(
+            "height1_cm",
+            "in [1, 1e4] cm",
+            self.height1_cm,
+            within(self.height1_cm, 1.0, MAX_HEIGHT_CM),
+        )?;
+        check(
+            "height2_cm",
+            "in [1, 1e4] cm",
+            self.height2_cm,
+            within(self.height2_cm, 1.0, MAX_HEIGHT_CM),
+        )?;
+        // A discharge area (coefficient x orifice) cannot exceed the tank it drains.
+        let link_max = self.area1_cm2.min(self.area2_cm2);
+        check(
+            "c_db_cm2",
+            "in [0, min(area1_cm2, area2_cm2)]",
+            self.c_db_cm2,
+            within(self.c_db_cm2, 0.0, link_max),
+        )?;
+        check(
+            "c_do_cm2",
+            "in [0, area2_cm2]",
+            self.c_do_cm2,
+            within(self.c_do_cm2, 0.0, self.area2_cm2),
+        )?;
+        check(
+            "g_cm_s2",
+            "in [1, 1e4] cm/s^2",
+            self.g_cm_s2,
+            within(self.g_cm_s2, 1.0, 1e4),
+        )?;
         let k = self.pump_gain_cm3s_per_pct;
-        check("pump_gain_cm3s_per_pct", "> 0", k, k > 0.0)?;
+        check(
+            "pump_gain_cm3s_per_pct",
+            "in (0, 1e5] cm^3/s per %",
+            k,
+            k > 0.0 && k <= 1e5,
+        )?;
         check(
             "pump_a_per_s",
-            "> 0",
+            "in [1e-4, 1e3] 1/s",
             self.pump_a_per_s,
-            self.pump_a_per_s > 0.0,
+            within(self.pump_a_per_s, 1e-4, 1e3),
         )?;
         check(
             "pump_b_per_s",
-            "> 0",
+            "in [1e-4, 1e3] 1/s",
             self.pump_b_per_s,
-            self.pump_b_per_s > 0.0,
+            within(self.pump_b_per_s, 1e-4, 1e3),
         )?;
         let td = self.pump_delay_s;
         check(
@@ -200,7 +254,12 @@ impl PlantParams {
             (0.0..=self.height2_cm).contains(&h2),
         )?;
         let h = self.rk4_step_s;
-        check("rk4_step_s", "in (0, 1] s", h, h > 0.0 && h <= 1.0)?;
+        check(
+            "rk4_step_s",
+            "in [1e-4, 1] s (at most 10,000 RK4 sub-steps per simulated second)",
+            h,
+            within(h, MIN_RK4_STEP_S, 1.0),
+        )?;
         let fastest = self.pump_a_per_s.max(self.pump_b_per_s);
         check(
             "rk4_step_s",
@@ -1237,13 +1296,22 @@ mod tests {
         };
         assert_eq!(
             Plant::new(p).unwrap_err().to_string(),
-            "plant.area1_cm2 must be > 0, got -3"
+            "plant.area1_cm2 must be in [1, 1e6] cm^2, got -3"
         );
         type Edit = fn(&mut PlantParams);
         let cases: [(Edit, &str); 8] = [
-            (|p| p.height2_cm = 0.0, "plant.height2_cm must be > 0"),
-            (|p| p.c_do_cm2 = f64::NAN, "plant.c_do_cm2 must be >= 0"),
-            (|p| p.pump_b_per_s = 0.0, "plant.pump_b_per_s must be > 0"),
+            (
+                |p| p.height2_cm = 0.0,
+                "plant.height2_cm must be in [1, 1e4] cm",
+            ),
+            (
+                |p| p.c_do_cm2 = f64::NAN,
+                "plant.c_do_cm2 must be in [0, area2_cm2]",
+            ),
+            (
+                |p| p.pump_b_per_s = 0.0,
+                "plant.pump_b_per_s must be in [1e-4, 1e3] 1/s",
+            ),
             (
                 |p| p.pump_delay_s = -1.0,
                 "plant.pump_delay_s must be in [0, 3600] s",
@@ -1253,14 +1321,17 @@ mod tests {
                 "plant.h1_init_cm must be in [0, height1_cm], got 70",
             ),
             (
-                |p| p.rk4_step_s = 0.0,
-                "plant.rk4_step_s must be in (0, 1] s",
+                |p| p.rk4_step_s = 1e-9,
+                "plant.rk4_step_s must be in [1e-4, 1] s",
             ),
             (
                 |p| p.rk4_step_s = 0.5,
                 "plant.rk4_step_s must be <= 2 / max(",
             ),
-            (|p| p.g_cm_s2 = f64::INFINITY, "plant.g_cm_s2 must be > 0"),
+            (
+                |p| p.g_cm_s2 = f64::INFINITY,
+                "plant.g_cm_s2 must be in [1, 1e4]",
+            ),
         ];
         for (edit, msg) in cases {
             let mut p = PlantParams::default();

@@ -236,12 +236,8 @@ impl RigProfile {
             .map_err(|e| source.invalid("bus", e))?;
         let resolved = ResolvedRoles::resolve(&bus, &roles)
             .map_err(|e| source.invalid(&format!("roles.{}", e.role()), e.to_string()))?;
-        f.plant
-            .validate()
-            .map_err(|e| source.invalid(&format!("plant.{}", e.field()), e.to_string()))?;
-        f.sensors
-            .validate()
-            .map_err(|e| source.invalid(&format!("sensors.{}", e.field()), e.to_string()))?;
+        crate::scenario::check_rig_tables(&f.plant, &f.sensors, &f.emulator, &f.node)
+            .map_err(|(key, reason)| source.invalid(&key, reason))?;
         Ok(RigProfile {
             name: f.name,
             dbc_name,
@@ -354,5 +350,48 @@ mod tests {
     #[test]
     fn cp1252_bytes_decode() {
         assert_eq!(decode_dbc_bytes(b"caf\xe9 \x80"), "café €");
+    }
+
+    /// Issue 9: a profile's `[emulator]` and `[node]` were not checked (only a scenario's
+    /// merged values were), so `plant-emulator --rig` accepted `slow_period_ms = 0` and
+    /// `diag-node --rig` refused `interlock_cm = nan` as "config field interlock_cm" without
+    /// the file or line. Now the profile is refused at its own line and key.
+    #[test]
+    fn a_profiles_emulator_and_node_tables_are_checked_at_their_line_and_key() {
+        for (from, to, key) in [
+            (
+                "slow_period_ms = 1000      # heartbeat",
+                "slow_period_ms = 0      # heartbeat",
+                "emulator.slow_period_ms",
+            ),
+            (
+                "interlock_cm = 55.0",
+                "interlock_cm = nan",
+                "node.interlock_cm",
+            ),
+            (
+                "status_period_ms = 100",
+                "status_period_ms = 0",
+                "node.status_period_ms",
+            ),
+            ("rk4_step_s = 0.02", "rk4_step_s = 1e-9", "plant.rk4_step_s"),
+        ] {
+            assert!(BUNDLED_PROFILE_TOML.contains(from), "{from}");
+            let text = BUNDLED_PROFILE_TOML.replace(from, to);
+            let line = text
+                .lines()
+                .position(|l| l.starts_with(to.split(' ').next().unwrap()) && l.contains(to))
+                .unwrap()
+                + 1;
+            let source = SourceFile {
+                path: PathBuf::from("lab.toml"),
+                text,
+            };
+            let dbc = ("tank.dbc".to_string(), tankbench_dbc::TANK_DBC.to_string());
+            let e = RigProfile::from_source(source, Some(dbc)).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert_eq!(e.location.map(|l| l.0), Some(line), "{e}");
+            assert!(e.to_string().starts_with("lab.toml: line "), "{e}");
+        }
     }
 }

@@ -165,6 +165,102 @@ fn overlay<T: Serialize + DeserializeOwned + Clone>(base: &T, over: &T, keys: &[
     b.try_into().unwrap_or_else(|_| base.clone())
 }
 
+/// Checks the tables a rig profile and a scenario share (`[plant]`, `[sensors]`,
+/// `[emulator]`, `[node]`), each on its own and against each other: every value finite and in
+/// its physical range, every timer bounded by the sample period. `Err((key, reason))` names
+/// the dotted key (`node.interlock_cm`) as it is written in the file.
+pub fn check_rig_tables(
+    plant: &PlantParams,
+    sensors: &SensorParams,
+    emulator: &EmulatorConfig,
+    node: &NodeSettings,
+) -> Result<(), (String, String)> {
+    let bad = |key: &str, reason: String| Err((key.to_string(), reason));
+    if let Err(e) = plant.validate() {
+        return bad(&format!("plant.{}", e.field()), e.to_string());
+    }
+    if let Err(e) = sensors.validate() {
+        return bad(&format!("sensors.{}", e.field()), e.to_string());
+    }
+    // A sensor's noise or resolution beyond the quantity's whole range measures nothing.
+    let level_range = plant.height1_cm.min(plant.height2_cm);
+    let flow_range = 100.0 * plant.pump_gain_cm3s_per_pct;
+    for (key, v, range, what) in [
+        (
+            "sensors.level_noise_cm",
+            sensors.level_noise_cm,
+            level_range,
+            "the lower tank height",
+        ),
+        (
+            "sensors.level_resolution_cm",
+            sensors.level_resolution_cm,
+            level_range,
+            "the lower tank height",
+        ),
+        (
+            "sensors.flow_noise_cm3s",
+            sensors.flow_noise_cm3s,
+            flow_range,
+            "the pump's full flow (100 % x plant.pump_gain_cm3s_per_pct)",
+        ),
+        (
+            "sensors.flow_resolution_cm3s",
+            sensors.flow_resolution_cm3s,
+            flow_range,
+            "the pump's full flow (100 % x plant.pump_gain_cm3s_per_pct)",
+        ),
+    ] {
+        if v > range {
+            return bad(key, format!("{v} exceeds {what} ({range})"));
+        }
+    }
+    let n = node;
+    if !(n.interlock_cm.is_finite() && n.interlock_cm > 0.0 && n.interlock_cm <= plant.height1_cm) {
+        return bad(
+            "node.interlock_cm",
+            format!(
+                "must be in (0, plant.height1_cm = {} cm] (an interlock above the tank top never trips), got {}",
+                plant.height1_cm, n.interlock_cm
+            ),
+        );
+    }
+    if !(n.interlock_hysteresis_cm.is_finite()
+        && n.interlock_hysteresis_cm >= 0.0
+        && n.interlock_hysteresis_cm < n.interlock_cm)
+    {
+        return bad(
+            "node.interlock_hysteresis_cm",
+            format!(
+                "must be in [0, interlock_cm), got {}",
+                n.interlock_hysteresis_cm
+            ),
+        );
+    }
+    let period = sensors.period_ms;
+    for (key, v) in [
+        ("node.sensor_timeout_ms", n.sensor_timeout_ms),
+        ("emulator.watchdog_ms", emulator.watchdog_ms),
+    ] {
+        if v < period || v > 60_000 {
+            return bad(
+                key,
+                format!("must be in [sensors.period_ms = {period}, 60000] ms, got {v}"),
+            );
+        }
+    }
+    for (key, v) in [
+        ("node.status_period_ms", n.status_period_ms),
+        ("node.slow_period_ms", n.slow_period_ms),
+        ("emulator.slow_period_ms", emulator.slow_period_ms),
+    ] {
+        if !(10..=60_000).contains(&v) {
+            return bad(key, format!("must be in [10, 60000] ms, got {v}"));
+        }
+    }
+    Ok(())
+}
+
 impl Scenario {
     /// A scenario on `rig` with the rig's plant and timers, the default time base, no faults.
     pub fn on_rig(
@@ -281,11 +377,10 @@ impl Scenario {
                 format!("must be in (0, 30 days], got {}", self.duration_s),
             );
         }
-        if let Err(e) = self.plant.validate() {
-            return bad(&format!("plant.{}", e.field()), e.to_string());
-        }
-        if let Err(e) = self.sensors.validate() {
-            return bad(&format!("sensors.{}", e.field()), e.to_string());
+        if let Err((key, reason)) =
+            check_rig_tables(&self.plant, &self.sensors, &self.emulator, &self.node)
+        {
+            return bad(&key, reason);
         }
         if let Err(e) = self.controller.resolve(0.0) {
             return bad(&format!("controller.{}", e.field), e.to_string());
@@ -301,12 +396,6 @@ impl Scenario {
             );
         }
         let n = &self.node;
-        if !(n.interlock_cm.is_finite() && n.interlock_cm > 0.0) {
-            return bad(
-                "node.interlock_cm",
-                format!("must be > 0, got {}", n.interlock_cm),
-            );
-        }
         if n.interlock_cm <= sp {
             return bad(
                 "node.interlock_cm",
@@ -315,39 +404,6 @@ impl Scenario {
                     n.interlock_cm
                 ),
             );
-        }
-        if !(n.interlock_hysteresis_cm.is_finite()
-            && n.interlock_hysteresis_cm >= 0.0
-            && n.interlock_hysteresis_cm < n.interlock_cm)
-        {
-            return bad(
-                "node.interlock_hysteresis_cm",
-                format!(
-                    "must be in [0, interlock_cm), got {}",
-                    n.interlock_hysteresis_cm
-                ),
-            );
-        }
-        let period = self.sensors.period_ms;
-        for (key, v) in [
-            ("node.sensor_timeout_ms", n.sensor_timeout_ms),
-            ("emulator.watchdog_ms", self.emulator.watchdog_ms),
-        ] {
-            if v < period || v > 60_000 {
-                return bad(
-                    key,
-                    format!("must be in [sensors.period_ms = {period}, 60000] ms, got {v}"),
-                );
-            }
-        }
-        for (key, v) in [
-            ("node.status_period_ms", n.status_period_ms),
-            ("node.slow_period_ms", n.slow_period_ms),
-            ("emulator.slow_period_ms", self.emulator.slow_period_ms),
-        ] {
-            if !(10..=60_000).contains(&v) {
-                return bad(key, format!("must be in [10, 60000] ms, got {v}"));
-            }
         }
         for (i, f) in self.faults.iter().enumerate() {
             let at = format!("fault[{i}]");
@@ -488,5 +544,64 @@ area_cm2 = 0.02
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("x.toml: line 2"), "{e}");
+    }
+
+    /// Issue 9: values a scenario accepted that hung the run (`rk4_step_s = 1e-9`: days of
+    /// RK4 work; `[emulator] slow_period_ms = 0`: frames until the disk is full) or made it
+    /// silently meaningless (an interlock above the tank top, a tank of 1e300 cm^2, noise
+    /// larger than the tank, a gain of 1e300): each refused at its line and key.
+    #[test]
+    fn hanging_and_absurd_values_are_refused_at_their_line_and_key() {
+        for (insert, key, line) in [
+            ("[plant]\nrk4_step_s = 1e-9", "plant.rk4_step_s", 6),
+            ("[plant]\narea1_cm2 = 1e300", "plant.area1_cm2", 6),
+            ("[plant]\ng_cm_s2 = 1e300", "plant.g_cm_s2", 6),
+            ("[plant]\npump_a_per_s = 1e-9", "plant.pump_a_per_s", 6),
+            ("[plant]\nc_db_cm2 = 1e300", "plant.c_db_cm2", 6),
+            (
+                "[emulator]\nslow_period_ms = 0",
+                "emulator.slow_period_ms",
+                6,
+            ),
+            ("[node]\nslow_period_ms = 0", "node.slow_period_ms", 6),
+            ("[node]\ninterlock_cm = 1e300", "node.interlock_cm", 6),
+            ("[node]\ninterlock_cm = nan", "node.interlock_cm", 6),
+            (
+                "[sensors]\nlevel_noise_cm = 1e300",
+                "sensors.level_noise_cm",
+                6,
+            ),
+            (
+                "[sensors]\nflow_resolution_cm3s = 1e300",
+                "sensors.flow_resolution_cm3s",
+                6,
+            ),
+        ] {
+            let text = GOOD.replace("seed = 3", &format!("seed = 3\n{insert}"));
+            let e = parse(&text).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{insert}: {e}");
+            assert_eq!(e.location.map(|l| l.0), Some(line), "{insert}: {e}");
+        }
+        for (from, to, key) in [
+            (
+                "setpoint_cm = 30",
+                "setpoint_cm = 30\nkp = 1e300",
+                "controller.kp",
+            ),
+            (
+                "setpoint_cm = 30",
+                "setpoint_cm = 30\nbias_pct = 1e300",
+                "controller.bias_pct",
+            ),
+            (
+                "setpoint_cm = 30",
+                "setpoint_cm = 30\ntt_s = 1e300",
+                "controller.tt_s",
+            ),
+        ] {
+            let e = parse(&GOOD.replace(from, to)).unwrap_err();
+            assert_eq!(e.key.as_deref(), Some(key), "{to}: {e}");
+            assert_eq!(e.location.map(|l| l.0), Some(8), "{to}: {e}");
+        }
     }
 }

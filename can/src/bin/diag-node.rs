@@ -106,6 +106,13 @@ fn setup(args: &Args) -> anyhow::Result<DiagSetup> {
         d.controller.setpoint_cm = sp;
     }
     if let Some(t) = args.sensor_timeout_ms {
+        if t < d.period_ms {
+            return Err(InputError(format!(
+                "--sensor-timeout-ms {t}: must be at least the sample period ({} ms) of rig {}",
+                d.period_ms, d.rig.name
+            ))
+            .into());
+        }
         d.node.sensor_timeout_ms = t;
     }
     Ok(d)

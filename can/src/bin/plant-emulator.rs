@@ -66,6 +66,16 @@ fn main() -> ExitCode {
     }
 }
 
+/// `--watchdog-ms` shorter than the sample period would trip between two pump commands.
+fn check_watchdog(w: u32, period_ms: u32) -> Result<(), InputError> {
+    if w < period_ms {
+        return Err(InputError(format!(
+            "--watchdog-ms {w}: must be at least the sample period ({period_ms} ms)"
+        )));
+    }
+    Ok(())
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     let (mut node, duration_s) = match &args.scenario {
         Some(p) => {
@@ -75,6 +85,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             let mut setup = Setup::load(p, &o)?;
             if let Some(w) = args.watchdog_ms {
+                check_watchdog(w, setup.scenario.sensors.period_ms)?;
                 setup.scenario.emulator.watchdog_ms = w;
             }
             let node = setup
@@ -89,6 +100,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             let mut emulator = rig.emulator.clone();
             if let Some(w) = args.watchdog_ms {
+                check_watchdog(w, rig.sensors.period_ms)?;
                 emulator.watchdog_ms = w;
             }
             let node = EmulatorNode::new(

@@ -33,6 +33,24 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     (line, column)
 }
 
+/// Longest window of a stage (stage 2's slope window, stage 3's LRT window), s.
+pub const MAX_WINDOW_S: f64 = 3600.0;
+/// Longest pure delay of a model (the pump's), s.
+pub const MAX_DELAY_S: f64 = 60.0;
+/// Longest arming or baseline hold, s.
+pub const MAX_HOLD_S: f64 = 86_400.0;
+/// Longest calibration data, s (a scenario's longest run).
+pub const MAX_DATA_S: f64 = 30.0 * 86_400.0;
+/// Largest ARX order (na, nb) of the flow model.
+pub const MAX_MODEL_ORDER: usize = 10;
+
+/// The longest delay (samples) a calibration at `period_s` identified on `duration_s` of data
+/// can hold: [`MAX_DELAY_S`], and a tenth of the data (a delay the data barely span is not
+/// identified).
+pub fn max_delay_samples(period_s: f64, duration_s: f64) -> usize {
+    (MAX_DELAY_S.min(duration_s / 10.0) / period_s).floor() as usize
+}
+
 /// The calibration file format this build reads and writes. Files of another format are
 /// refused (recalibrate with `bench calibrate`).
 pub const CALIBRATION_FORMAT: u32 = 2;
@@ -477,7 +495,11 @@ impl Calibration {
         }
     }
 
-    /// Check every field that the stages rely on.
+    /// Check every field: each number finite and in its physical range (NaN only in the
+    /// `[fit]` figures documented as "NaN when not measurable"), window lengths and delays
+    /// bounded by the sample period ([`MAX_WINDOW_S`], [`MAX_DELAY_S`]) and by the data the
+    /// calibration was identified on, model orders bounded ([`MAX_MODEL_ORDER`]). A refusal
+    /// names the field as it is written in the file (`thresholds.lrt_window`).
     pub fn validate(&self) -> Result<(), CalibrationError> {
         let bad = |field: &str, reason: String| {
             Err(CalibrationError::Invalid {
@@ -485,20 +507,23 @@ impl Calibration {
                 reason,
             })
         };
-        let pos = |field: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
+        // Finite and in [lo, hi] (`open_lo`: lo itself excluded).
+        let range = |field: &str, v: f64, lo: f64, hi: f64, open_lo: bool| {
+            let above = if open_lo { v > lo } else { v >= lo };
+            if v.is_finite() && above && v <= hi {
                 Ok(())
             } else {
-                bad(field, format!("must be > 0, got {v}"))
+                bad(
+                    field,
+                    format!(
+                        "must be in {}{lo}, {hi}], got {v}",
+                        if open_lo { "(" } else { "[" }
+                    ),
+                )
             }
         };
-        let non_neg = |field: &str, v: f64| {
-            if v.is_finite() && v >= 0.0 {
-                Ok(())
-            } else {
-                bad(field, format!("must be finite and >= 0, got {v}"))
-            }
-        };
+        let pos = |field: &str, v: f64, hi: f64| range(field, v, 0.0, hi, true);
+        let non_neg = |field: &str, v: f64, hi: f64| range(field, v, 0.0, hi, false);
         if self.format != CALIBRATION_FORMAT {
             return bad(
                 "format",
@@ -518,9 +543,10 @@ impl Calibration {
                 ),
             );
         }
-        pos("period_s", self.period_s)?;
-        pos("setpoint_cm", self.setpoint_cm)?;
-        let expected_config = if self.rig.single_tank {
+        range("period_s", self.period_s, 1e-3, 60.0, false)?;
+        let period = self.period_s;
+        let r = &self.rig;
+        let expected_config = if r.single_tank {
             "single-tank"
         } else {
             "two-tank"
@@ -530,67 +556,147 @@ impl Calibration {
                 "data.tank_config",
                 format!(
                     "{:?} disagrees with rig.single_tank = {}",
-                    self.data.tank_config, self.rig.single_tank
+                    self.data.tank_config, r.single_tank
                 ),
             );
         }
-        pos("rig.area1_cm2", self.rig.area1_cm2)?;
-        pos("rig.area2_cm2", self.rig.area2_cm2)?;
-        pos("rig.height1_cm", self.rig.height1_cm)?;
-        pos("rig.height2_cm", self.rig.height2_cm)?;
-        pos("rig.g_cm_s2", self.rig.g_cm_s2)?;
-        pos("rig.c_do_cm2", self.rig.c_do_cm2)?;
-        if !self.rig.single_tank {
-            pos("rig.c_db_cm2", self.rig.c_db_cm2)?;
+        // The rig: the same physical ranges as the emulator's plant.
+        range("rig.area1_cm2", r.area1_cm2, 1.0, 1e6, false)?;
+        range("rig.area2_cm2", r.area2_cm2, 1.0, 1e6, false)?;
+        range("rig.height1_cm", r.height1_cm, 1.0, 1e4, false)?;
+        range("rig.height2_cm", r.height2_cm, 1.0, 1e4, false)?;
+        range("rig.g_cm_s2", r.g_cm_s2, 1.0, 1e4, false)?;
+        pos("rig.c_do_cm2", r.c_do_cm2, r.area2_cm2)?;
+        if r.single_tank {
+            non_neg("rig.c_db_cm2", r.c_db_cm2, r.area1_cm2.min(r.area2_cm2))?;
+        } else {
+            pos("rig.c_db_cm2", r.c_db_cm2, r.area1_cm2.min(r.area2_cm2))?;
         }
-        pos(
-            "rig.pump_gain_cm3s_per_pct",
-            self.rig.pump_gain_cm3s_per_pct,
+        pos("rig.pump_gain_cm3s_per_pct", r.pump_gain_cm3s_per_pct, 1e5)?;
+        range("rig.pump_a_per_s", r.pump_a_per_s, 1e-4, 1e3, false)?;
+        range("rig.pump_b_per_s", r.pump_b_per_s, 1e-4, 1e3, false)?;
+        non_neg("rig.pump_delay_s", r.pump_delay_s, MAX_DELAY_S)?;
+        let full_flow = 100.0 * r.pump_gain_cm3s_per_pct;
+        if !(self.setpoint_cm.is_finite()
+            && self.setpoint_cm > 0.0
+            && self.setpoint_cm < r.height1_cm)
+        {
+            return bad(
+                "setpoint_cm",
+                format!(
+                    "must lie inside tank 1 (0 < setpoint < rig.height1_cm = {} cm), got {}",
+                    r.height1_cm, self.setpoint_cm
+                ),
+            );
+        }
+        // What the data were (reported, and bounding the windows below).
+        let d = &self.data;
+        if d.samples == 0 {
+            return bad("data.samples", "must be > 0".into());
+        }
+        pos("data.duration_s", d.duration_s, MAX_DATA_S)?;
+        pos("data.period_measured_s", d.period_measured_s, 60.0)?;
+        non_neg(
+            "data.reached_setpoint_s",
+            d.reached_setpoint_s,
+            d.duration_s,
         )?;
-        pos("rig.pump_a_per_s", self.rig.pump_a_per_s)?;
-        pos("rig.pump_b_per_s", self.rig.pump_b_per_s)?;
-        pos("noise.level_sigma_cm", self.noise.level_sigma_cm)?;
-        pos("noise.flow_sigma_cm3s", self.noise.flow_sigma_cm3s)?;
+        // Measured ranges: noise reads a little below 0 and above the top, never beyond twice
+        // the quantity's range.
+        for (f, v, span) in [
+            ("data.h1_range_cm", d.h1_range_cm, r.height1_cm),
+            ("data.h2_range_cm", d.h2_range_cm, r.height2_cm),
+            ("data.qi_range_cm3s", d.qi_range_cm3s, full_flow),
+            ("data.u_range_pct", d.u_range_pct, 100.0),
+        ] {
+            let within = |x: f64| x.is_finite() && x.abs() <= 2.0 * span;
+            if !(within(v[0]) && within(v[1]) && v[0] <= v[1]) {
+                return bad(
+                    f,
+                    format!(
+                        "must be [min, max] within +-{} (twice the range), got {v:?}",
+                        2.0 * span
+                    ),
+                );
+            }
+        }
+        // Standard errors: finite, >= 0, and below the quantity they qualify (an error as
+        // large as the value identified nothing, and it would widen the thresholds it enters
+        // until the stage can never fire).
         let u = &self.uncertainty;
-        for (f, v) in [
-            ("uncertainty.c_db_cm2", u.c_db_cm2),
-            ("uncertainty.c_do_cm2", u.c_do_cm2),
-            ("uncertainty.pump_flow_rel", u.pump_flow_rel),
-            ("uncertainty.operating_inflow_cm3s", u.operating_inflow_cm3s),
+        for (f, se, of) in [
+            ("uncertainty.c_db_cm2", u.c_db_cm2, r.c_db_cm2),
+            ("uncertainty.c_do_cm2", u.c_do_cm2, r.c_do_cm2),
+            ("uncertainty.pump_flow_rel", u.pump_flow_rel, 1.0),
             (
                 "uncertainty.operating_inflow_se_cm3s",
                 u.operating_inflow_se_cm3s,
+                u.operating_inflow_cm3s,
             ),
-            ("uncertainty.level_sigma_cm", u.level_sigma_cm),
-            ("uncertainty.flow_sigma_cm3s", u.flow_sigma_cm3s),
-            ("fit.eps1_sigma_cm3s", self.fit.eps1_sigma_cm3s),
+            (
+                "uncertainty.level_sigma_cm",
+                u.level_sigma_cm,
+                self.noise.level_sigma_cm,
+            ),
+            (
+                "uncertainty.flow_sigma_cm3s",
+                u.flow_sigma_cm3s,
+                self.noise.flow_sigma_cm3s,
+            ),
         ] {
-            non_neg(f, v)?;
+            non_neg(f, se, of.abs())?;
         }
+        non_neg(
+            "uncertainty.operating_inflow_cm3s",
+            u.operating_inflow_cm3s,
+            full_flow,
+        )?;
         if !(u.c_db_c_do_corr.is_finite() && u.c_db_c_do_corr.abs() <= 1.0) {
             return bad(
                 "uncertainty.c_db_c_do_corr",
                 format!("must be in [-1, 1], got {}", u.c_db_c_do_corr),
             );
         }
-        if !(self.fit.kalman_residual_lrv.is_finite() && self.fit.kalman_residual_lrv > 0.0) {
+        pos(
+            "noise.level_sigma_cm",
+            self.noise.level_sigma_cm,
+            r.height1_cm.min(r.height2_cm),
+        )?;
+        pos(
+            "noise.flow_sigma_cm3s",
+            self.noise.flow_sigma_cm3s,
+            full_flow,
+        )?;
+        // The flow model (eq. 21) and the stage-4 RLS model.
+        let m = &self.flow_model;
+        if m.na > MAX_MODEL_ORDER {
             return bad(
-                "fit.kalman_residual_lrv",
-                format!("must be > 0, got {}", self.fit.kalman_residual_lrv),
+                "flow_model.na",
+                format!("must be at most {MAX_MODEL_ORDER}, got {}", m.na),
             );
         }
-        for (f, r) in [
-            ("data.h1_range_cm", self.data.h1_range_cm),
-            ("data.h2_range_cm", self.data.h2_range_cm),
-            ("data.qi_range_cm3s", self.data.qi_range_cm3s),
-            ("data.u_range_pct", self.data.u_range_pct),
+        if m.nb == 0 || m.nb > MAX_MODEL_ORDER {
+            return bad(
+                "flow_model.nb",
+                format!("must be in [1, {MAX_MODEL_ORDER}], got {}", m.nb),
+            );
+        }
+        let max_delay = max_delay_samples(period, d.duration_s);
+        for (f, v) in [
+            ("flow_model.d", m.d),
+            ("rls.flow_delay", self.rls.flow_delay),
         ] {
-            if !(r[0].is_finite() && r[1].is_finite() && r[0] <= r[1]) {
-                return bad(f, format!("must be [min, max], got {r:?}"));
+            if v > max_delay {
+                return bad(
+                    f,
+                    format!(
+                        "{v} samples ({} s) exceeds the longest delay the data can hold: {max_delay} samples (min({MAX_DELAY_S} s, data.duration_s / 10) at period_s = {period} s)",
+                        v as f64 * period
+                    ),
+                );
             }
         }
-        let m = &self.flow_model;
-        if m.a.len() != m.na || m.b.len() != m.nb || m.nb == 0 {
+        if m.a.len() != m.na || m.b.len() != m.nb {
             return bad(
                 "flow_model",
                 format!(
@@ -605,15 +711,42 @@ impl Calibration {
         if m.a.iter().chain(&m.b).any(|x| !x.is_finite()) || !m.c.is_finite() {
             return bad("flow_model", "coefficients must be finite".into());
         }
-        let t = &self.thresholds;
-        if !(t.rls_lambda > 0.9 && t.rls_lambda <= 1.0) {
+        non_neg("flow_model.sigma2", m.sigma2, full_flow * full_flow)?;
+        if m.poles.iter().flatten().any(|x| !x.is_finite()) {
+            return bad("flow_model.poles", "must be finite".into());
+        }
+        if self.rls.flow_theta0.len() != 3 || self.rls.flow_theta0.iter().any(|x| !x.is_finite()) {
             return bad(
-                "thresholds.rls_lambda",
-                format!("must be in (0.9, 1], got {}", t.rls_lambda),
+                "rls.flow_theta0",
+                format!(
+                    "needs 3 finite values [a, b, c], got {:?}",
+                    self.rls.flow_theta0
+                ),
             );
         }
-        if t.lrt_window == 0 {
-            return bad("thresholds.lrt_window", "must be > 0".into());
+        // The decision settings.
+        let t = &self.thresholds;
+        pos("thresholds.arm_band_cm", t.arm_band_cm, r.height1_cm)?;
+        non_neg("thresholds.arm_s", t.arm_s, MAX_HOLD_S)?;
+        non_neg("thresholds.baseline_s", t.baseline_s, MAX_HOLD_S)?;
+        range(
+            "thresholds.slope_window_s",
+            t.slope_window_s,
+            2.0 * period,
+            MAX_WINDOW_S,
+            false,
+        )?;
+        pos("thresholds.slope_sigma", t.slope_sigma, 1e3)?;
+        non_neg("thresholds.calibration_k", t.calibration_k, 1e3)?;
+        let max_window = (MAX_WINDOW_S / period).floor() as usize;
+        if t.lrt_window == 0 || t.lrt_window > max_window {
+            return bad(
+                "thresholds.lrt_window",
+                format!(
+                    "must be in [1, {max_window}] samples ({MAX_WINDOW_S} s at period_s = {period} s), got {}",
+                    t.lrt_window
+                ),
+            );
         }
         if !(t.lrt_pfa > 0.0 && t.lrt_pfa < 0.5) {
             return bad(
@@ -621,23 +754,82 @@ impl Calibration {
                 format!("must be in (0, 0.5), got {}", t.lrt_pfa),
             );
         }
-        pos("thresholds.cusum_h", t.cusum_h)?;
-        pos("thresholds.slope_window_s", t.slope_window_s)?;
-        pos("thresholds.kalman_q_scale", t.kalman_q_scale)?;
-        non_neg("thresholds.calibration_k", t.calibration_k)?;
-        non_neg("thresholds.baseline_s", t.baseline_s)?;
-        if !(t.noise_ratio_max.is_finite() && t.noise_ratio_max > 1.0) {
+        non_neg("thresholds.cusum_drift", t.cusum_drift, 1e3)?;
+        pos("thresholds.cusum_h", t.cusum_h, 1e6)?;
+        range(
+            "thresholds.kalman_q_scale",
+            t.kalman_q_scale,
+            1e-9,
+            1e9,
+            false,
+        )?;
+        if !(t.rls_lambda > 0.9 && t.rls_lambda <= 1.0) {
+            return bad(
+                "thresholds.rls_lambda",
+                format!("must be in (0.9, 1], got {}", t.rls_lambda),
+            );
+        }
+        pos("thresholds.rls_trace_max", t.rls_trace_max, 1e12)?;
+        pos("thresholds.rls_gain_change", t.rls_gain_change, 1.0)?;
+        pos(
+            "thresholds.ekf_leak_walk_cm2",
+            t.ekf_leak_walk_cm2,
+            r.area1_cm2,
+        )?;
+        non_neg(
+            "thresholds.ekf_area_min_cm2",
+            t.ekf_area_min_cm2,
+            r.area1_cm2,
+        )?;
+        if !(t.noise_ratio_max.is_finite() && t.noise_ratio_max > 1.0 && t.noise_ratio_max <= 1e3) {
             return bad(
                 "thresholds.noise_ratio_max",
-                format!("must be > 1, got {}", t.noise_ratio_max),
+                format!("must be in (1, 1000], got {}", t.noise_ratio_max),
             );
         }
         pos(
             "degrees.nominal_inflow_cm3s",
             self.degrees.nominal_inflow_cm3s,
+            full_flow,
         )?;
-        if !self.degrees.lower_pct.windows(2).all(|w| w[0] < w[1]) {
-            return bad("degrees.lower_pct", "bounds must increase".into());
+        let b = &self.degrees.lower_pct;
+        if !(b.iter().all(|x| x.is_finite() && *x > 0.0 && *x <= 100.0)
+            && b.windows(2).all(|w| w[0] < w[1]))
+        {
+            return bad(
+                "degrees.lower_pct",
+                format!("bounds must increase within (0, 100] %, got {b:?}"),
+            );
+        }
+        // The fit report: the figures the stages use are bounded; the others are reported
+        // only, and may be NaN where calibrate could not measure them (never infinite).
+        let f = &self.fit;
+        non_neg("fit.eps1_sigma_cm3s", f.eps1_sigma_cm3s, full_flow)?;
+        if !(f.kalman_residual_lrv.is_finite()
+            && f.kalman_residual_lrv > 0.0
+            && f.kalman_residual_lrv <= 1e6)
+        {
+            return bad(
+                "fit.kalman_residual_lrv",
+                format!("must be in (0, 1e6], got {}", f.kalman_residual_lrv),
+            );
+        }
+        for (name, v) in [
+            ("fit.area1_identified_cm2", f.area1_identified_cm2),
+            ("fit.area1_se_cm2", f.area1_se_cm2),
+            ("fit.tank2_c_db_cm2", f.tank2_c_db_cm2),
+            ("fit.tank2_c_db_se_cm2", f.tank2_c_db_se_cm2),
+            ("fit.extra_outflow_cm3s", f.extra_outflow_cm3s),
+            ("fit.extra_outflow_se_cm3s", f.extra_outflow_se_cm3s),
+            ("fit.eps1_sigma_predicted_cm3s", f.eps1_sigma_predicted_cm3s),
+            ("fit.flow_model_residual_cm3s", f.flow_model_residual_cm3s),
+        ] {
+            if v.is_infinite() {
+                return bad(
+                    name,
+                    format!("must be finite (or nan: not measured), got {v}"),
+                );
+            }
         }
         Ok(())
     }
@@ -745,5 +937,107 @@ mod tests {
         let mut s = c.clone();
         s.rig.single_tank = true;
         assert_eq!(s.reference_inflow_cm3s(30.0), s.degrees.nominal_inflow_cm3s);
+    }
+
+    /// The bundled calibration with one value replaced (`table.key`, or a top-level key).
+    fn with_value(key: &str, v: toml::Value) -> String {
+        let mut t: toml::Table = toml::from_str(DEFAULT_CALIBRATION_TOML).unwrap();
+        match key.split_once('.') {
+            Some((table, k)) => {
+                t[table].as_table_mut().unwrap().insert(k.into(), v);
+            }
+            None => {
+                t.insert(key.into(), v);
+            }
+        }
+        toml::to_string(&t).unwrap()
+    }
+
+    #[test]
+    fn the_single_tank_calibration_validates() {
+        let text = include_str!("../../../scenarios/single-tank.cal.toml");
+        Calibration::from_toml(text, "single-tank.cal.toml").unwrap();
+    }
+
+    /// Issue 9's inputs: window lengths and delays that allocated 32-800 GB (capacity
+    /// overflow, abort), NaN, negative or zero values that switched the diagnosis off, and
+    /// infinite or absurd ones that widened a threshold until no stage could fire: each is
+    /// refused, naming its own field.
+    #[test]
+    fn out_of_range_nan_and_infinite_calibration_values_are_refused_naming_the_field() {
+        use toml::Value::{Float as F, Integer as I};
+        let cases: Vec<(&str, toml::Value)> = vec![
+            ("thresholds.lrt_window", I(4_294_967_295)),
+            ("thresholds.lrt_window", I(1_000_000_000_000)),
+            ("thresholds.lrt_window", I(0)),
+            ("rls.flow_delay", I(4_294_967_295)),
+            ("rls.flow_delay", I(1_000_000_000_000)),
+            ("flow_model.d", I(1_000_000_000_000)),
+            ("flow_model.na", I(1_000_000)),
+            ("thresholds.slope_window_s", F(1e300)),
+            ("thresholds.slope_window_s", F(0.0)),
+            ("thresholds.arm_band_cm", F(f64::NAN)),
+            ("thresholds.arm_band_cm", F(-1.0)),
+            ("thresholds.arm_band_cm", F(0.0)),
+            ("thresholds.arm_band_cm", F(f64::INFINITY)),
+            ("thresholds.arm_s", F(f64::NAN)),
+            ("thresholds.arm_s", F(-1.0)),
+            ("thresholds.arm_s", F(1e300)),
+            ("thresholds.baseline_s", F(1e300)),
+            ("thresholds.slope_sigma", F(f64::NAN)),
+            ("thresholds.slope_sigma", F(0.0)),
+            ("thresholds.cusum_drift", F(f64::NAN)),
+            ("thresholds.cusum_h", F(1e300)),
+            ("thresholds.kalman_q_scale", F(1e300)),
+            ("thresholds.rls_trace_max", F(1e300)),
+            ("thresholds.rls_gain_change", F(f64::NAN)),
+            ("thresholds.rls_gain_change", F(0.0)),
+            ("thresholds.ekf_leak_walk_cm2", F(1e300)),
+            ("thresholds.ekf_area_min_cm2", F(f64::NAN)),
+            ("thresholds.ekf_area_min_cm2", F(-1.0)),
+            ("thresholds.noise_ratio_max", F(1e300)),
+            ("setpoint_cm", F(1e300)),
+            ("period_s", F(1e-9)),
+            ("data.samples", I(0)),
+            ("data.duration_s", F(f64::NAN)),
+            ("data.period_measured_s", F(f64::INFINITY)),
+            ("data.reached_setpoint_s", F(-1.0)),
+            ("rig.area1_cm2", F(1e300)),
+            ("rig.pump_delay_s", F(f64::NAN)),
+            ("rig.pump_delay_s", F(-1.0)),
+            ("rig.pump_gain_cm3s_per_pct", F(1e300)),
+            ("uncertainty.c_db_cm2", F(1e300)),
+            ("uncertainty.operating_inflow_se_cm3s", F(1e300)),
+            ("uncertainty.level_sigma_cm", F(1e300)),
+            ("noise.level_sigma_cm", F(1e300)),
+            ("flow_model.sigma2", F(f64::NAN)),
+            (
+                "rls.flow_theta0",
+                toml::Value::Array(vec![F(f64::NAN), F(0.1), F(0.0)]),
+            ),
+            ("degrees.nominal_inflow_cm3s", F(1e300)),
+            (
+                "degrees.lower_pct",
+                toml::Value::Array(vec![F(-1.0), F(5.0), F(15.0), F(f64::INFINITY)]),
+            ),
+            ("fit.eps1_sigma_cm3s", F(f64::NAN)),
+            ("fit.kalman_residual_lrv", F(1e300)),
+            ("fit.area1_se_cm2", F(f64::INFINITY)),
+        ];
+        for (key, v) in cases {
+            let shown = v.to_string();
+            match Calibration::from_toml(&with_value(key, v), "cal.toml") {
+                Err(CalibrationError::Invalid { field, reason }) => {
+                    assert_eq!(field, key, "{key} = {shown}: refused as {field}: {reason}")
+                }
+                other => panic!("{key} = {shown}: {other:?}"),
+            }
+        }
+        // A figure calibrate could not measure is written as nan, and read back.
+        Calibration::from_toml(
+            &with_value("fit.area1_identified_cm2", F(f64::NAN)),
+            "cal.toml",
+        )
+        .unwrap();
     }
 }
