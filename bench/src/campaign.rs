@@ -58,6 +58,16 @@ pub struct CampaignOptions {
     pub calibration: Option<PathBuf>,
 }
 
+/// Most seeds per cell: 36,000 runs of the default plan (about 10 h on 2 cores). The
+/// campaign keeps every run's summary for its tables, so this also bounds its memory.
+pub const MAX_SEEDS: u64 = 1000;
+
+/// Most leak-free hours per controller (5,000 runs of 2 h each).
+pub const MAX_LEAK_FREE_HOURS: f64 = 1e4;
+
+/// Most worker threads (`--threads`).
+pub const MAX_THREADS: usize = 256;
+
 /// Default leak sizes: leak flow at the setpoint, % of the nominal inflow Q0 (see the module
 /// docs for why these values).
 pub const DEFAULT_LEAK_PCTS: [f64; 5] = [2.5, 3.5, 10.0, 22.0, 45.0];
@@ -288,16 +298,16 @@ pub fn plan_runs(
     seeds: u64,
     leak_free_hours: f64,
 ) -> Result<Vec<RunSpec>, InputError> {
-    if seeds > u32::MAX as u64 {
+    if seeds > MAX_SEEDS {
         return Err(bad(
             "seeds",
-            format!("at most {} per cell, got {seeds}", u32::MAX),
+            format!("at most {MAX_SEEDS} per cell, got {seeds}"),
         ));
     }
-    if !(leak_free_hours.is_finite() && (0.0..=1e5).contains(&leak_free_hours)) {
+    if !(leak_free_hours.is_finite() && (0.0..=MAX_LEAK_FREE_HOURS).contains(&leak_free_hours)) {
         return Err(bad(
             "leak_free_hours",
-            format!("must be in [0, 1e5], got {leak_free_hours}"),
+            format!("must be in [0, {MAX_LEAK_FREE_HOURS}], got {leak_free_hours}"),
         ));
     }
     if plan.controllers.is_empty() {

@@ -26,12 +26,18 @@
 //! (`_X`) are refused, naming the file and line.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::{CanFrame, TimedFrame};
 
+use crate::interrupt::Interrupt;
 use crate::recording::{RecordError, read_session};
+
+/// Longest line read, bytes. The longest valid line (a 9-digit fraction, a 15-character
+/// interface name, an extended ID, 8 data bytes with `.` separators and a direction flag) is
+/// under 100 bytes; interface names and comments may be longer, so this leaves room.
+pub const MAX_LINE_LEN: usize = 4096;
 
 /// Kernel `CAN_ERR_FLAG`: bit 29 of the identifier word marks an error frame.
 pub const CAN_ERR_FLAG: u32 = 0x2000_0000;
@@ -110,9 +116,52 @@ pub enum CandumpError {
         /// 1-based line number.
         line: u64,
     },
+    /// A line longer than [`MAX_LINE_LEN`]: not a candump log (a binary file, or a log
+    /// without newlines).
+    #[error("{path}:{line}: a line longer than {MAX_LINE_LEN} bytes: not a candump -L log")]
+    LineTooLong {
+        /// The file at fault.
+        path: PathBuf,
+        /// 1-based line number.
+        line: u64,
+    },
+    /// A directory, FIFO or device given as a log.
+    #[error("{path} is not a regular file (a directory, FIFO or device cannot be a candump log)")]
+    NotAFile {
+        /// The path at fault.
+        path: PathBuf,
+    },
+    /// The recording holds no frame: an empty export is refused, never written.
+    #[error("{path} holds no /can/raw frames{}: nothing to export", .note.as_deref().map(|n| format!(" ({n})")).unwrap_or_default())]
+    NoFrames {
+        /// The recording.
+        path: PathBuf,
+        /// Why, when known (e.g. the file is cut before its first chunk).
+        note: Option<String>,
+    },
     /// The recording to export could not be read.
     #[error(transparent)]
     Recording(#[from] RecordError),
+}
+
+impl CandumpError {
+    /// True when the log or recording given is at fault (exit code 2), false for a failure
+    /// of this machine (writing the output, an I/O error while reading).
+    pub fn is_input(&self) -> bool {
+        match self {
+            CandumpError::Line { .. } | CandumpError::NotText { .. } => true,
+            CandumpError::LineTooLong { .. } | CandumpError::NotAFile { .. } => true,
+            CandumpError::Read { source, .. } => matches!(
+                source.kind(),
+                std::io::ErrorKind::NotFound
+                    | std::io::ErrorKind::PermissionDenied
+                    | std::io::ErrorKind::IsADirectory
+            ),
+            CandumpError::Write { .. } => false,
+            CandumpError::Recording(e) => e.is_input(),
+            CandumpError::NoFrames { .. } => true,
+        }
+    }
 }
 
 const HEX: &[u8; 16] = b"0123456789ABCDEF";
@@ -371,10 +420,17 @@ pub struct CandumpReader {
 impl CandumpReader {
     /// Open a log.
     pub fn open(path: &Path) -> Result<CandumpReader, CandumpError> {
-        let file = File::open(path).map_err(|source| CandumpError::Read {
+        let rerr = |source| CandumpError::Read {
             path: path.to_owned(),
             source,
-        })?;
+        };
+        // A FIFO would block the open until a writer comes; a directory is no log.
+        if !std::fs::metadata(path).map_err(rerr)?.is_file() {
+            return Err(CandumpError::NotAFile {
+                path: path.to_owned(),
+            });
+        }
+        let file = File::open(path).map_err(rerr)?;
         Ok(CandumpReader {
             path: path.to_owned(),
             reader: BufReader::with_capacity(256 * 1024, file),
@@ -398,8 +454,10 @@ impl CandumpReader {
     fn next_record(&mut self) -> Result<Option<CandumpRecord>, CandumpError> {
         loop {
             self.buf.clear();
-            let n = self
-                .reader
+            // At most MAX_LINE_LEN + 1 bytes: a file without newlines is refused after 4 kB,
+            // never read whole into memory.
+            let n = (&mut self.reader)
+                .take(MAX_LINE_LEN as u64 + 1)
                 .read_until(b'\n', &mut self.buf)
                 .map_err(|source| CandumpError::Read {
                     path: self.path.clone(),
@@ -409,6 +467,12 @@ impl CandumpReader {
                 return Ok(None);
             }
             self.line += 1;
+            if self.buf.len() > MAX_LINE_LEN {
+                return Err(CandumpError::LineTooLong {
+                    path: self.path.clone(),
+                    line: self.line,
+                });
+            }
             let text = std::str::from_utf8(&self.buf).map_err(|_| CandumpError::NotText {
                 path: self.path.clone(),
                 line: self.line,
@@ -475,6 +539,7 @@ pub fn write_candump<W: Write>(
     w: &mut W,
     interface: &str,
     out_name: &Path,
+    interrupt: Option<&Interrupt>,
 ) -> Result<u64, CandumpError> {
     let werr = |source| CandumpError::Write {
         path: out_name.to_owned(),
@@ -482,11 +547,22 @@ pub fn write_candump<W: Write>(
     };
     let mut line = Vec::with_capacity(64 * 1024);
     let mut n = 0u64;
-    for item in crate::recording::read_frames_streaming(mcap) {
+    let mut frames = crate::recording::read_frames_streaming(mcap);
+    let mut bar = crate::progress::Progress::bytes(
+        frames.progress().1,
+        format!("exporting {}", mcap.display()),
+        true,
+    );
+    let mut cut = None;
+    while let Some(item) = frames.next() {
+        if n.is_multiple_of(4096) && interrupt.is_some_and(Interrupt::is_set) {
+            break;
+        }
         let tf = match item {
             Ok(tf) => tf,
             Err(e @ RecordError::Truncated { .. }) => {
                 tracing::warn!("{e}; exported the {n} frames before it");
+                cut = Some(e.to_string());
                 break;
             }
             Err(e) => return Err(e.into()),
@@ -496,7 +572,15 @@ pub fn write_candump<W: Write>(
         if line.len() >= 60 * 1024 {
             w.write_all(&line).map_err(werr)?;
             line.clear();
+            bar.set_position(frames.progress().0);
         }
+    }
+    bar.finish();
+    if n == 0 && !interrupt.is_some_and(Interrupt::is_set) {
+        return Err(CandumpError::NoFrames {
+            path: mcap.to_owned(),
+            note: cut,
+        });
     }
     w.write_all(&line).map_err(werr)?;
     w.flush().map_err(werr)?;
@@ -512,6 +596,18 @@ pub fn export_candump(
     mcap: &Path,
     out: Option<&Path>,
     iface_override: Option<&str>,
+) -> anyhow::Result<u64> {
+    export_candump_with(mcap, out, iface_override, None)
+}
+
+/// As [`export_candump`], stopping at `interrupt`: a file output is then not written (its
+/// temporary is removed), stdout keeps the lines written so far; the frames exported are
+/// returned.
+pub fn export_candump_with(
+    mcap: &Path,
+    out: Option<&Path>,
+    iface_override: Option<&str>,
+    interrupt: Option<&Interrupt>,
 ) -> anyhow::Result<u64> {
     let interface = match iface_override {
         Some(i) => i.to_owned(),
@@ -530,7 +626,7 @@ pub fn export_candump(
         None => {
             let stdout = std::io::stdout();
             let mut w = BufWriter::with_capacity(64 * 1024, stdout.lock());
-            match write_candump(mcap, &mut w, &interface, Path::new("-")) {
+            match write_candump(mcap, &mut w, &interface, Path::new("-"), interrupt) {
                 Ok(n) => Ok(n),
                 // `bench export ... | head`: the reader went away, not an error of ours.
                 Err(CandumpError::Write { source, .. })
@@ -557,7 +653,12 @@ pub fn export_candump(
                     source,
                 })?;
                 let mut w = BufWriter::with_capacity(64 * 1024, file);
-                let n = write_candump(mcap, &mut w, &interface, &tmp)?;
+                let n = write_candump(mcap, &mut w, &interface, &tmp, interrupt)?;
+                if interrupt.is_some_and(Interrupt::is_set) {
+                    drop(w);
+                    let _ = std::fs::remove_file(&tmp);
+                    return Ok(n);
+                }
                 let file = w.into_inner().map_err(|e| CandumpError::Write {
                     path: tmp.clone(),
                     source: e.into_error(),

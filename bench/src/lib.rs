@@ -14,9 +14,12 @@
 pub mod calibrate;
 pub mod campaign;
 pub mod candump;
+pub mod interrupt;
 pub mod live;
 pub mod lockstep;
+pub mod output;
 pub mod perf;
+pub mod progress;
 pub mod recorded;
 pub mod recording;
 pub mod replay;

@@ -5,6 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use tankbench::interrupt::Interrupt;
+use tankbench::output::{OutputDir, refuse_overwrite};
 use tankbench::recorded::RecordedOverrides;
 use tankbench::session::{self, InputError};
 use tankbench_rig::{Overrides, RigProfile, Setup};
@@ -137,14 +139,15 @@ enum Cmd {
         /// Output directory.
         #[arg(long, default_value = "out/campaign")]
         out: PathBuf,
-        /// Seeds per (controller, leak size) cell.
-        #[arg(long, default_value_t = 3)]
+        /// Seeds per (controller, leak size) cell, at most 1000.
+        #[arg(long, default_value_t = 3,
+              value_parser = clap::value_parser!(u64).range(0..=tankbench::campaign::MAX_SEEDS))]
         seeds: u64,
-        /// Leak-free simulated hours per controller.
-        #[arg(long, default_value_t = 10.0)]
+        /// Leak-free simulated hours per controller, in [0, 10000].
+        #[arg(long, default_value_t = 10.0, value_parser = parse_leak_free_hours)]
         leak_free_hours: f64,
-        /// Worker threads (0 = all cores).
-        #[arg(long, default_value_t = 0)]
+        /// Worker threads (0 = all cores), at most 256.
+        #[arg(long, default_value_t = 0, value_parser = parse_threads)]
         threads: usize,
         /// Calibration file (default: the bundled one).
         #[arg(long)]
@@ -171,19 +174,63 @@ enum Cmd {
     /// recording, without recording, and the plant + controller alone; `bench report` of the
     /// recorded session; and peak memory.
     Perf {
-        /// Simulated hours per run.
-        #[arg(long, default_value_t = 1.0)]
+        /// Simulated hours per run, in (0, 720].
+        #[arg(long, default_value_t = 1.0, value_parser = parse_perf_hours)]
         hours: f64,
-        /// Runs per case (the best is reported).
-        #[arg(long, default_value_t = 3)]
+        /// Runs per case (the best is reported), 1 to 100.
+        #[arg(long, default_value_t = 3, value_parser = parse_repeat)]
         repeat: usize,
         /// Run only this case in this process (used internally for clean peak-RSS figures).
-        #[arg(long)]
+        #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(tankbench::perf::CASES))]
         case: Option<String>,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
     },
+}
+
+/// A finite number in `[lo, hi]` (`open_lo`: `lo` excluded), for clap.
+fn parse_f64_in(s: &str, lo: f64, hi: f64, open_lo: bool) -> Result<f64, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    let above = if open_lo { v > lo } else { v >= lo };
+    if v.is_finite() && above && v <= hi {
+        Ok(v)
+    } else {
+        Err(format!(
+            "must be in {}{lo}, {hi}], got {s}",
+            if open_lo { "(" } else { "[" }
+        ))
+    }
+}
+
+fn parse_leak_free_hours(s: &str) -> Result<f64, String> {
+    parse_f64_in(s, 0.0, tankbench::campaign::MAX_LEAK_FREE_HOURS, false)
+}
+
+fn parse_perf_hours(s: &str) -> Result<f64, String> {
+    parse_f64_in(s, 0.0, 720.0, true)
+}
+
+/// An integer in `[lo, hi]`, for clap.
+fn parse_usize_in(s: &str, lo: usize, hi: usize) -> Result<usize, String> {
+    let v: usize = s
+        .parse()
+        .map_err(|e| format!("{s:?} is not a whole number: {e}"))?;
+    if (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("must be in [{lo}, {hi}], got {s}"))
+    }
+}
+
+fn parse_threads(s: &str) -> Result<usize, String> {
+    parse_usize_in(s, 0, tankbench::campaign::MAX_THREADS)
+}
+
+fn parse_repeat(s: &str) -> Result<usize, String> {
+    parse_usize_in(s, 1, 100)
 }
 
 fn main() -> ExitCode {
@@ -205,6 +252,10 @@ fn main() -> ExitCode {
                     || c.is::<diag_node::config::ConfigError>()
                     || c.downcast_ref::<tankbench::report::ReportError>()
                         .is_some_and(|r| r.is_input())
+                    || c.downcast_ref::<tankbench::recording::RecordError>()
+                        .is_some_and(|r| r.is_input())
+                    || c.downcast_ref::<tankbench::candump::CandumpError>()
+                        .is_some_and(|r| r.is_input())
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
@@ -215,7 +266,7 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
     println!(
         "{}: {} s simulated ({}), {} frames recorded, {} detections, {} false alarms; state {}, isolated {}, leak {:.5} cm^2 -> {}",
         s.scenario,
-        s.duration_s,
+        s.reached_s,
         s.mode,
         s.frames.values().map(|c| c.recorded).sum::<u64>(),
         s.detections.len(),
@@ -237,16 +288,48 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             iface,
             speed,
         } => {
+            for file in tankbench::session::SESSION_FILES {
+                refuse_overwrite(
+                    &out.join(file),
+                    "--out",
+                    &[
+                        ("scenario", Some(&scenario)),
+                        ("--calibration", calibration.as_deref()),
+                        ("--rig", rig.as_deref()),
+                    ],
+                )?;
+            }
             let setup = Setup::load(&scenario, &Overrides { rig, calibration })
                 .map_err(InputError::from)?;
             for w in &setup.warnings {
                 eprintln!("warning: {}: {w}", scenario.display());
             }
             let summary = match iface {
-                None => session::run_lockstep_session(&setup, &out)
-                    .with_context(|| format!("running {}", scenario.display()))?,
-                Some(iface) => tankbench::live::run_socketcan(&setup, &iface, speed, &out)
-                    .with_context(|| format!("running {} on {iface}", scenario.display()))?,
+                None => {
+                    let interrupt =
+                        Interrupt::install().context("installing the signal handlers")?;
+                    let summary =
+                        session::run_lockstep_session_with(&setup, &out, Some(interrupt.clone()))
+                            .with_context(|| format!("running {}", scenario.display()))?;
+                    if summary.interrupted {
+                        print_summary(&summary, &out);
+                        eprintln!(
+                            "interrupted by {} at {:.1} of {} simulated s: {} and {} are finalized and say so (\"interrupted\": true)",
+                            interrupt.name(),
+                            summary.reached_s,
+                            summary.duration_s,
+                            out.join("session.mcap").display(),
+                            out.join("summary.json").display()
+                        );
+                        return Ok(ExitCode::from(interrupt.exit_code()));
+                    }
+                    summary
+                }
+                Some(iface) => {
+                    let _dir = OutputDir::claim(&out, "--out")?;
+                    tankbench::live::run_socketcan(&setup, &iface, speed, &out)
+                        .with_context(|| format!("running {} on {iface}", scenario.display()))?
+                }
             };
             print_summary(&summary, &out);
             Ok(ExitCode::SUCCESS)
@@ -276,6 +359,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             rig,
         } => {
+            refuse_overwrite(
+                &out,
+                "--out",
+                &[
+                    ("input", Some(&input)),
+                    ("--scenario", scenario.as_deref()),
+                    ("--rig", rig.as_deref()),
+                ],
+            )?;
             let o = RecordedOverrides {
                 scenario,
                 rig,
@@ -302,14 +394,28 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             rig,
             out,
-        } => tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
-            input,
-            candump,
-            calibration,
-            scenario,
-            rig,
-            out,
-        }),
+        } => {
+            if let Some(o) = &out {
+                refuse_overwrite(
+                    &tankbench::replay::summary_path_of(o),
+                    "--out",
+                    &[
+                        ("input", Some(&input)),
+                        ("--calibration", calibration.as_deref()),
+                        ("--scenario", scenario.as_deref()),
+                        ("--rig", rig.as_deref()),
+                    ],
+                )?;
+            }
+            tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
+                input,
+                candump,
+                calibration,
+                scenario,
+                rig,
+                out,
+            })
+        }
         Cmd::Export {
             input,
             candump,
@@ -321,7 +427,30 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     InputError::Other("bench export: choose a format (--candump)".into()).into(),
                 );
             }
-            let n = tankbench::candump::export_candump(&input, out.as_deref(), iface.as_deref())?;
+            if let Some(o) = &out {
+                refuse_overwrite(o, "--out", &[("input", Some(&input))])?;
+            }
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            let n = tankbench::candump::export_candump_with(
+                &input,
+                out.as_deref(),
+                iface.as_deref(),
+                Some(&interrupt),
+            )?;
+            if interrupt.is_set() {
+                match &out {
+                    Some(o) => eprintln!(
+                        "interrupted by {} after {n} frames: {} not written",
+                        interrupt.name(),
+                        o.display()
+                    ),
+                    None => eprintln!(
+                        "interrupted by {}: stdout holds the first {n} frames",
+                        interrupt.name()
+                    ),
+                }
+                return Ok(ExitCode::from(interrupt.exit_code()));
+            }
             if out.is_some() {
                 eprintln!("{n} frames exported");
             }
@@ -349,6 +478,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             out,
             summary,
         } => {
+            if let Some(o) = &out {
+                refuse_overwrite(
+                    o,
+                    "--out",
+                    &[("input", Some(&input)), ("--summary", summary.as_deref())],
+                )?;
+            }
             let w = tankbench::report::write_report(&tankbench::report::ReportOptions {
                 input,
                 out,

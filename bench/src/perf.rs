@@ -142,6 +142,7 @@ fn report_case(setup: &Setup, repeat: usize, tmp: &Path) -> anyhow::Result<PerfR
             background_compression: true,
         }),
         progress: false,
+        interrupt: None,
     };
     let stats = run_session(setup, &opts)?.record.unwrap_or_default();
     let s = &setup.scenario;
@@ -214,6 +215,7 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
                         background_compression: case == "record-bg",
                     }),
                     progress: false,
+                    interrupt: None,
                 };
                 let out = run_session(&setup, &opts)?;
                 let stats = out.record.unwrap_or_default();

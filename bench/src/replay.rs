@@ -669,16 +669,21 @@ pub fn report_lines(r: &ReplayReport, input: &Path) -> Vec<String> {
 }
 
 /// Where `--out` puts summary.json: a `.json` path as is, else `DIR/summary.json`.
-fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
+pub fn summary_path_of(out: &Path) -> PathBuf {
     if out.extension().is_some_and(|e| e == "json") {
-        if let Some(dir) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-        Ok(out.to_path_buf())
+        out.to_path_buf()
     } else {
-        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        Ok(out.join("summary.json"))
+        out.join("summary.json")
     }
+}
+
+/// [`summary_path_of`], with its directory created.
+fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
+    let path = summary_path_of(out);
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(path)
 }
 
 /// Run the replay; prints a report and returns the process exit code: 1 when a lockstep

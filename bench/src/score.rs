@@ -20,7 +20,7 @@
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tankbench_dbc::CanFrame;
 use tankbench_dbc::generic::Database;
 use tankbench_dbc::msg::{self, DiagEstimate, DiagStatus, TruthLeak};
@@ -29,7 +29,7 @@ use tankbench_dbc::roles::ResolvedRoles;
 use crate::lockstep::{FrameSink, Sender};
 
 /// Per-message frame counts.
-#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FrameCounts {
     pub sent: u64,
     pub received: u64,
@@ -37,7 +37,7 @@ pub struct FrameCounts {
 }
 
 /// One fault of the ground truth.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TruthFault {
     pub kind: String,
     pub onset_s: f64,
@@ -46,7 +46,7 @@ pub struct TruthFault {
 }
 
 /// A detection: a stage flag or state that rose at or after the onset.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Detection {
     pub stage: String,
     pub t_s: f64,
@@ -54,14 +54,14 @@ pub struct Detection {
 }
 
 /// A false alarm: a stage flag or state that rose before any fault.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FalseAlarm {
     pub stage: String,
     pub t_s: f64,
 }
 
 /// Estimates beside the ground truth at the end of the run.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EstimateReport {
     pub state: String,
     pub isolated_fault: String,
@@ -77,7 +77,7 @@ pub struct EstimateReport {
 
 /// Control performance. The error figures are measured after settling; when the level never
 /// settled (`setpoint_reached` false) they are `null`, never a flattering 0.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ControlReport {
     pub setpoint_cm: f64,
     /// True once the level entered the settling band and stayed there 30 s.
@@ -93,7 +93,7 @@ pub struct ControlReport {
 }
 
 /// Loop latency statistics, ms.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatencyReport {
     pub samples: u64,
     pub p50_ms: f64,
@@ -102,7 +102,7 @@ pub struct LatencyReport {
 }
 
 /// The `summary.json` document.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub scenario: String,
     pub mode: String,
@@ -112,6 +112,13 @@ pub struct Summary {
     /// `start_utc`).
     pub start_utc: String,
     pub duration_s: f64,
+    /// True when the run was stopped early (SIGINT or SIGTERM): the figures cover the
+    /// simulated time up to `reached_s` only.
+    #[serde(default)]
+    pub interrupted: bool,
+    /// Simulated seconds the run reached (`duration_s` unless interrupted).
+    #[serde(default)]
+    pub reached_s: f64,
     /// False when the diag node's DiagStatus is not on this bus (a rig profile that keeps it
     /// off): detections and false alarms could not be scored from the frames.
     pub diagnosis_observed: bool,
@@ -506,6 +513,8 @@ impl Scorer {
             rig: self.bus.rig.clone(),
             start_utc: tankbench_rig::timebase::format_utc(self.start_ns),
             duration_s,
+            interrupted: false,
+            reached_s: duration_s,
             diagnosis_observed: self.has_status,
             frames,
             undecodable_frames: self.undecodable,

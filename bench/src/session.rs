@@ -9,7 +9,9 @@ use anyhow::Context;
 use tankbench_dbc::CanFrame;
 use tankbench_rig::Setup;
 
+use crate::interrupt::Interrupt;
 use crate::lockstep::{FrameSink, Lockstep, Sender};
+use crate::output::{OutputDir, partial_path};
 use crate::recording::{RecordError, RecordStats, RecorderOptions, RecordingMode, SessionRecorder};
 use crate::score::{ScoredBus, Scorer, Summary, TruthFault};
 
@@ -134,8 +136,11 @@ pub struct RecordTo {
 pub struct SessionOptions {
     /// Record every frame to this MCAP file.
     pub record: Option<RecordTo>,
-    /// A progress bar on stderr for runs of an hour of simulated time or more.
+    /// A progress bar on stderr once the run has taken a few seconds.
     pub progress: bool,
+    /// Stop early when this is set (checked every simulated minute): the recording is
+    /// finalized and the summary says `interrupted` and how far the run got.
+    pub interrupt: Option<Interrupt>,
 }
 
 /// A finished session.
@@ -145,8 +150,8 @@ pub struct SessionOutcome {
     pub record: Option<RecordStats>,
 }
 
-/// Runs a setup lockstep to its end: scores it, records it if asked. The recording is
-/// finalized whatever happens (nothing recorded is lost).
+/// Runs a setup lockstep to its end (or to an interrupt): scores it, records it if asked.
+/// The recording is finalized whatever happens (nothing recorded is lost).
 pub fn run_session(setup: &Setup, opts: &SessionOptions) -> anyhow::Result<SessionOutcome> {
     run_session_with(setup, opts, &mut |_, _| {})
 }
@@ -172,20 +177,21 @@ pub fn run_session_with(
     let start_ns = s.start_utc_ns;
     let mut scorer = scorer_for(setup, "lockstep", start_ns);
     let end_ns = lockstep.end_ns();
-    let bar = (opts.progress && s.duration_s >= 3600.0).then(|| {
-        let b = indicatif::ProgressBar::new(s.duration_s as u64);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} {msg} [{bar:40}] {pos}/{len} simulated s ({eta})",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b.set_message(s.name.clone());
-        b
-    });
+    let mut bar = crate::progress::Progress::new(
+        Some(s.duration_s as u64),
+        "{spinner} {msg} [{bar:40}] {pos}/{len} simulated s ({eta})",
+        s.name.clone(),
+        opts.progress,
+    );
+    // One simulated minute per step: the interrupt check and the progress bar's grain.
     let step_ns = 60_000_000_000u64;
     let mut t = start_ns;
+    let mut interrupted = false;
     let result = loop {
+        if opts.interrupt.as_ref().is_some_and(Interrupt::is_set) {
+            interrupted = true;
+            break Ok(());
+        }
         t = t.saturating_add(step_ns).min(end_ns);
         let mut sink = RecordAndScore {
             recorder: recorder.as_mut(),
@@ -194,9 +200,7 @@ pub fn run_session_with(
         };
         match lockstep.run_until(t, &mut sink) {
             Ok(more) => {
-                if let Some(b) = &bar {
-                    b.set_position((t - start_ns) / 1_000_000_000);
-                }
+                bar.set_position((t - start_ns) / 1_000_000_000);
                 if !more || t >= end_ns {
                     break Ok(());
                 }
@@ -204,9 +208,7 @@ pub fn run_session_with(
             Err(e) => break Err(e),
         }
     };
-    if let Some(b) = bar {
-        b.finish_and_clear();
-    }
+    bar.finish();
     // Finalize the recording whatever happened: nothing recorded is lost.
     let stats = recorder.map(SessionRecorder::finish).transpose();
     let path = opts.record.as_ref().map(|r| r.path.display().to_string());
@@ -217,6 +219,10 @@ pub fn run_session_with(
         summary.undecodable_frames = summary.undecodable_frames.max(st.undecodable());
     }
     summary.warnings = setup.warnings.clone();
+    if interrupted {
+        summary.interrupted = true;
+        summary.reached_s = (t - start_ns) as f64 * 1e-9;
+    }
     Ok(SessionOutcome {
         summary,
         record: stats,
@@ -225,16 +231,44 @@ pub fn run_session_with(
 
 /// `bench run` lockstep: `out_dir/session.mcap` and `out_dir/summary.json`.
 pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Summary> {
-    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    run_lockstep_session_with(setup, out_dir, None)
+}
+
+/// Files of a session directory that belong to one run (removed before a new run's files
+/// are put in place). `report.html` is made from the other two by `bench report`.
+pub const SESSION_FILES: [&str; 3] = ["session.mcap", "summary.json", "report.html"];
+
+/// As [`run_lockstep_session`], stopping at `interrupt` (the recording is finalized and the
+/// summary says `"interrupted": true`). The directory is held with a lock for the run (a
+/// second bench on it is refused); the files are written as `session.mcap.partial` and
+/// `summary.json.partial` and renamed in place at the end, after the previous run's files are
+/// removed: the directory never holds the files of two runs. A crash leaves
+/// `session.mcap.partial`, readable up to its last complete chunk.
+pub fn run_lockstep_session_with(
+    setup: &Setup,
+    out_dir: &Path,
+    interrupt: Option<Interrupt>,
+) -> anyhow::Result<Summary> {
+    let dir = OutputDir::claim(out_dir, "--out")?;
+    let mcap = dir.join("session.mcap");
+    let summary_json = dir.join("summary.json");
     let opts = SessionOptions {
         record: Some(RecordTo {
-            path: out_dir.join("session.mcap"),
+            path: partial_path(&mcap),
             background_compression: true,
         }),
         progress: true,
+        interrupt,
     };
     let out = run_session(setup, &opts)?;
-    write_summary(&out_dir.join("summary.json"), &out.summary)?;
+    write_summary(&partial_path(&summary_json), &out.summary)?;
+    dir.publish(
+        &SESSION_FILES,
+        &[
+            (partial_path(&mcap), mcap),
+            (partial_path(&summary_json), summary_json),
+        ],
+    )?;
     Ok(out.summary)
 }
 

@@ -18,7 +18,9 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
         "name = \"long\"\nduration_s = 14400\nseed = 11\n\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n\n[[fault]]\nkind = \"leak\"\nat_s = 600\narea_cm2 = 0.01\n",
     );
     let out = tmp.join("out");
-    let mcap = out.join("session.mcap");
+    // A run records under a temporary name, renamed to session.mcap when it ends: a killed
+    // run leaves session.mcap.partial.
+    let mcap = out.join("session.mcap.partial");
     let mut c = command("bench");
     c.arg("run").arg(&sc).arg("--out").arg(&out);
     let mut run = spawn_captured(&mut c).expect("start bench run");
@@ -50,6 +52,10 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
     assert!(
         !out.join("summary.json").exists(),
         "a killed run must not leave a summary.json"
+    );
+    assert!(
+        !out.join("session.mcap").exists(),
+        "a killed run must not leave a session.mcap beside nothing"
     );
 
     let mut n = 0u64;

@@ -80,6 +80,12 @@ pub enum RecordError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// A directory, FIFO or device given as a recording.
+    #[error("{path} is not a regular file (a directory, FIFO or device cannot be a recording)")]
+    NotAFile {
+        /// The path at fault.
+        path: PathBuf,
+    },
     /// Not an MCAP file (bad magic).
     #[error("{path} is not an MCAP file (bad magic)")]
     NotMcap {
@@ -109,6 +115,29 @@ pub enum RecordError {
         /// What is wrong.
         reason: String,
     },
+}
+
+impl RecordError {
+    /// True when the recording given is at fault (exit code 2): not a regular file, not
+    /// MCAP, cut, corrupt, or a path that does not exist or cannot be read; false for a
+    /// failure of this machine (writing, or an I/O error while reading).
+    pub fn is_input(&self) -> bool {
+        match self {
+            RecordError::NotAFile { .. }
+            | RecordError::NotMcap { .. }
+            | RecordError::Truncated { .. }
+            | RecordError::Corrupt { .. } => true,
+            RecordError::Read { source, .. } => matches!(
+                source.kind(),
+                std::io::ErrorKind::NotFound
+                    | std::io::ErrorKind::PermissionDenied
+                    | std::io::ErrorKind::IsADirectory
+                    | std::io::ErrorKind::InvalidInput
+                    | std::io::ErrorKind::InvalidData
+            ),
+            RecordError::Create { .. } | RecordError::Write { .. } => false,
+        }
+    }
 }
 
 /// How the session was run (metadata record `tankbench`, key `mode`).

@@ -110,6 +110,20 @@ pub enum RawJsonError {
     /// `data` is not base64.
     #[error("field `data` is not standard base64: {0}")]
     Base64(#[from] base64::DecodeSliceError),
+    /// The identifier does not fit its format: over 0x7FF for a standard frame, over
+    /// 0x1FFFFFFF for an extended or error frame. Refused, never masked into another ID.
+    #[error(
+        "field `id` = {id} (0x{id:X}) does not fit a{} identifier (at most 0x{max:X})",
+        if *extended { "n extended" } else { " standard" }
+    )]
+    Id {
+        /// The id field.
+        id: u32,
+        /// The extended field.
+        extended: bool,
+        /// The largest identifier of that format.
+        max: u32,
+    },
     /// `dlc` over 8, or `data` not `dlc` bytes long.
     #[error("field `dlc` = {dlc} but field `data` holds {len} bytes (classic CAN, 8 at most)")]
     Dlc {
@@ -123,6 +137,18 @@ pub enum RawJsonError {
 /// Parse one `/can/raw` message back into a frame.
 pub fn parse_raw_json(bytes: &[u8]) -> Result<CanFrame, RawJsonError> {
     let raw: RawFrameJson<'_> = serde_json::from_slice(bytes)?;
+    let max = if raw.extended || raw.error {
+        0x1FFF_FFFF
+    } else {
+        0x7FF
+    };
+    if raw.id > max {
+        return Err(RawJsonError::Id {
+            id: raw.id,
+            extended: raw.extended,
+            max,
+        });
+    }
     let mut data = [0u8; 8];
     if raw.data.len() > 12 {
         return Err(RawJsonError::Dlc {
@@ -228,5 +254,32 @@ mod tests {
         ));
         let long = br#"{"id":1,"extended":false,"rtr":false,"error":false,"dlc":9,"data":"AAAAAAAAAAAA","interface":"x"}"#;
         assert!(parse_raw_json(long).is_err());
+    }
+
+    /// Issue 9: a foreign MCAP's `/can/raw` ID out of its range was exported as another ID
+    /// (masked to 11 bits); it is refused instead.
+    #[test]
+    fn an_identifier_out_of_its_range_is_refused_never_masked() {
+        let std_over = br#"{"id":2048,"extended":false,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        let e = parse_raw_json(std_over).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                RawJsonError::Id {
+                    id: 2048,
+                    extended: false,
+                    max: 0x7FF
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("0x800"), "{e}");
+        let ext_over = br#"{"id":536870912,"extended":true,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        assert!(matches!(
+            parse_raw_json(ext_over),
+            Err(RawJsonError::Id { .. })
+        ));
+        let ext_ok = br#"{"id":536870911,"extended":true,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        assert_eq!(parse_raw_json(ext_ok).unwrap().id, 0x1FFF_FFFF);
     }
 }

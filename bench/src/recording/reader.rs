@@ -16,8 +16,22 @@ use tankbench_dbc::TimedFrame;
 use super::mcap_writer::{MAGIC, op};
 use super::{RAW_TOPIC, RecordError, raw_json};
 
-/// Largest record the reader accepts (a guard against corrupt lengths), bytes.
+/// Largest record the reader accepts (a guard against corrupt lengths), bytes. A record's
+/// length is also checked against what the file holds before anything is allocated.
 const MAX_RECORD_LEN: u64 = 1 << 30;
+
+/// Largest uncompressed chunk accepted, bytes (tankbench writes 1 MiB chunks; other writers
+/// use a few MiB). The chunk is held whole while its frames are delivered.
+pub const MAX_CHUNK_LEN: u64 = 256 << 20;
+
+/// Up to this size a chunk is decompressed into a buffer reserved from its header's claim;
+/// above it the buffer grows with the bytes that really come out, so a header that lies
+/// (a small record claiming 256 MiB) costs what its data decompress to, not what it claims.
+const RESERVE_CHUNK_LEN: u64 = 16 << 20;
+
+/// Largest summary section read, bytes (a 10-hour recording's is about 100 kB). A larger one
+/// is treated as damaged: the data section is read instead.
+const MAX_SUMMARY_LEN: u64 = 64 << 20;
 
 /// An attachment of a recording (e.g. `tank.dbc`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -119,18 +133,36 @@ impl<'a> Fields<'a> {
 struct RecordCursor {
     file: BufReader<File>,
     pos: u64,
+    /// The file's length when last looked at (it grows while a recorder writes it).
+    len: u64,
     path: PathBuf,
+}
+
+/// Opens a recording for reading; a directory, FIFO or device is refused before it is opened
+/// (opening a FIFO would block until a writer comes).
+fn open_regular(path: &Path) -> Result<(File, u64), RecordError> {
+    let rerr = |source| RecordError::Read {
+        path: path.to_owned(),
+        source,
+    };
+    let meta = std::fs::metadata(path).map_err(rerr)?;
+    if !meta.is_file() {
+        return Err(RecordError::NotAFile {
+            path: path.to_owned(),
+        });
+    }
+    let file = File::open(path).map_err(rerr)?;
+    let len = file.metadata().map_err(rerr)?.len();
+    Ok((file, len))
 }
 
 impl RecordCursor {
     fn open(path: &Path) -> Result<Self, RecordError> {
-        let file = File::open(path).map_err(|source| RecordError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
+        let (file, len) = open_regular(path)?;
         let mut c = RecordCursor {
             file: BufReader::with_capacity(256 * 1024, file),
             pos: 0,
+            len,
             path: path.to_owned(),
         };
         let mut magic = [0u8; 8];
@@ -197,6 +229,21 @@ impl RecordCursor {
                     head[0]
                 ),
             });
+        }
+        // The record must fit in what the file holds: a corrupt or cut length is found here,
+        // before its buffer is allocated.
+        let mut holds = self.len.saturating_sub(offset + 9);
+        if len > holds {
+            if let Ok(m) = self.file.get_ref().metadata() {
+                self.len = m.len();
+                holds = self.len.saturating_sub(offset + 9);
+            }
+            if len > holds {
+                return Err(RecordError::Truncated {
+                    path: self.path.clone(),
+                    offset,
+                });
+            }
         }
         body.clear();
         body.resize(len as usize, 0);
@@ -290,6 +337,8 @@ pub struct FrameStream {
     complete: bool,
     /// Stop at the first chunk (prelude scan for metadata/attachments).
     prelude_only: bool,
+    /// The file's length at open.
+    file_len: u64,
 }
 
 impl FrameStream {
@@ -299,6 +348,7 @@ impl FrameStream {
             Err(e) => (None, Some(e)),
         };
         FrameStream {
+            file_len: cursor.as_ref().map_or(0, |c| c.len),
             cursor,
             path: path.to_owned(),
             pending,
@@ -312,6 +362,14 @@ impl FrameStream {
             attachments: Vec::new(),
             complete: false,
             prelude_only,
+        }
+    }
+
+    /// Bytes of the file passed so far and the file's length (for a progress bar).
+    pub fn progress(&self) -> (u64, u64) {
+        match &self.cursor {
+            Some(c) => (c.pos, c.len),
+            None => (self.file_len, self.file_len),
         }
     }
 
@@ -376,9 +434,10 @@ impl FrameStream {
         let records = f
             .take(usize::try_from(n).unwrap_or(usize::MAX))
             .map_err(err)?;
-        if uncompressed_size > MAX_RECORD_LEN {
+        if uncompressed_size > MAX_CHUNK_LEN {
             return Err(err(format!(
-                "uncompressed size {uncompressed_size} exceeds the 1 GiB limit"
+                "uncompressed size {uncompressed_size} exceeds the {} MiB limit of a chunk",
+                MAX_CHUNK_LEN >> 20
             )));
         }
         self.chunk.clear();
@@ -391,13 +450,22 @@ impl FrameStream {
                             .map_err(|e| err(format!("zstd init: {e}")))?,
                     );
                 }
-                let d = self
-                    .decompressor
-                    .as_mut()
-                    .ok_or_else(|| err("zstd init".to_owned()))?;
-                self.chunk.reserve(uncompressed_size as usize);
-                d.decompress_to_buffer(records, &mut self.chunk)
-                    .map_err(|e| err(format!("zstd: {e}")))?;
+                if uncompressed_size <= RESERVE_CHUNK_LEN {
+                    let d = self
+                        .decompressor
+                        .as_mut()
+                        .ok_or_else(|| err("zstd init".to_owned()))?;
+                    self.chunk.reserve(uncompressed_size as usize);
+                    d.decompress_to_buffer(records, &mut self.chunk)
+                        .map_err(|e| err(format!("zstd: {e}")))?;
+                } else {
+                    // Grow with the real output, one byte past the claim to catch a lie.
+                    let dec = zstd::stream::read::Decoder::with_buffer(records)
+                        .map_err(|e| err(format!("zstd init: {e}")))?;
+                    dec.take(uncompressed_size + 1)
+                        .read_to_end(&mut self.chunk)
+                        .map_err(|e| err(format!("zstd: {e}")))?;
+                }
             }
             other => return Err(err(format!("unsupported compression {other:?}"))),
         }
@@ -558,6 +626,7 @@ pub struct SessionReader {
     metadata: Vec<(String, BTreeMap<String, String>)>,
     attachments: Vec<Attachment>,
     statistics: Option<SessionStatistics>,
+    summary_damage: Option<String>,
 }
 
 impl SessionReader {
@@ -594,6 +663,13 @@ impl SessionReader {
         self.statistics.is_some()
     }
 
+    /// Why the summary section was not used although the file has a footer (e.g. its CRC
+    /// does not match): the metadata and attachments then come from the data section,
+    /// whose chunks carry their own CRCs.
+    pub fn summary_damage(&self) -> Option<&str> {
+        self.summary_damage.as_deref()
+    }
+
     /// Stream the `/can/raw` frames (see [`read_frames_streaming`]).
     pub fn frames(&self) -> FrameStream {
         read_frames_streaming(&self.path)
@@ -606,8 +682,7 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
         path: path.to_owned(),
         source,
     };
-    let mut file = File::open(path).map_err(rerr)?;
-    let len = file.metadata().map_err(rerr)?.len();
+    let (mut file, len) = open_regular(path)?;
     const FOOTER_LEN: u64 = 9 + 20 + 8;
     if len < 8 + FOOTER_LEN {
         return Ok(None);
@@ -627,6 +702,12 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
     if summary_start == 0 || summary_start > footer_at {
         return Err(err(format!(
             "summary start {summary_start} is not before the footer"
+        )));
+    }
+    if footer_at - summary_start > MAX_SUMMARY_LEN {
+        return Err(err(format!(
+            "a summary section of {} bytes (at most {MAX_SUMMARY_LEN} read)",
+            footer_at - summary_start
         )));
     }
     let mut summary = vec![0u8; (footer_at - summary_start) as usize];
@@ -743,16 +824,27 @@ fn read_summary(path: &Path) -> Result<Option<SessionReader>, RecordError> {
         metadata,
         attachments,
         statistics,
+        summary_damage: None,
     }))
 }
 
 /// Open a recording: metadata, attachments and statistics from the summary section when
 /// the file was finished; from the records before the first chunk when it was not (a
-/// crashed recording; statistics are then `None`). Frames via [`SessionReader::frames`].
+/// crashed recording; statistics are then `None`). A finished file whose summary section is
+/// damaged (a bit flip: CRC mismatch, an index pointing astray) is read the same way, with
+/// a warning ([`SessionReader::summary_damage`]): its chunks are checked by their own CRCs.
+/// Frames via [`SessionReader::frames`].
 pub fn read_session(path: &Path) -> Result<SessionReader, RecordError> {
-    if let Some(r) = read_summary(path)? {
-        return Ok(r);
-    }
+    let summary_damage = match read_summary(path) {
+        Ok(Some(r)) => return Ok(r),
+        Ok(None) => None,
+        Err(e @ RecordError::Corrupt { .. }) => {
+            let why = format!("{e}; read the data section instead (its chunks are CRC-checked)");
+            tracing::warn!("{why}");
+            Some(why)
+        }
+        Err(e) => return Err(e),
+    };
     let mut prelude = FrameStream::open(path, true);
     if let Some(e) = prelude.pending.take() {
         return Err(e);
@@ -768,5 +860,81 @@ pub fn read_session(path: &Path) -> Result<SessionReader, RecordError> {
         metadata: std::mem::take(&mut prelude.metadata),
         attachments: std::mem::take(&mut prelude.attachments),
         statistics: None,
+        summary_damage,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str, bytes: &[u8]) -> PathBuf {
+        let p = std::env::temp_dir().join(format!(
+            "tankbench-reader-{}-{name}.mcap",
+            std::process::id()
+        ));
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    fn record(opcode: u8, body: &[u8], claimed_len: u64) -> Vec<u8> {
+        let mut v = vec![opcode];
+        v.extend_from_slice(&claimed_len.to_le_bytes());
+        v.extend_from_slice(body);
+        v
+    }
+
+    /// Issue 9: a 117-byte MCAP claiming a 1 GiB record allocated 1 GB before saying
+    /// "truncated". The length is checked against the file first: nothing is allocated.
+    #[test]
+    fn a_117_byte_file_claiming_a_1_gib_record_is_truncated_without_allocating_it() {
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend(record(op::CHUNK, &[0u8; 100], 1 << 30));
+        assert_eq!(bytes.len(), 117);
+        let p = tmp("1gib", &bytes);
+        let mut s = read_frames_streaming(&p);
+        match s.next() {
+            Some(Err(RecordError::Truncated { offset: 8, .. })) => {}
+            other => panic!("{other:?}"),
+        }
+        assert!(
+            s.body.capacity() < 4096,
+            "{} bytes allocated",
+            s.body.capacity()
+        );
+        assert!(matches!(
+            read_session(&p),
+            Ok(r) if r.statistics().is_none()
+        ));
+        let _ = std::fs::remove_file(&p);
+    }
+
+    /// A chunk whose header claims 200 MiB of records but whose zstd data are a few bytes is
+    /// refused, and the buffer grows only with what really decompresses.
+    #[test]
+    fn a_chunk_lying_about_its_size_costs_what_it_decompresses_to() {
+        let records = zstd::bulk::compress(&[0u8; 64], 3).unwrap();
+        let claimed: u64 = 200 << 20;
+        let mut body = Vec::new();
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&0u64.to_le_bytes());
+        body.extend_from_slice(&claimed.to_le_bytes());
+        body.extend_from_slice(&0u32.to_le_bytes());
+        body.extend_from_slice(&4u32.to_le_bytes());
+        body.extend_from_slice(b"zstd");
+        body.extend_from_slice(&(records.len() as u64).to_le_bytes());
+        body.extend_from_slice(&records);
+        let mut bytes = MAGIC.to_vec();
+        bytes.extend(record(op::CHUNK, &body, body.len() as u64));
+        let p = tmp("chunk-lie", &bytes);
+        let mut s = read_frames_streaming(&p);
+        match s.next() {
+            Some(Err(RecordError::Corrupt { reason, .. })) => {
+                assert!(reason.contains("header says"), "{reason}")
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(s.chunk.capacity() < 1 << 20, "{}", s.chunk.capacity());
+        let _ = std::fs::remove_file(&p);
+    }
 }

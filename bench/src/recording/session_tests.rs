@@ -457,3 +457,51 @@ fn non_mcap_file_is_refused_with_its_path() {
     assert!(s.next().is_none());
     let _ = std::fs::remove_file(&p);
 }
+
+/// Issue 9: a bit flip in the summary section refused a file whose chunks were intact. The
+/// summary is now passed over with a warning and the data section read: every frame, the
+/// metadata, and the end of the data section.
+#[test]
+fn a_bit_flip_in_the_summary_reads_the_intact_chunks_with_a_warning() {
+    let input = frames(3_000, 5);
+    let (path, _) = record_file("summary-flip", &input, 16 * 1024);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let footer = bytes.len() - (9 + 20 + 8);
+    let summary_start = u64::from_le_bytes(bytes[footer + 9..footer + 17].try_into().unwrap());
+    let flip = (summary_start as usize + footer) / 2;
+    bytes[flip] ^= 0x10;
+    std::fs::write(&path, &bytes).unwrap();
+    let r = read_session(&path).unwrap();
+    let why = r.summary_damage().expect("the damage is reported");
+    assert!(why.contains("summary"), "{why}");
+    assert!(r.statistics().is_none());
+    assert!(
+        r.metadata_record("scenario").is_some(),
+        "metadata from the data section"
+    );
+    let mut s = r.frames();
+    let got: Vec<TimedFrame> = s.by_ref().map(|f| f.unwrap()).collect();
+    assert_eq!(got, input);
+    assert!(s.is_complete());
+    let _ = std::fs::remove_file(&path);
+}
+
+/// A FIFO (or a directory) given as a recording is refused before it is opened: opening a
+/// FIFO blocks until a writer comes.
+#[test]
+fn a_fifo_or_directory_is_refused_as_a_recording_without_blocking() {
+    let p = tmp_path("fifo");
+    let _ = std::fs::remove_file(&p);
+    let made = std::process::Command::new("mkfifo").arg(&p).status();
+    assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+    let e = read_session(&p).unwrap_err();
+    assert!(matches!(e, RecordError::NotAFile { .. }), "{e}");
+    assert!(e.is_input());
+    assert!(matches!(
+        read_frames_streaming(&p).next(),
+        Some(Err(RecordError::NotAFile { .. }))
+    ));
+    let _ = std::fs::remove_file(&p);
+    let e = read_session(&std::env::temp_dir()).unwrap_err();
+    assert!(matches!(e, RecordError::NotAFile { .. }), "{e}");
+}
