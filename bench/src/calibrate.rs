@@ -223,7 +223,10 @@ impl SampleSource<'_> {
                 let mut aligner = SampleAligner::new(&setup.rig().resolved, period_s);
                 crate::session::run_session_with(
                     setup,
-                    &crate::session::SessionOptions::default(),
+                    &crate::session::SessionOptions {
+                        progress: true,
+                        ..Default::default()
+                    },
                     &mut |t_ns, frame| {
                         let tf = TimedFrame {
                             t_ns,
@@ -240,12 +243,24 @@ impl SampleSource<'_> {
                 let mut aligner = SampleAligner::new(roles, period_s);
                 let reader = crate::recording::read_session(path)
                     .with_context(|| format!("reading {}", path.display()))?;
-                for tf in reader.frames() {
+                let mut frames = reader.frames();
+                let mut bar = crate::progress::Progress::bytes(
+                    frames.progress().1,
+                    format!("reading {}", path.display()),
+                    true,
+                );
+                let mut n = 0u64;
+                while let Some(tf) = frames.next() {
                     let tf = tf.with_context(|| format!("reading frames of {}", path.display()))?;
                     if let Some(s) = aligner.push(&tf) {
                         f(&s);
                     }
+                    n += 1;
+                    if n.is_multiple_of(4096) {
+                        bar.set_position(frames.progress().0);
+                    }
                 }
+                bar.finish();
             }
             SampleSource::Frames(frames, roles) => {
                 let mut aligner = SampleAligner::new(roles, period_s);

@@ -26,6 +26,14 @@
 //! `OUT/campaign.csv` (one row per run), `OUT/runs.jsonl` (each run's full summary) and
 //! `OUT/campaign.html` (the figures, from the csv and jsonl: [`crate::report::campaign`]),
 //! each written atomically (temp file + rename).
+//!
+//! Nothing finished is lost: each run's summary is appended to `runs.jsonl` the moment the run
+//! ends (one whole line per write), beside `campaign-plan.json` (a digest of the runs and the
+//! calibration). A campaign stopped by SIGINT/SIGTERM (or killed) keeps them, and
+//! `bench campaign --resume` with the same options runs only the others; when all are done
+//! the tables are written and `runs.jsonl` is rewritten in plan order. A campaign started
+//! without `--resume` first removes the previous campaign's files from the directory, and
+//! the directory is locked against a second bench.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -40,6 +48,7 @@ use plant_emulator::model::{Plant, PlantParams};
 use rayon::prelude::*;
 use tankbench_rig::{RigProfile, Scenario, Setup};
 
+use crate::interrupt::Interrupt;
 use crate::score::Summary;
 use crate::session::{self, InputError};
 
@@ -56,6 +65,12 @@ pub struct CampaignOptions {
     pub threads: usize,
     /// Calibration file (default: the bundled one).
     pub calibration: Option<PathBuf>,
+    /// Continue the campaign in `out_dir`: the runs already in its `runs.jsonl` are kept,
+    /// the others run (the options must plan the same runs).
+    pub resume: bool,
+    /// Stop starting runs when this is set; the runs in flight stop at their next simulated
+    /// minute and are not kept.
+    pub interrupt: Option<Interrupt>,
 }
 
 /// Most seeds per cell: 36,000 runs of the default plan (about 10 h on 2 cores). The
@@ -441,9 +456,24 @@ pub fn run_one(
     setpoint_cm: f64,
     cal: &Calibration,
 ) -> anyhow::Result<Summary> {
+    run_one_with(spec, rig, setpoint_cm, cal, None)
+}
+
+/// As [`run_one`], stopping at `interrupt` (the summary then says `interrupted`).
+pub fn run_one_with(
+    spec: &RunSpec,
+    rig: &RigProfile,
+    setpoint_cm: f64,
+    cal: &Calibration,
+    interrupt: Option<Interrupt>,
+) -> anyhow::Result<Summary> {
     let setup = spec.setup(rig, setpoint_cm, cal)?;
-    let out = session::run_session(&setup, &session::SessionOptions::default())
-        .with_context(|| format!("running {}", spec.name))?;
+    let opts = session::SessionOptions {
+        interrupt,
+        ..Default::default()
+    };
+    let out =
+        session::run_session(&setup, &opts).with_context(|| format!("running {}", spec.name))?;
     Ok(out.summary)
 }
 
@@ -462,8 +492,8 @@ pub fn run_campaign_with(
     };
     let rig = RigProfile::bundled();
     let specs = plan_runs(plan, opts.seeds, opts.leak_free_hours)?;
-    std::fs::create_dir_all(&opts.out_dir)
-        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    let dir = crate::output::OutputDir::claim(&opts.out_dir, "--out")?;
+    let mut log = RunLog::open(&dir, &specs, &cal, opts.resume)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.threads)
         .thread_name(|i| format!("campaign-{i}"))
@@ -478,28 +508,59 @@ pub fn run_campaign_with(
             )
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
+        b.set_position(log.done.len() as u64);
         b
     } else {
         indicatif::ProgressBar::hidden()
     };
+    let todo: Vec<&RunSpec> = specs
+        .iter()
+        .filter(|s| !log.done.contains_key(&s.name))
+        .collect();
     let t0 = Instant::now();
-    let summaries: Vec<Summary> = pool.install(|| {
-        specs
-            .par_iter()
-            .map(|spec| {
-                let s = run_one(spec, &rig, plan.setpoint_cm, &cal);
+    let appender = &log.appender;
+    let fresh: Vec<(String, Summary)> = pool.install(|| {
+        todo.par_iter()
+            .filter_map(|spec| {
+                if opts.interrupt.as_ref().is_some_and(Interrupt::is_set) {
+                    return None;
+                }
+                let r = run_one_with(spec, &rig, plan.setpoint_cm, &cal, opts.interrupt.clone())
+                    .and_then(|s| {
+                        if !s.interrupted {
+                            appender.append(&s)?;
+                        }
+                        Ok(s)
+                    });
                 bar.inc(1);
-                s
+                match r {
+                    Ok(s) if s.interrupted => None,
+                    Ok(s) => Some(Ok((spec.name.clone(), s))),
+                    Err(e) => Some(Err(e)),
+                }
             })
             .collect::<anyhow::Result<Vec<_>>>()
     })?;
     bar.finish_and_clear();
     let wall_s = t0.elapsed().as_secs_f64();
+    log.done.extend(fresh);
+    if log.done.len() < specs.len() {
+        return Err(CampaignInterrupted {
+            out_dir: opts.out_dir.clone(),
+            done: log.done.len(),
+            total: specs.len(),
+            signal: opts.interrupt.as_ref().map_or("a signal", Interrupt::name),
+            exit_code: opts.interrupt.as_ref().map_or(130, Interrupt::exit_code),
+        }
+        .into());
+    }
     let runs: Vec<RunResult> = specs
         .into_iter()
-        .zip(summaries)
-        .map(|(spec, summary)| RunResult { spec, summary })
-        .collect();
+        .map(|spec| match log.done.remove(&spec.name) {
+            Some(summary) => Ok(RunResult { spec, summary }),
+            None => Err(anyhow::anyhow!("campaign: run {} has no result", spec.name)),
+        })
+        .collect::<anyhow::Result<_>>()?;
     let csv = csv_table(&runs, &cal);
     let mut jsonl = String::new();
     for r in &runs {
@@ -508,7 +569,8 @@ pub fn run_campaign_with(
     }
     let markdown = markdown(plan, opts, &cal, &runs, wall_s, threads)?;
     write_atomic(&opts.out_dir.join("campaign.csv"), csv.as_bytes())?;
-    write_atomic(&opts.out_dir.join("runs.jsonl"), jsonl.as_bytes())?;
+    // The log of finished runs, rewritten in plan order.
+    write_atomic(&opts.out_dir.join(RUNS_JSONL), jsonl.as_bytes())?;
     write_atomic(&opts.out_dir.join("campaign.md"), markdown.as_bytes())?;
     crate::report::campaign::write_campaign_html(&opts.out_dir, &csv, &jsonl)?;
     Ok(CampaignReport {
@@ -518,6 +580,180 @@ pub fn run_campaign_with(
         wall_s,
         threads,
     })
+}
+
+/// The campaign's log of finished runs: each run's summary, one JSON line, appended the
+/// moment the run ends (rewritten in plan order when the campaign completes).
+pub const RUNS_JSONL: &str = "runs.jsonl";
+
+/// What a campaign's runs were planned from, beside [`RUNS_JSONL`]: `--resume` continues only
+/// a campaign of the same runs and calibration.
+pub const CAMPAIGN_PLAN_JSON: &str = "campaign-plan.json";
+
+/// A campaign stopped by a signal before all its runs ended: the finished ones are in
+/// `runs.jsonl`; `bench campaign --resume` with the same options runs the rest.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "interrupted by {signal}: {done} of {total} runs finished, kept in {}/runs.jsonl; run the same command with --resume to continue",
+    out_dir.display()
+)]
+pub struct CampaignInterrupted {
+    pub out_dir: PathBuf,
+    pub done: usize,
+    pub total: usize,
+    pub signal: &'static str,
+    /// 128 + the signal.
+    pub exit_code: u8,
+}
+
+/// The identity of a campaign's plan: every run (name, kind, size, seed, duration) and the
+/// calibration, as a digest.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct PlanRecord {
+    runs: usize,
+    runs_digest: String,
+    calibration_digest: String,
+    tankbench_version: String,
+}
+
+impl PlanRecord {
+    fn of(specs: &[RunSpec], cal: &Calibration) -> PlanRecord {
+        let mut h = crc32fast::Hasher::new();
+        for s in specs {
+            h.update(format!("{s:?}\n").as_bytes());
+        }
+        PlanRecord {
+            runs: specs.len(),
+            runs_digest: format!("{:08x}", h.finalize()),
+            calibration_digest: format!("{:08x}", crc32fast::hash(cal.to_toml().as_bytes())),
+            tankbench_version: env!("CARGO_PKG_VERSION").to_string(),
+        }
+    }
+}
+
+/// Appends finished runs to `runs.jsonl`, one whole line per write.
+struct Appender {
+    file: std::sync::Mutex<std::fs::File>,
+}
+
+impl Appender {
+    fn append(&self, s: &Summary) -> anyhow::Result<()> {
+        use std::io::Write as _;
+        let mut line = serde_json::to_vec(s).context("serialising a run summary")?;
+        line.push(b'\n');
+        let mut f = self
+            .file
+            .lock()
+            .map_err(|_| anyhow::anyhow!("the runs.jsonl writer panicked"))?;
+        f.write_all(&line).context("appending to runs.jsonl")?;
+        f.flush().context("appending to runs.jsonl")?;
+        Ok(())
+    }
+}
+
+/// The runs already finished (resumed) and the appender of the new ones.
+struct RunLog {
+    done: BTreeMap<String, Summary>,
+    appender: Appender,
+}
+
+impl RunLog {
+    /// A fresh campaign removes the previous one's files (the directory never mixes two
+    /// campaigns) and records its plan; `resume` checks the plan and keeps the runs already
+    /// in `runs.jsonl` (a line cut by a kill is dropped: that run runs again).
+    fn open(
+        dir: &crate::output::OutputDir,
+        specs: &[RunSpec],
+        cal: &Calibration,
+        resume: bool,
+    ) -> anyhow::Result<RunLog> {
+        let plan = PlanRecord::of(specs, cal);
+        let plan_path = dir.join(CAMPAIGN_PLAN_JSON);
+        let runs_path = dir.join(RUNS_JSONL);
+        let mut done = BTreeMap::new();
+        if resume {
+            let text = std::fs::read_to_string(&plan_path).map_err(|e| {
+                InputError::Other(format!(
+                    "--resume: {} has no campaign to resume ({}: {e}); run without --resume",
+                    dir.path().display(),
+                    plan_path.display()
+                ))
+            })?;
+            let old: PlanRecord = serde_json::from_str(&text).map_err(|e| {
+                InputError::Other(format!("--resume: {}: {e}", plan_path.display()))
+            })?;
+            if old != plan {
+                return Err(InputError::Other(format!(
+                    "--resume: {} holds a campaign of other runs ({} runs, calibration {}), these options plan {} runs with calibration {}: give the options it was started with, or run without --resume to start over",
+                    dir.path().display(),
+                    old.runs,
+                    old.calibration_digest,
+                    plan.runs,
+                    plan.calibration_digest
+                ))
+                .into());
+            }
+            let wanted: std::collections::BTreeSet<&str> =
+                specs.iter().map(|s| s.name.as_str()).collect();
+            let text = match std::fs::read_to_string(&runs_path) {
+                Ok(t) => t,
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+                Err(e) => {
+                    return Err(e).with_context(|| format!("reading {}", runs_path.display()));
+                }
+            };
+            let mut dropped = 0;
+            for line in text.lines().filter(|l| !l.trim().is_empty()) {
+                match serde_json::from_str::<Summary>(line) {
+                    Ok(s) if wanted.contains(s.scenario.as_str()) && !s.interrupted => {
+                        done.insert(s.scenario.clone(), s);
+                    }
+                    _ => dropped += 1,
+                }
+            }
+            if dropped > 0 {
+                tracing::warn!(
+                    "{}: {dropped} line(s) not a finished run of this campaign (cut by a kill?): those runs run again",
+                    runs_path.display()
+                );
+            }
+            // The kept lines only, so that appending continues after a whole line.
+            let mut kept = String::new();
+            for s in done.values() {
+                kept.push_str(&serde_json::to_string(s).context("serialising a run summary")?);
+                kept.push('\n');
+            }
+            write_atomic(&runs_path, kept.as_bytes())?;
+        } else {
+            dir.publish(
+                &[
+                    RUNS_JSONL,
+                    CAMPAIGN_PLAN_JSON,
+                    "campaign.md",
+                    "campaign.csv",
+                    "campaign.html",
+                ],
+                &[],
+            )?;
+            write_atomic(
+                &plan_path,
+                serde_json::to_string_pretty(&plan)
+                    .context("serialising the campaign plan")?
+                    .as_bytes(),
+            )?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&runs_path)
+            .with_context(|| format!("opening {}", runs_path.display()))?;
+        Ok(RunLog {
+            done,
+            appender: Appender {
+                file: std::sync::Mutex::new(file),
+            },
+        })
+    }
 }
 
 /// Run the campaign, write OUT/campaign.md and OUT/campaign.csv; returns the Markdown table.
@@ -1515,6 +1751,8 @@ mod tests {
             leak_free_hours: 0.2,
             threads: 2,
             calibration: None,
+            resume: false,
+            interrupt: None,
         }
     }
 
@@ -1882,5 +2120,118 @@ mod tests {
         assert_eq!(rows[2][col("degree_right")], "false");
         assert_eq!(rows[3][col("false_alarms_declared")], "1");
         assert_eq!(rows[4][col("isolation_right")], "false");
+    }
+
+    /// Issue 9: an interrupted campaign kept nothing. Each run's summary is now appended to
+    /// runs.jsonl as it finishes, and `--resume` runs only the missing ones (a line cut by a
+    /// kill runs again): the resumed campaign's tables equal an uninterrupted one's.
+    #[test]
+    fn a_resumed_campaign_keeps_the_finished_runs_and_runs_only_the_rest() {
+        let plan = tiny_plan();
+        let (d1, d2) = (tmpdir("whole"), tmpdir("resumed"));
+        let whole = run_campaign_with(&tiny_opts(&d1), &plan).unwrap();
+        let lines: Vec<String> = std::fs::read_to_string(d1.join(RUNS_JSONL))
+            .unwrap()
+            .lines()
+            .map(String::from)
+            .collect();
+        // d2: the plan record and three finished runs (one of them marked, to see it kept
+        // rather than run again), then a line cut by a kill.
+        std::fs::create_dir_all(&d2).unwrap();
+        std::fs::copy(d1.join(CAMPAIGN_PLAN_JSON), d2.join(CAMPAIGN_PLAN_JSON)).unwrap();
+        let mut marked: Summary = serde_json::from_str(&lines[1]).unwrap();
+        marked
+            .warnings
+            .push("kept from before the interruption".into());
+        let mut log = format!(
+            "{}\n{}\n{}\n",
+            lines[0],
+            serde_json::to_string(&marked).unwrap(),
+            lines[2]
+        );
+        log.push_str(&lines[3][..lines[3].len() / 2]);
+        std::fs::write(d2.join(RUNS_JSONL), log).unwrap();
+        let resumed = run_campaign_with(
+            &CampaignOptions {
+                resume: true,
+                ..tiny_opts(&d2)
+            },
+            &plan,
+        )
+        .unwrap();
+        assert_eq!(resumed.runs.len(), whole.runs.len());
+        let kept = &resumed.runs[1].summary;
+        assert_eq!(
+            kept.warnings.last().map(String::as_str),
+            Some("kept from before the interruption")
+        );
+        marked.warnings.pop();
+        assert_eq!(marked, whole.runs[1].summary);
+        for (a, b) in whole
+            .runs
+            .iter()
+            .zip(&resumed.runs)
+            .filter(|(a, _)| a.spec.name != whole.runs[1].spec.name)
+        {
+            assert_eq!(a.summary, b.summary, "{}", a.spec.name);
+        }
+        let jsonl = std::fs::read_to_string(d2.join(RUNS_JSONL)).unwrap();
+        assert_eq!(jsonl.lines().count(), whole.runs.len());
+
+        // Other options than the campaign's: refused, nothing touched.
+        let e = run_campaign_with(
+            &CampaignOptions {
+                resume: true,
+                seeds: 2,
+                ..tiny_opts(&d2)
+            },
+            &plan,
+        )
+        .unwrap_err();
+        assert!(e.chain().any(|c| c.is::<InputError>()), "{e:#}");
+        assert!(format!("{e:#}").contains("other runs"), "{e:#}");
+        let _ = std::fs::remove_dir_all(&d1);
+        let _ = std::fs::remove_dir_all(&d2);
+    }
+
+    /// An interrupt stops the campaign: it says how many runs finished, writes no tables,
+    /// and a fresh (not resumed) campaign in the same directory first removes the previous
+    /// campaign's files.
+    #[test]
+    fn an_interrupted_campaign_keeps_its_log_and_writes_no_tables() {
+        let plan = tiny_plan();
+        let d = tmpdir("interrupted");
+        run_campaign_with(&tiny_opts(&d), &plan).unwrap();
+        assert!(d.join("campaign.md").exists());
+        let i = Interrupt::new();
+        i.trigger(15);
+        let e = run_campaign_with(
+            &CampaignOptions {
+                interrupt: Some(i),
+                ..tiny_opts(&d)
+            },
+            &plan,
+        )
+        .unwrap_err();
+        let ci = e.downcast_ref::<CampaignInterrupted>().unwrap();
+        assert_eq!((ci.done, ci.total, ci.exit_code), (0, 8, 143));
+        assert!(ci.to_string().contains("--resume"), "{ci}");
+        for f in ["campaign.md", "campaign.csv", "campaign.html"] {
+            assert!(
+                !d.join(f).exists(),
+                "{f} of the previous campaign left beside a new log"
+            );
+        }
+        assert!(d.join(CAMPAIGN_PLAN_JSON).exists());
+        let r = run_campaign_with(
+            &CampaignOptions {
+                resume: true,
+                ..tiny_opts(&d)
+            },
+            &plan,
+        )
+        .unwrap();
+        assert_eq!(r.runs.len(), 8);
+        let _ = std::fs::remove_dir_all(&d);
     }
 }

@@ -410,6 +410,9 @@ pub struct CandumpRecord {
 /// Streams the frames of a candump `-L` log from disk, in constant memory.
 pub struct CandumpReader {
     path: PathBuf,
+    /// Bytes read and the file's length at open.
+    bytes: u64,
+    len: u64,
     reader: BufReader<File>,
     buf: Vec<u8>,
     line: u64,
@@ -431,8 +434,11 @@ impl CandumpReader {
             });
         }
         let file = File::open(path).map_err(rerr)?;
+        let len = file.metadata().map_err(rerr)?.len();
         Ok(CandumpReader {
             path: path.to_owned(),
+            bytes: 0,
+            len,
             reader: BufReader::with_capacity(256 * 1024, file),
             buf: Vec::with_capacity(128),
             line: 0,
@@ -444,6 +450,11 @@ impl CandumpReader {
     /// The file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Bytes read so far and the file's length (for a progress bar).
+    pub fn progress(&self) -> (u64, u64) {
+        (self.bytes, self.len.max(self.bytes))
     }
 
     /// Interface names seen so far, in order of first appearance.
@@ -466,6 +477,7 @@ impl CandumpReader {
             if n == 0 {
                 return Ok(None);
             }
+            self.bytes += n as u64;
             self.line += 1;
             if self.buf.len() > MAX_LINE_LEN {
                 return Err(CandumpError::LineTooLong {
@@ -1032,5 +1044,55 @@ mod tests {
             .to_string();
         assert!(err.contains("no/such/dir"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Issue 9: the reader used `read_until` on unbounded lines, so a file without newlines
+    /// (a binary, a 1 GB line) was read whole into memory. A line is now at most
+    /// MAX_LINE_LEN bytes, and a longer one is refused naming the file and line.
+    #[test]
+    fn a_line_longer_than_the_bound_is_refused_without_reading_it_whole() {
+        let p = tmp_path("long-line");
+        let mut text = String::from("(1.000000) vcan0 100#00\n");
+        text.push_str(&"A".repeat(10 * MAX_LINE_LEN));
+        std::fs::write(&p, &text).unwrap();
+        let mut r = CandumpReader::open(&p).unwrap();
+        assert!(r.next().unwrap().is_ok());
+        let e = r.next().unwrap().unwrap_err();
+        assert!(
+            matches!(e, CandumpError::LineTooLong { line: 2, .. }),
+            "{e}"
+        );
+        assert!(e.is_input());
+        assert!(r.buf.capacity() <= 2 * MAX_LINE_LEN, "{}", r.buf.capacity());
+        assert!(r.next().is_none());
+        let _ = std::fs::remove_file(&p);
+        let e = CandumpReader::open(&std::env::temp_dir()).err().unwrap();
+        assert!(matches!(e, CandumpError::NotAFile { .. }), "{e}");
+    }
+
+    /// Issue 9: exporting a recording without frames exited 0 with an empty log. It is an
+    /// error, and no file is written.
+    #[test]
+    fn exporting_zero_frames_is_an_error_and_writes_nothing() {
+        use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+        let mcap = tmp_path("empty.mcap");
+        let rec = SessionRecorder::create(
+            &mcap,
+            RecorderOptions::for_rig(
+                &tankbench_rig::RigProfile::bundled(),
+                RecordingMode::SocketCan,
+                "vcan0",
+            ),
+        )
+        .unwrap();
+        rec.finish().unwrap();
+        let log = tmp_path("empty.log");
+        let e = export_candump(&mcap, Some(&log), None).unwrap_err();
+        let ce = e.downcast_ref::<CandumpError>().unwrap();
+        assert!(matches!(ce, CandumpError::NoFrames { .. }), "{ce}");
+        assert!(ce.is_input());
+        assert!(e.to_string().contains("nothing to export"), "{e}");
+        assert!(!log.exists());
+        let _ = std::fs::remove_file(&mcap);
     }
 }

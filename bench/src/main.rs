@@ -152,6 +152,10 @@ enum Cmd {
         /// Calibration file (default: the bundled one).
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Continue an interrupted campaign in --out (same options): the runs already in
+        /// its runs.jsonl are kept, only the others run.
+        #[arg(long)]
+        resume: bool,
     },
     /// Write a self-contained HTML report (opens offline): for a session (a directory with
     /// session.mcap, or a .mcap file) the levels, pump and inflow, Kalman residual with its
@@ -407,14 +411,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     ],
                 )?;
             }
-            tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
-                input,
-                candump,
-                calibration,
-                scenario,
-                rig,
-                out,
-            })
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            tankbench::replay::run_replay_with(
+                &tankbench::replay::ReplayOptions {
+                    input,
+                    candump,
+                    calibration,
+                    scenario,
+                    rig,
+                    out,
+                },
+                Some(&interrupt),
+            )
         }
         Cmd::Export {
             input,
@@ -462,16 +470,31 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             leak_free_hours,
             threads,
             calibration,
+            resume,
         } => {
-            let table = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            let r = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
                 out_dir: out,
                 seeds,
                 leak_free_hours,
                 threads,
                 calibration,
-            })?;
-            println!("{table}");
-            Ok(ExitCode::SUCCESS)
+                resume,
+                interrupt: Some(interrupt),
+            });
+            match r {
+                Ok(table) => {
+                    println!("{table}");
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => match e.downcast_ref::<tankbench::campaign::CampaignInterrupted>() {
+                    Some(i) => {
+                        eprintln!("{i}");
+                        Ok(ExitCode::from(i.exit_code))
+                    }
+                    None => Err(e),
+                },
+            }
         }
         Cmd::Report {
             input,

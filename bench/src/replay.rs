@@ -24,8 +24,16 @@
 //!   nothing on the lockstep's millisecond grid).
 //!
 //! The run ends at `start_ns` + the scenario's duration for a lockstep recording, otherwise at
-//! the last frame of the recording. Memory is bounded whatever the time stamps: only the lag
-//! between recorded and replayed diag frames is queued.
+//! the last frame of the recording. A recording cut short (a crashed recorder) is replayed up
+//! to its last frame: the node's frames of that last instant that the cut left out of the
+//! file are not counted against it, and the report says where the recording ends.
+//!
+//! Bounded whatever the time stamps: memory, because at most [`MAX_LAG_FRAMES`] frames per
+//! message wait for their counterpart (beyond that lag the sequences are not the same run, and
+//! only the counts are followed); work, because a replay spans at most [`MAX_SPAN_S`] of the
+//! node's time from its time base (the longest scenario): a frame stamped later (a clock that
+//! jumped, a stamp near `u64::MAX`) is refused with its index and time, instead of polling the
+//! node through centuries.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -39,6 +47,7 @@ use tankbench_dbc::{CanFrame, Node, TimedFrame};
 use tankbench_rig::Setup;
 
 use crate::candump::CandumpReader;
+use crate::interrupt::Interrupt;
 use crate::recorded::{self, RecordedOverrides};
 use crate::recording::{RecordError, read_session};
 use crate::score::{Scorer, Summary};
@@ -116,12 +125,17 @@ pub struct MessageComparison {
     pub same_payload: u64,
     /// First frame that is not exact.
     pub first_mismatch: Option<Mismatch>,
+    /// The two sequences drifted more than [`MAX_LAG_FRAMES`] apart: from there on only the
+    /// counts were followed (never exact).
+    pub lag_exceeded: bool,
 }
 
 impl MessageComparison {
     /// Both sequences have the same length and (when compared) are identical.
     pub fn is_exact(&self) -> bool {
-        self.recorded == self.replayed && (!self.sequence_checked || self.exact == self.recorded)
+        !self.lag_exceeded
+            && self.recorded == self.replayed
+            && (!self.sequence_checked || self.exact == self.recorded)
     }
 }
 
@@ -146,6 +160,11 @@ pub struct ReplayReport {
     pub summary: Summary,
     /// A recording cut short (crashed recorder): frames up to its last complete chunk.
     pub truncated: Option<String>,
+    /// Frames the node sent at the instant a cut (or interrupted) replay ends that the file
+    /// does not hold (not counted against the replay).
+    pub beyond_cut_frames: u64,
+    /// The scenario's duration, s (a cut recording ends before it).
+    pub scenario_duration_s: f64,
 }
 
 impl ReplayReport {
@@ -173,6 +192,14 @@ pub enum ReplayError {
     },
 }
 
+/// Most frames of one message that wait for their counterpart (the lag between the recorded
+/// and the replayed sequence); 10 minutes of DiagStatus at 100 ms. Past it the two sequences
+/// are not the same run: their first difference is kept, and only the counts go on.
+pub const MAX_LAG_FRAMES: usize = 6000;
+
+/// Longest span of node time a replay covers, s: the longest scenario.
+pub const MAX_SPAN_S: f64 = tankbench_rig::scenario::MAX_DURATION_S;
+
 /// One diag-node message followed through the replay.
 struct TrackedMsg {
     id: u32,
@@ -182,6 +209,8 @@ struct TrackedMsg {
     replayed_q: VecDeque<TimedFrame>,
     pairs: u64,
     cmp: MessageComparison,
+    /// The time of the last replayed frame and how many were sent then.
+    tail: (u64, u64),
 }
 
 impl TrackedMsg {
@@ -190,15 +219,64 @@ impl TrackedMsg {
         if self.cmp.sequence_checked {
             self.recorded_q.push_back(tf);
             self.drain_pairs();
+            self.bound_lag();
         }
     }
 
     fn push_replayed(&mut self, tf: TimedFrame) {
         self.cmp.replayed += 1;
+        if self.tail.0 == tf.t_ns {
+            self.tail.1 += 1;
+        } else {
+            self.tail = (tf.t_ns, 1);
+        }
         if self.cmp.sequence_checked {
             self.replayed_q.push_back(tf);
             self.drain_pairs();
+            self.bound_lag();
         }
+    }
+
+    /// A lag past [`MAX_LAG_FRAMES`]: the sequences differ (their first difference is kept);
+    /// from here on only the counts are followed, in constant memory.
+    fn bound_lag(&mut self) {
+        if self.recorded_q.len().max(self.replayed_q.len()) <= MAX_LAG_FRAMES {
+            return;
+        }
+        if self.cmp.first_mismatch.is_none() {
+            self.cmp.first_mismatch = Some(Mismatch {
+                index: self.pairs,
+                recorded: self.recorded_q.front().copied(),
+                replayed: self.replayed_q.front().copied(),
+            });
+        }
+        self.recorded_q = VecDeque::new();
+        self.replayed_q = VecDeque::new();
+        self.cmp.sequence_checked = false;
+        self.cmp.lag_exceeded = true;
+    }
+
+    /// The recording was cut at `cut_ns`: the node's frames of that instant (and after) that
+    /// have no recorded counterpart are beyond the cut, not a difference. Returns how many.
+    fn drop_beyond_cut(&mut self, cut_ns: u64) -> u64 {
+        let mut dropped = 0;
+        if self.cmp.sequence_checked {
+            if self.recorded_q.is_empty() {
+                while self.replayed_q.back().is_some_and(|f| f.t_ns >= cut_ns) {
+                    self.replayed_q.pop_back();
+                    dropped += 1;
+                }
+            }
+        } else if self.tail.0 >= cut_ns {
+            // Counted only: the excess of replayed frames, up to those of the last instant.
+            dropped = self
+                .cmp
+                .replayed
+                .saturating_sub(self.cmp.recorded)
+                .min(self.tail.1);
+        }
+        self.cmp.replayed -= dropped;
+        dropped
     }
 
     fn drain_pairs(&mut self) {
@@ -251,6 +329,8 @@ pub struct ReplayOutcome {
     pub input_frames: u64,
     /// Input frames whose time went backwards.
     pub out_of_order_frames: u64,
+    /// Frames the node sent at the instant a cut recording ends that the file does not hold.
+    pub beyond_cut_frames: u64,
 }
 
 /// The replay engine: feed it every frame of a recording in recording order with
@@ -295,6 +375,7 @@ impl Replayer {
                 recorded_q: VecDeque::new(),
                 replayed_q: VecDeque::new(),
                 pairs: 0,
+                tail: (0, 0),
                 cmp: MessageComparison {
                     name,
                     recorded: 0,
@@ -303,6 +384,7 @@ impl Replayer {
                     exact: 0,
                     same_payload: 0,
                     first_mismatch: None,
+                    lag_exceeded: false,
                 },
             })
             .collect();
@@ -398,14 +480,34 @@ impl Replayer {
     }
 
     /// Poll the node up to `end_ns`, compare, score. `Err(t)`: the wake-up got stuck at `t`.
-    pub fn finish(mut self, end_ns: u64) -> Result<ReplayOutcome, u64> {
+    pub fn finish(self, end_ns: u64) -> Result<ReplayOutcome, u64> {
+        self.finish_at(end_ns, false)
+    }
+
+    /// As [`Replayer::finish`] for a recording cut at `end_ns` (its last frame): the node's
+    /// frames of that instant that the cut left out of the file are not counted
+    /// ([`ReplayOutcome::beyond_cut_frames`]).
+    pub fn finish_cut(self, end_ns: u64) -> Result<ReplayOutcome, u64> {
+        self.finish_at(end_ns, true)
+    }
+
+    fn finish_at(mut self, end_ns: u64, cut: bool) -> Result<ReplayOutcome, u64> {
         self.poll_through(end_ns)?;
+        let beyond_cut_frames = if cut {
+            self.tracked
+                .iter_mut()
+                .map(|t| t.drop_beyond_cut(end_ns))
+                .sum()
+        } else {
+            0
+        };
         let duration_s = end_ns.saturating_sub(self.start_ns) as f64 * 1e-9;
         Ok(ReplayOutcome {
             messages: self.tracked.into_iter().map(TrackedMsg::finish).collect(),
             summary: self.scorer.finish(duration_s),
             input_frames: self.input_frames,
             out_of_order_frames: self.out_of_order,
+            beyond_cut_frames,
         })
     }
 }
@@ -417,6 +519,14 @@ enum Frames {
 }
 
 impl Frames {
+    /// Bytes read and the input's length.
+    fn progress(&self) -> (u64, u64) {
+        match self {
+            Frames::Mcap(s) => s.progress(),
+            Frames::Candump(r) => r.progress(),
+        }
+    }
+
     /// The next frame; `Ok(None)` at the end. A truncated MCAP ends the stream with its
     /// message in `truncated`.
     fn next_frame(&mut self, truncated: &mut Option<String>) -> anyhow::Result<Option<TimedFrame>> {
@@ -441,6 +551,15 @@ impl Frames {
 
 /// Run the diagnosis over the recording and compare; see the module docs.
 pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
+    replay_with(opts, None)
+}
+
+/// As [`replay`], stopping at `interrupt` (checked every 4096 frames): the replay then ends
+/// at the last frame read, and its summary says `interrupted`.
+pub fn replay_with(
+    opts: &ReplayOptions,
+    interrupt: Option<&Interrupt>,
+) -> anyhow::Result<ReplayReport> {
     std::fs::metadata(&opts.input)
         .map_err(|e| InputError::Other(format!("{}: cannot read: {e}", opts.input.display())))?;
     let overrides = RecordedOverrides {
@@ -487,10 +606,13 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
                     opts.input.display()
                 ))
             })?;
-        // Recordings before time bases were recorded ran from 0.
+        // The recorded time base; a recording without one (from before time bases were
+        // recorded, or a foreign file) starts where a lockstep run sends its first frames:
+        // at its first frame.
         let start = reader
             .metadata_record("scenario")
-            .map(|m| m.get("start_ns").and_then(|v| v.parse().ok()).unwrap_or(0));
+            .and_then(|m| m.get("start_ns"))
+            .and_then(|v| v.parse().ok());
         (
             source,
             setup,
@@ -503,13 +625,30 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         .next_frame(&mut truncated)
         .with_context(|| format!("reading {}", opts.input.display()))?;
     let Some(first) = first else {
-        return Err(
-            InputError::Other(format!("{}: no frames to replay", opts.input.display())).into(),
-        );
+        return Err(InputError::Other(format!(
+            "{}: no frames to replay{}",
+            opts.input.display(),
+            truncated
+                .as_deref()
+                .map(|t| format!(" ({t})"))
+                .unwrap_or_default()
+        ))
+        .into());
     };
     let start_ns = match (source, recorded_start_ns) {
         (ReplaySource::Lockstep, Some(t)) => t,
         _ => first.t_ns,
+    };
+    let span_ns = (MAX_SPAN_S * 1e9) as u64;
+    let latest_ns = start_ns.saturating_add(span_ns);
+    let too_late = |index: u64, tf: &TimedFrame| -> anyhow::Error {
+        InputError::Other(format!(
+            "{}: frame {index} is stamped {} ns, {:.0} s after the replay's time base {start_ns} ns: a replay covers at most {MAX_SPAN_S} s (the longest scenario); the recording's clock jumped",
+            opts.input.display(),
+            tf.t_ns,
+            tf.t_ns.saturating_sub(start_ns) as f64 * 1e-9
+        ))
+        .into()
     };
     let mut replayer = Replayer::new(&setup, start_ns)
         .with_context(|| format!("building the diag node for {}", setup.source.path.display()))?;
@@ -517,27 +656,63 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         path: opts.input.clone(),
         t_ns,
     };
+    if first.t_ns > latest_ns {
+        return Err(too_late(0, &first));
+    }
+    let (_, total_bytes) = frames.progress();
+    let mut bar = crate::progress::Progress::bytes(
+        total_bytes,
+        format!("replaying {}", opts.input.display()),
+        true,
+    );
     let mut last_t_ns = first.t_ns;
+    let mut index = 0u64;
+    let mut interrupted = false;
     replayer.push(&first).map_err(stuck)?;
     while let Some(tf) = frames
         .next_frame(&mut truncated)
         .with_context(|| format!("reading {}", opts.input.display()))?
     {
+        index += 1;
+        if tf.t_ns > latest_ns {
+            return Err(too_late(index, &tf));
+        }
         last_t_ns = last_t_ns.max(tf.t_ns);
         replayer.push(&tf).map_err(stuck)?;
+        if index.is_multiple_of(4096) {
+            bar.set_position(frames.progress().0);
+            if interrupt.is_some_and(Interrupt::is_set) {
+                interrupted = true;
+                break;
+            }
+        }
     }
+    bar.finish();
     if let Some(t) = &truncated {
         tracing::warn!("{t}; replayed the frames before it");
     }
-    let end_ns = if source == ReplaySource::Lockstep {
+    let end_ns = if source == ReplaySource::Lockstep && truncated.is_none() && !interrupted {
         last_t_ns.max(start_ns.saturating_add(setup.scenario.duration_ns()))
     } else {
         last_t_ns
     };
     let bus = replayer.bus.clone();
-    let outcome = replayer.finish(end_ns).map_err(stuck)?;
+    let outcome = if truncated.is_some() || interrupted {
+        replayer.finish_cut(end_ns)
+    } else {
+        replayer.finish(end_ns)
+    }
+    .map_err(stuck)?;
     let mut summary = outcome.summary;
     summary.mode = format!("replay-{}", source.as_str());
+    if interrupted {
+        summary.interrupted = true;
+        summary.duration_s = if source == ReplaySource::Lockstep {
+            setup.scenario.duration_s
+        } else {
+            summary.reached_s
+        };
+    }
     Ok(ReplayReport {
         bus,
         source,
@@ -545,6 +720,8 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
         end_ns,
         input_frames: outcome.input_frames,
         out_of_order_frames: outcome.out_of_order_frames,
+        beyond_cut_frames: outcome.beyond_cut_frames,
+        scenario_duration_s: setup.scenario.duration_s,
         messages: outcome.messages,
         summary,
         truncated,
@@ -586,7 +763,29 @@ pub fn report_lines(r: &ReplayReport, input: &Path) -> Vec<String> {
         r.end_ns.saturating_sub(r.start_ns) as f64 * 1e-9
     )];
     if let Some(t) = &r.truncated {
-        out.push(format!("warning: {t}"));
+        out.push(format!(
+            "warning: {t}; the recording ends at {:.1} s{} and was replayed to there{}",
+            r.end_ns.saturating_sub(r.start_ns) as f64 * 1e-9,
+            if r.source == ReplaySource::Lockstep {
+                format!(" of the scenario's {} s", r.scenario_duration_s)
+            } else {
+                String::new()
+            },
+            if r.beyond_cut_frames > 0 {
+                format!(
+                    " ({} frames the node sent at that last instant are beyond the cut)",
+                    r.beyond_cut_frames
+                )
+            } else {
+                String::new()
+            }
+        ));
+    }
+    if r.summary.interrupted {
+        out.push(format!(
+            "interrupted at {:.1} s: the comparison and the summary cover the frames before it",
+            r.summary.reached_s
+        ));
     }
     for m in &r.messages {
         if !m.sequence_checked {
@@ -689,8 +888,17 @@ fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
 /// Run the replay; prints a report and returns the process exit code: 1 when a lockstep
 /// session does not replay exactly (a bug), else 0.
 pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode> {
+    run_replay_with(opts, None)
+}
+
+/// As [`run_replay`], stopping at `interrupt`: the summary (with `--out`) says
+/// `"interrupted": true`, and the exit code is 128 + the signal.
+pub fn run_replay_with(
+    opts: &ReplayOptions,
+    interrupt: Option<&Interrupt>,
+) -> anyhow::Result<std::process::ExitCode> {
     use std::io::Write;
-    let report = replay(opts)?;
+    let report = replay_with(opts, interrupt)?;
     let mut lines = report_lines(&report, &opts.input);
     if let Some(out) = &opts.out {
         let path = summary_path(out)?;
@@ -707,6 +915,9 @@ pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode
         }
     }
     drop(stdout);
+    if let Some(i) = interrupt.filter(|_| report.summary.interrupted) {
+        return Ok(ExitCode::from(i.exit_code()));
+    }
     if report.source == ReplaySource::Lockstep && !report.is_exact() {
         eprintln!(
             "error: {}: the lockstep session did not replay exactly (a determinism bug, or a different calibration: pass the run's --calibration)",
@@ -995,5 +1206,151 @@ area_cm2 = 0.02
         assert!(r.is_exact(), "{:#?}", r.messages);
         assert_eq!(run_replay(&o).unwrap(), ExitCode::SUCCESS);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Issue 9: a truncated recording replayed every frame exactly, then exited 1 calling it
+    /// "a determinism bug". Cut anywhere, it now replays what it holds, exactly, says where it
+    /// ends, and exits 0.
+    #[test]
+    fn a_cut_recording_replays_what_it_holds_exactly_and_says_where_it_ends() {
+        let s = session();
+        let bytes = std::fs::read(&s.mcap).unwrap();
+        let dir = unique_dir("cut");
+        for frac in [0.25, 0.5, 0.8] {
+            let cut = dir.join(format!("cut-{frac}.mcap"));
+            std::fs::write(&cut, &bytes[..(bytes.len() as f64 * frac) as usize]).unwrap();
+            let r = replay(&opts(&cut)).unwrap();
+            assert!(r.truncated.is_some(), "{frac}");
+            assert!(r.is_exact(), "{frac}: {:#?}", r.messages);
+            let st = r.message(DiagStatus::NAME).unwrap();
+            assert!(st.recorded > 100 && st.recorded < 3001, "{frac}: {st:?}");
+            assert!(r.end_ns < r.start_ns + 300_000_000_000);
+            let lines = report_lines(&r, &cut).join("\n");
+            assert!(
+                lines.contains("the recording ends at")
+                    && lines.contains("of the scenario's 300 s"),
+                "{lines}"
+            );
+            assert_eq!(
+                run_replay(&opts(&cut)).unwrap(),
+                ExitCode::SUCCESS,
+                "{frac}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn record_frames(path: &Path, mode: RecordingMode, meta: bool, frames: &[TimedFrame]) {
+        use crate::recording::{RecorderOptions, SessionRecorder};
+        let s = session();
+        let setup = Setup::load(&s.scenario, &tankbench_rig::Overrides::default()).unwrap();
+        let mut o = RecorderOptions::for_rig(setup.rig(), mode, "vcan0");
+        if meta {
+            let mut m = session::session_metadata(&setup, None);
+            m[0].1.remove("start_ns");
+            o.metadata = m;
+        }
+        let mut rec = SessionRecorder::create(path, o).unwrap();
+        for tf in frames {
+            rec.record(tf.t_ns, &tf.frame).unwrap();
+        }
+        rec.finish().unwrap();
+    }
+
+    use crate::recording::RecordingMode;
+
+    /// Issue 9: a recording whose time base is not recorded but whose stamps are epoch
+    /// nanoseconds (what real recordings have) made the replay poll the node from 0 to 2026
+    /// and queue every frame it sent (OOM-killed at 24 GB). It now starts at the first frame.
+    #[test]
+    fn a_lockstep_recording_without_its_time_base_starts_at_its_first_frame() {
+        let s = session();
+        let dir = unique_dir("nostart");
+        let f = dir.join("nostart.mcap");
+        let frames: Vec<TimedFrame> = crate::recording::read_frames_streaming(&s.mcap)
+            .map(|r| r.unwrap())
+            .collect();
+        record_frames(&f, RecordingMode::Lockstep, true, &frames);
+        let r = replay(&opts(&f)).unwrap();
+        assert_eq!(r.start_ns, tankbench_rig::timebase::DEFAULT_START_UTC_NS);
+        assert!(r.is_exact(), "{:#?}", r.messages);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Issue 9: a stamp near u64::MAX (in a recording or a candump log) meant polling the node
+    /// for centuries with every frame it sent queued. It is refused, naming the frame.
+    #[test]
+    fn a_far_future_stamp_is_refused_naming_the_frame() {
+        let s = session();
+        let dir = unique_dir("future");
+        let f = dir.join("future.mcap");
+        let t0 = 1_700_000_000_000_000_000u64;
+        let frames = [
+            TimedFrame {
+                t_ns: t0,
+                frame: CanFrame::new(0x100, &[0; 8]),
+            },
+            TimedFrame {
+                t_ns: u64::MAX - 1000,
+                frame: CanFrame::new(0x100, &[0; 8]),
+            },
+        ];
+        record_frames(&f, RecordingMode::SocketCan, false, &frames);
+        let mut o = opts(&f);
+        o.scenario = Some(s.scenario.clone());
+        let e = replay(&o).unwrap_err();
+        let msg = format!("{e:#}");
+        assert!(
+            msg.contains("frame 1 is stamped 18446744073709550615 ns"),
+            "{msg}"
+        );
+        assert!(e.chain().any(|c| c.is::<InputError>()), "exit 2: {msg}");
+        let log = dir.join("future.log");
+        std::fs::write(
+            &log,
+            "(1700000000.000000) vcan0 100#0000000000000000\n(18446744073.709551) vcan0 100#0000000000000000\n",
+        )
+        .unwrap();
+        let mut o = opts(&log);
+        o.candump = true;
+        o.scenario = Some(s.scenario.clone());
+        let msg = format!("{:#}", replay(&o).unwrap_err());
+        assert!(msg.contains("frame 1 is stamped"), "{msg}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The lag between the recorded and the replayed sequence is bounded: a node that sends
+    /// where the recording holds nothing fills no unbounded queue.
+    #[test]
+    fn the_comparison_queues_at_most_max_lag_frames() {
+        let mut t = TrackedMsg {
+            id: 0x210,
+            extended: false,
+            recorded_q: VecDeque::new(),
+            replayed_q: VecDeque::new(),
+            pairs: 0,
+            tail: (0, 0),
+            cmp: MessageComparison {
+                name: "DiagStatus".into(),
+                recorded: 0,
+                replayed: 0,
+                sequence_checked: true,
+                exact: 0,
+                same_payload: 0,
+                first_mismatch: None,
+                lag_exceeded: false,
+            },
+        };
+        for i in 0..(3 * MAX_LAG_FRAMES as u64) {
+            t.push_replayed(TimedFrame {
+                t_ns: i,
+                frame: CanFrame::new(0x210, &[0; 8]),
+            });
+            assert!(t.replayed_q.len() <= MAX_LAG_FRAMES + 1);
+        }
+        let c = t.finish();
+        assert!(c.lag_exceeded && !c.is_exact());
+        assert_eq!(c.replayed, 3 * MAX_LAG_FRAMES as u64);
+        assert!(c.first_mismatch.is_some());
     }
 }

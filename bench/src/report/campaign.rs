@@ -747,6 +747,8 @@ mod tests {
             leak_free_hours: 0.2,
             threads: 2,
             calibration: None,
+            resume: false,
+            interrupt: None,
         };
         let r = run_campaign_with(&opts, &plan).unwrap();
         (dir, r)
