@@ -212,7 +212,9 @@ pub fn run_socketcan(
     let diag_stats = out_dir.join("diag-stats.json");
     let _ = std::fs::remove_file(&plant_stats);
     let _ = std::fs::remove_file(&diag_stats);
-    let mcap_path = out_dir.join("session.mcap");
+    // Written under temporary names and put in place at the end (crate::output).
+    let final_mcap = out_dir.join("session.mcap");
+    let mcap_path = crate::output::partial_path(&final_mcap);
     let mut opts =
         crate::recording::RecorderOptions::for_rig(setup.rig(), RecordingMode::SocketCan, iface);
     opts.metadata = crate::session::session_metadata(setup, Some(speed));
@@ -269,6 +271,7 @@ pub fn run_socketcan(
         let stats = recorder
             .finish()
             .with_context(|| format!("finalizing {}", mcap_path.display()))?;
+        let stopped_by_signal = matches!(r, Ok(RecordStop::Signal));
         r.with_context(|| {
             format!(
                 "recording {iface} (the file {} was finalized)",
@@ -281,8 +284,21 @@ pub fn run_socketcan(
         let mut summary = scorer.finish(s.duration_s);
         summary.undecodable_frames = summary.undecodable_frames.max(stats.undecodable());
         summary.warnings = setup.warnings.clone();
+        if stopped_by_signal {
+            summary.interrupted = true;
+            // Bench time now (a clock started now reads the epoch time of now).
+            summary.reached_s = (clock.bench_ns(BenchClock::start(1.0).t0_epoch_ns) as f64 * 1e-9)
+                .min(s.duration_s);
+        }
         anyhow::Ok(summary)
     })?;
-    crate::session::write_summary(&out_dir.join("summary.json"), &summary)?;
+    let summary_json = out_dir.join("summary.json");
+    let partial_summary = crate::output::partial_path(&summary_json);
+    crate::session::write_summary(&partial_summary, &summary)?;
+    crate::output::publish(
+        out_dir,
+        &crate::session::SESSION_FILES,
+        &[(mcap_path, final_mcap), (partial_summary, summary_json)],
+    )?;
     Ok(summary)
 }

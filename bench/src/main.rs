@@ -502,10 +502,25 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             summary,
         } => {
             if let Some(o) = &out {
+                // A directory's report reads the files in it.
+                let in_dir = |f: &str| input.is_dir().then(|| input.join(f));
+                let (mcap, sum, runs, csv) = (
+                    in_dir("session.mcap"),
+                    in_dir("summary.json"),
+                    in_dir("runs.jsonl"),
+                    in_dir("campaign.csv"),
+                );
                 refuse_overwrite(
                     o,
                     "--out",
-                    &[("input", Some(&input)), ("--summary", summary.as_deref())],
+                    &[
+                        ("input", Some(&input)),
+                        ("input", mcap.as_deref()),
+                        ("input", sum.as_deref()),
+                        ("input", runs.as_deref()),
+                        ("input", csv.as_deref()),
+                        ("--summary", summary.as_deref()),
+                    ],
                 )?;
             }
             let w = tankbench::report::write_report(&tankbench::report::ReportOptions {

@@ -75,25 +75,30 @@ impl OutputDir {
         self.dir.join(name)
     }
 
-    /// Puts a run's finished files in place: removes every file named in `stale` (the
-    /// previous run's, e.g. its `summary.json` and `report.html`), then renames each
-    /// `(partial, final)` in order. A process killed in between leaves files of one run
-    /// only: the old ones are gone before the first new one appears.
+    /// [`publish`] into this directory.
     pub fn publish(&self, stale: &[&str], renames: &[(PathBuf, PathBuf)]) -> anyhow::Result<()> {
-        for name in stale {
-            let p = self.join(name);
-            match std::fs::remove_file(&p) {
-                Ok(()) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                Err(e) => return Err(e).with_context(|| format!("removing {}", p.display())),
-            }
-        }
-        for (from, to) in renames {
-            std::fs::rename(from, to)
-                .with_context(|| format!("renaming {} to {}", from.display(), to.display()))?;
-        }
-        Ok(())
+        publish(&self.dir, stale, renames)
     }
+}
+
+/// Puts a run's finished files in place in `dir`: removes every file named in `stale` (the
+/// previous run's, e.g. its `summary.json` and `report.html`), then renames each
+/// `(partial, final)` in order. A process killed in between leaves files of one run only: the
+/// old ones are gone before the first new one appears.
+pub fn publish(dir: &Path, stale: &[&str], renames: &[(PathBuf, PathBuf)]) -> anyhow::Result<()> {
+    for name in stale {
+        let p = dir.join(name);
+        match std::fs::remove_file(&p) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("removing {}", p.display())),
+        }
+    }
+    for (from, to) in renames {
+        std::fs::rename(from, to)
+            .with_context(|| format!("renaming {} to {}", from.display(), to.display()))?;
+    }
+    Ok(())
 }
 
 /// The temporary name a file is written under before it is renamed to `path`:

@@ -55,6 +55,9 @@ pub const MAX_AREA_CM2: f64 = 1e6;
 /// Largest tank height accepted (cm): 100 m.
 pub const MAX_HEIGHT_CM: f64 = 1e4;
 
+/// Largest pump gain accepted (cm^3/s per %): 10 m^3/s at 100 %.
+pub const MAX_PUMP_GAIN: f64 = 1e5;
+
 /// Rig configuration.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Deserialize, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -218,7 +221,7 @@ impl PlantParams {
             "pump_gain_cm3s_per_pct",
             "in (0, 1e5] cm^3/s per %",
             k,
-            k > 0.0 && k <= 1e5,
+            k > 0.0 && k <= MAX_PUMP_GAIN,
         )?;
         check(
             "pump_a_per_s",
@@ -779,8 +782,9 @@ impl Plant {
     /// the pump can give: the water tank 2's outlet lets out, 0 for the single tank. `None` if
     /// the parameters are invalid, H1 is outside tank 1, or tank 2 would overflow.
     pub fn leak_free_inflow_cm3s(params: &PlantParams, h1_cm: f64) -> Option<f64> {
+        // The strongest pump a plant may have (its validation bounds the gain).
         let strong = PlantParams {
-            pump_gain_cm3s_per_pct: f64::MAX / 1e3,
+            pump_gain_cm3s_per_pct: MAX_PUMP_GAIN,
             ..params.clone()
         };
         Plant::steady_state(&strong, h1_cm).map(|op| op.qi_cm3s)

@@ -353,3 +353,47 @@ impl Setup {
         self.scenario.start_utc_ns + self.scenario.duration_ns()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 9: a pump too weak for the setpoint ran silently ("max_abs_error_cm 0.0"). The
+    /// setup warns before the run (the run reports the setpoint as not reached).
+    #[test]
+    fn a_pump_too_weak_for_the_setpoint_is_a_warning() {
+        let text = "name = \"weak\"\nduration_s = 60\n[plant]\npump_gain_cm3s_per_pct = 0.3\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n";
+        let source = SourceFile {
+            path: PathBuf::from("weak.toml"),
+            text: text.to_string(),
+        };
+        let (s, rig) = Scenario::from_source(&source, None).unwrap();
+        let setup = Setup::with_calibration(
+            s.clone(),
+            source.clone(),
+            rig.clone(),
+            (Calibration::bundled(), CalibrationSource::Bundled),
+        )
+        .unwrap();
+        assert_eq!(setup.warnings.len(), 1, "{:?}", setup.warnings);
+        assert!(
+            setup.warnings[0].contains("cannot reach the setpoint")
+                && setup.warnings[0].contains("42.9 cm^3/s")
+                && setup.warnings[0].contains("30.0 cm^3/s"),
+            "{}",
+            setup.warnings[0]
+        );
+        let strong = Scenario {
+            plant: rig.plant.clone(),
+            ..s
+        };
+        let setup = Setup::with_calibration(
+            strong,
+            source,
+            rig,
+            (Calibration::bundled(), CalibrationSource::Bundled),
+        )
+        .unwrap();
+        assert!(setup.warnings.is_empty(), "{:?}", setup.warnings);
+    }
+}
