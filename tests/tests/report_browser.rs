@@ -204,6 +204,8 @@ fn campaign_report_renders_every_figure_in_chromium_without_network_or_errors() 
         leak_free_hours: 0.2,
         threads: 2,
         calibration: None,
+        resume: false,
+        interrupt: None,
     };
     run_campaign_with(&opts, &plan).expect("the campaign");
     // `bench report DIR` writes the page bench campaign wrote.
