@@ -413,7 +413,7 @@ pub struct CandumpReader {
     /// Bytes read and the file's length at open.
     bytes: u64,
     len: u64,
-    reader: BufReader<File>,
+    reader: Box<dyn BufRead + Send>,
     buf: Vec<u8>,
     line: u64,
     interfaces: Vec<String>,
@@ -435,16 +435,25 @@ impl CandumpReader {
         }
         let file = File::open(path).map_err(rerr)?;
         let len = file.metadata().map_err(rerr)?.len();
-        Ok(CandumpReader {
+        Ok(CandumpReader::from_reader(
+            path,
+            BufReader::with_capacity(256 * 1024, file),
+            len,
+        ))
+    }
+
+    /// A log read from `reader` (of `len` bytes, for progress), named `path` in messages.
+    pub fn from_reader(path: &Path, reader: impl BufRead + Send + 'static, len: u64) -> Self {
+        CandumpReader {
             path: path.to_owned(),
             bytes: 0,
             len,
-            reader: BufReader::with_capacity(256 * 1024, file),
+            reader: Box::new(reader),
             buf: Vec::with_capacity(128),
             line: 0,
             interfaces: Vec::new(),
             done: false,
-        })
+        }
     }
 
     /// The file.
