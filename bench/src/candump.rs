@@ -26,12 +26,18 @@
 //! (`_X`) are refused, naming the file and line.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::{CanFrame, TimedFrame};
 
+use crate::interrupt::Interrupt;
 use crate::recording::{RecordError, read_session};
+
+/// Longest line read, bytes. The longest valid line (a 9-digit fraction, a 15-character
+/// interface name, an extended ID, 8 data bytes with `.` separators and a direction flag) is
+/// under 100 bytes; interface names and comments may be longer, so this leaves room.
+pub const MAX_LINE_LEN: usize = 4096;
 
 /// Kernel `CAN_ERR_FLAG`: bit 29 of the identifier word marks an error frame.
 pub const CAN_ERR_FLAG: u32 = 0x2000_0000;
@@ -110,9 +116,52 @@ pub enum CandumpError {
         /// 1-based line number.
         line: u64,
     },
+    /// A line longer than [`MAX_LINE_LEN`]: not a candump log (a binary file, or a log
+    /// without newlines).
+    #[error("{path}:{line}: a line longer than {MAX_LINE_LEN} bytes: not a candump -L log")]
+    LineTooLong {
+        /// The file at fault.
+        path: PathBuf,
+        /// 1-based line number.
+        line: u64,
+    },
+    /// A directory, FIFO or device given as a log.
+    #[error("{path} is not a regular file (a directory, FIFO or device cannot be a candump log)")]
+    NotAFile {
+        /// The path at fault.
+        path: PathBuf,
+    },
+    /// The recording holds no frame: an empty export is refused, never written.
+    #[error("{path} holds no /can/raw frames{}: nothing to export", .note.as_deref().map(|n| format!(" ({n})")).unwrap_or_default())]
+    NoFrames {
+        /// The recording.
+        path: PathBuf,
+        /// Why, when known (e.g. the file is cut before its first chunk).
+        note: Option<String>,
+    },
     /// The recording to export could not be read.
     #[error(transparent)]
     Recording(#[from] RecordError),
+}
+
+impl CandumpError {
+    /// True when the log or recording given is at fault (exit code 2), false for a failure
+    /// of this machine (writing the output, an I/O error while reading).
+    pub fn is_input(&self) -> bool {
+        match self {
+            CandumpError::Line { .. } | CandumpError::NotText { .. } => true,
+            CandumpError::LineTooLong { .. } | CandumpError::NotAFile { .. } => true,
+            CandumpError::Read { source, .. } => matches!(
+                source.kind(),
+                std::io::ErrorKind::NotFound
+                    | std::io::ErrorKind::PermissionDenied
+                    | std::io::ErrorKind::IsADirectory
+            ),
+            CandumpError::Write { .. } => false,
+            CandumpError::Recording(e) => e.is_input(),
+            CandumpError::NoFrames { .. } => true,
+        }
+    }
 }
 
 const HEX: &[u8; 16] = b"0123456789ABCDEF";
@@ -361,7 +410,10 @@ pub struct CandumpRecord {
 /// Streams the frames of a candump `-L` log from disk, in constant memory.
 pub struct CandumpReader {
     path: PathBuf,
-    reader: BufReader<File>,
+    /// Bytes read and the file's length at open.
+    bytes: u64,
+    len: u64,
+    reader: Box<dyn BufRead + Send>,
     buf: Vec<u8>,
     line: u64,
     interfaces: Vec<String>,
@@ -371,23 +423,47 @@ pub struct CandumpReader {
 impl CandumpReader {
     /// Open a log.
     pub fn open(path: &Path) -> Result<CandumpReader, CandumpError> {
-        let file = File::open(path).map_err(|source| CandumpError::Read {
+        let rerr = |source| CandumpError::Read {
             path: path.to_owned(),
             source,
-        })?;
-        Ok(CandumpReader {
+        };
+        // A FIFO would block the open until a writer comes; a directory is no log.
+        if !std::fs::metadata(path).map_err(rerr)?.is_file() {
+            return Err(CandumpError::NotAFile {
+                path: path.to_owned(),
+            });
+        }
+        let file = File::open(path).map_err(rerr)?;
+        let len = file.metadata().map_err(rerr)?.len();
+        Ok(CandumpReader::from_reader(
+            path,
+            BufReader::with_capacity(256 * 1024, file),
+            len,
+        ))
+    }
+
+    /// A log read from `reader` (of `len` bytes, for progress), named `path` in messages.
+    pub fn from_reader(path: &Path, reader: impl BufRead + Send + 'static, len: u64) -> Self {
+        CandumpReader {
             path: path.to_owned(),
-            reader: BufReader::with_capacity(256 * 1024, file),
+            bytes: 0,
+            len,
+            reader: Box::new(reader),
             buf: Vec::with_capacity(128),
             line: 0,
             interfaces: Vec::new(),
             done: false,
-        })
+        }
     }
 
     /// The file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Bytes read so far and the file's length (for a progress bar).
+    pub fn progress(&self) -> (u64, u64) {
+        (self.bytes, self.len.max(self.bytes))
     }
 
     /// Interface names seen so far, in order of first appearance.
@@ -398,8 +474,10 @@ impl CandumpReader {
     fn next_record(&mut self) -> Result<Option<CandumpRecord>, CandumpError> {
         loop {
             self.buf.clear();
-            let n = self
-                .reader
+            // At most MAX_LINE_LEN + 1 bytes: a file without newlines is refused after 4 kB,
+            // never read whole into memory.
+            let n = (&mut self.reader)
+                .take(MAX_LINE_LEN as u64 + 1)
                 .read_until(b'\n', &mut self.buf)
                 .map_err(|source| CandumpError::Read {
                     path: self.path.clone(),
@@ -408,7 +486,14 @@ impl CandumpReader {
             if n == 0 {
                 return Ok(None);
             }
+            self.bytes += n as u64;
             self.line += 1;
+            if self.buf.len() > MAX_LINE_LEN {
+                return Err(CandumpError::LineTooLong {
+                    path: self.path.clone(),
+                    line: self.line,
+                });
+            }
             let text = std::str::from_utf8(&self.buf).map_err(|_| CandumpError::NotText {
                 path: self.path.clone(),
                 line: self.line,
@@ -475,6 +560,7 @@ pub fn write_candump<W: Write>(
     w: &mut W,
     interface: &str,
     out_name: &Path,
+    interrupt: Option<&Interrupt>,
 ) -> Result<u64, CandumpError> {
     let werr = |source| CandumpError::Write {
         path: out_name.to_owned(),
@@ -482,11 +568,22 @@ pub fn write_candump<W: Write>(
     };
     let mut line = Vec::with_capacity(64 * 1024);
     let mut n = 0u64;
-    for item in crate::recording::read_frames_streaming(mcap) {
+    let mut frames = crate::recording::read_frames_streaming(mcap);
+    let mut bar = crate::progress::Progress::bytes(
+        frames.progress().1,
+        format!("exporting {}", mcap.display()),
+        true,
+    );
+    let mut cut = None;
+    while let Some(item) = frames.next() {
+        if n.is_multiple_of(4096) && interrupt.is_some_and(Interrupt::is_set) {
+            break;
+        }
         let tf = match item {
             Ok(tf) => tf,
             Err(e @ RecordError::Truncated { .. }) => {
                 tracing::warn!("{e}; exported the {n} frames before it");
+                cut = Some(e.to_string());
                 break;
             }
             Err(e) => return Err(e.into()),
@@ -496,7 +593,15 @@ pub fn write_candump<W: Write>(
         if line.len() >= 60 * 1024 {
             w.write_all(&line).map_err(werr)?;
             line.clear();
+            bar.set_position(frames.progress().0);
         }
+    }
+    bar.finish();
+    if n == 0 && !interrupt.is_some_and(Interrupt::is_set) {
+        return Err(CandumpError::NoFrames {
+            path: mcap.to_owned(),
+            note: cut,
+        });
     }
     w.write_all(&line).map_err(werr)?;
     w.flush().map_err(werr)?;
@@ -512,6 +617,18 @@ pub fn export_candump(
     mcap: &Path,
     out: Option<&Path>,
     iface_override: Option<&str>,
+) -> anyhow::Result<u64> {
+    export_candump_with(mcap, out, iface_override, None)
+}
+
+/// As [`export_candump`], stopping at `interrupt`: a file output is then not written (its
+/// temporary is removed), stdout keeps the lines written so far; the frames exported are
+/// returned.
+pub fn export_candump_with(
+    mcap: &Path,
+    out: Option<&Path>,
+    iface_override: Option<&str>,
+    interrupt: Option<&Interrupt>,
 ) -> anyhow::Result<u64> {
     let interface = match iface_override {
         Some(i) => i.to_owned(),
@@ -530,7 +647,7 @@ pub fn export_candump(
         None => {
             let stdout = std::io::stdout();
             let mut w = BufWriter::with_capacity(64 * 1024, stdout.lock());
-            match write_candump(mcap, &mut w, &interface, Path::new("-")) {
+            match write_candump(mcap, &mut w, &interface, Path::new("-"), interrupt) {
                 Ok(n) => Ok(n),
                 // `bench export ... | head`: the reader went away, not an error of ours.
                 Err(CandumpError::Write { source, .. })
@@ -557,7 +674,12 @@ pub fn export_candump(
                     source,
                 })?;
                 let mut w = BufWriter::with_capacity(64 * 1024, file);
-                let n = write_candump(mcap, &mut w, &interface, &tmp)?;
+                let n = write_candump(mcap, &mut w, &interface, &tmp, interrupt)?;
+                if interrupt.is_some_and(Interrupt::is_set) {
+                    drop(w);
+                    let _ = std::fs::remove_file(&tmp);
+                    return Ok(n);
+                }
                 let file = w.into_inner().map_err(|e| CandumpError::Write {
                     path: tmp.clone(),
                     source: e.into_error(),
@@ -931,5 +1053,55 @@ mod tests {
             .to_string();
         assert!(err.contains("no/such/dir"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Issue 9: the reader used `read_until` on unbounded lines, so a file without newlines
+    /// (a binary, a 1 GB line) was read whole into memory. A line is now at most
+    /// MAX_LINE_LEN bytes, and a longer one is refused naming the file and line.
+    #[test]
+    fn a_line_longer_than_the_bound_is_refused_without_reading_it_whole() {
+        let p = tmp_path("long-line");
+        let mut text = String::from("(1.000000) vcan0 100#00\n");
+        text.push_str(&"A".repeat(10 * MAX_LINE_LEN));
+        std::fs::write(&p, &text).unwrap();
+        let mut r = CandumpReader::open(&p).unwrap();
+        assert!(r.next().unwrap().is_ok());
+        let e = r.next().unwrap().unwrap_err();
+        assert!(
+            matches!(e, CandumpError::LineTooLong { line: 2, .. }),
+            "{e}"
+        );
+        assert!(e.is_input());
+        assert!(r.buf.capacity() <= 2 * MAX_LINE_LEN, "{}", r.buf.capacity());
+        assert!(r.next().is_none());
+        let _ = std::fs::remove_file(&p);
+        let e = CandumpReader::open(&std::env::temp_dir()).err().unwrap();
+        assert!(matches!(e, CandumpError::NotAFile { .. }), "{e}");
+    }
+
+    /// Issue 9: exporting a recording without frames exited 0 with an empty log. It is an
+    /// error, and no file is written.
+    #[test]
+    fn exporting_zero_frames_is_an_error_and_writes_nothing() {
+        use crate::recording::{RecorderOptions, RecordingMode, SessionRecorder};
+        let mcap = tmp_path("empty.mcap");
+        let rec = SessionRecorder::create(
+            &mcap,
+            RecorderOptions::for_rig(
+                &tankbench_rig::RigProfile::bundled(),
+                RecordingMode::SocketCan,
+                "vcan0",
+            ),
+        )
+        .unwrap();
+        rec.finish().unwrap();
+        let log = tmp_path("empty.log");
+        let e = export_candump(&mcap, Some(&log), None).unwrap_err();
+        let ce = e.downcast_ref::<CandumpError>().unwrap();
+        assert!(matches!(ce, CandumpError::NoFrames { .. }), "{ce}");
+        assert!(ce.is_input());
+        assert!(e.to_string().contains("nothing to export"), "{e}");
+        assert!(!log.exists());
+        let _ = std::fs::remove_file(&mcap);
     }
 }
