@@ -7,6 +7,7 @@
 //! - [`session`]: the session harness: a scored, optionally recorded lockstep run.
 //! - [`recording`]: the MCAP writer and reader.
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
+//! - [`verdict`]: the scenario's `[expect]` table checked against the summary; JUnit XML.
 //! - [`live`]: SocketCAN sessions (the nodes as processes) and `bench record`.
 //! - [`report`]: the HTML reports of a session and of a campaign.
 //! - [`calibrate`], [`replay`], [`candump`], [`campaign`], [`perf`]: the other commands.
@@ -25,3 +26,4 @@ pub mod score;
 pub mod session;
 #[cfg(any(test, feature = "test-support"))]
 pub mod testing;
+pub mod verdict;

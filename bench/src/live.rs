@@ -281,6 +281,7 @@ pub fn run_socketcan(
         let mut summary = scorer.finish(s.duration_s);
         summary.undecodable_frames = summary.undecodable_frames.max(stats.undecodable());
         summary.warnings = setup.warnings.clone();
+        summary.verdicts = crate::verdict::check(&s.expect, &summary);
         anyhow::Ok(summary)
     })?;
     crate::session::write_summary(&out_dir.join("summary.json"), &summary)?;

@@ -17,7 +17,8 @@ use tankbench_rig::{Overrides, RigProfile, Setup};
 /// emulator's ground truth in summary.json.
 ///
 /// Exit codes: 0 success, 1 runtime failure (bus, file system), 2 bad input (scenario,
-/// calibration, configuration, arguments).
+/// calibration, configuration, arguments), 3 the run finished but an expectation of the
+/// scenario's [expect] table failed (`bench run`, `bench replay`).
 #[derive(Parser)]
 #[command(name = "bench", version, about, long_about)]
 struct Cli {
@@ -54,6 +55,10 @@ enum Cmd {
         /// With --iface: run this many times faster than real time.
         #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
+        /// Write the verdicts of the scenario's [expect] table as JUnit XML (one test case per
+        /// expectation) to this file, for CI. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Record a live bus (a real rig, or vcan0) to MCAP until Ctrl-C or SIGTERM, then finalize.
     Record {
@@ -114,6 +119,10 @@ enum Cmd {
         /// Write the replay's summary.json here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write the verdicts of the scenario's [expect] table, checked on the replay, as
+        /// JUnit XML to this file. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Export a recording to another format: candump -L (for canplayer, cantools, python-can).
     Export {
@@ -236,7 +245,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             rig,
             iface,
             speed,
+            junit,
         } => {
+            let started = std::time::Instant::now();
             let setup = Setup::load(&scenario, &Overrides { rig, calibration })
                 .map_err(InputError::from)?;
             for w in &setup.warnings {
@@ -249,7 +260,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     .with_context(|| format!("running {} on {iface}", scenario.display()))?,
             };
             print_summary(&summary, &out);
-            Ok(ExitCode::SUCCESS)
+            if let Some(path) = &junit {
+                let command = format!("bench run {}", scenario.display());
+                tankbench::verdict::write_junit(path, &summary, &command, started.elapsed())?;
+            }
+            Ok(tankbench::verdict::print(
+                &summary.scenario,
+                &summary.verdicts,
+            ))
         }
         Cmd::Record {
             iface,
@@ -302,6 +320,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             rig,
             out,
+            junit,
         } => tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
             input,
             candump,
@@ -309,6 +328,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             rig,
             out,
+            junit,
         }),
         Cmd::Export {
             input,

@@ -60,6 +60,8 @@ pub struct ReplayOptions {
     /// Write the replay's summary.json here (a `.json` path, else a directory that gets
     /// `summary.json`).
     pub out: Option<PathBuf>,
+    /// Write the verdicts of the scenario's `[expect]` table as JUnit XML here.
+    pub junit: Option<PathBuf>,
 }
 
 /// Where the frames came from, which decides the time base and whether exactness is owed.
@@ -538,6 +540,7 @@ pub fn replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let outcome = replayer.finish(end_ns).map_err(stuck)?;
     let mut summary = outcome.summary;
     summary.mode = format!("replay-{}", source.as_str());
+    summary.verdicts = crate::verdict::check(&setup.scenario.expect, &summary);
     Ok(ReplayReport {
         bus,
         source,
@@ -682,9 +685,12 @@ fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
 }
 
 /// Run the replay; prints a report and returns the process exit code: 1 when a lockstep
-/// session does not replay exactly (a bug), else 0.
+/// session does not replay exactly (a bug), else 3 when an expectation of the scenario's
+/// `[expect]` table failed on the replay ([`crate::verdict::EXIT_EXPECTATION_FAILED`]),
+/// else 0.
 pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode> {
     use std::io::Write;
+    let started = std::time::Instant::now();
     let report = replay(opts)?;
     let mut lines = report_lines(&report, &opts.input);
     if let Some(out) = &opts.out {
@@ -702,6 +708,12 @@ pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode
         }
     }
     drop(stdout);
+    let s = &report.summary;
+    let verdicts = crate::verdict::print(&s.scenario, &s.verdicts);
+    if let Some(path) = &opts.junit {
+        let command = format!("bench replay {}", opts.input.display());
+        crate::verdict::write_junit(path, s, &command, started.elapsed())?;
+    }
     if report.source == ReplaySource::Lockstep && !report.is_exact() {
         eprintln!(
             "error: {}: the lockstep session did not replay exactly (a determinism bug, or a different calibration: pass the run's --calibration)",
@@ -709,7 +721,7 @@ pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode
         );
         return Ok(ExitCode::from(1));
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(verdicts)
 }
 
 #[cfg(test)]
@@ -777,6 +789,7 @@ area_cm2 = 0.02
             scenario: None,
             rig: None,
             out: None,
+            junit: None,
         }
     }
 

@@ -127,6 +127,9 @@ pub struct Summary {
     pub diag_counters: BTreeMap<String, u64>,
     /// What made this run say less than it could (e.g. a pump too weak for the setpoint).
     pub warnings: Vec<String>,
+    /// The scenario's `[expect]` table checked against this summary, one per key (empty when
+    /// the scenario expects nothing): [`crate::verdict`].
+    pub verdicts: Vec<crate::verdict::Verdict>,
 }
 
 const STAGES: [&str; 6] = ["limit", "slope", "kalman_lrt", "cusum", "rls", "ekf"];
@@ -549,6 +552,7 @@ impl Scorer {
             },
             diag_counters,
             warnings: Vec::new(),
+            verdicts: Vec::new(),
         }
     }
 }

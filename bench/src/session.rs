@@ -217,6 +217,7 @@ pub fn run_session_with(
         summary.undecodable_frames = summary.undecodable_frames.max(st.undecodable());
     }
     summary.warnings = setup.warnings.clone();
+    summary.verdicts = crate::verdict::check(&s.expect, &summary);
     Ok(SessionOutcome {
         summary,
         record: stats,

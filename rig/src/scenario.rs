@@ -24,6 +24,12 @@
 //! kind = "leak"           # leak | pump | level_gain | level_bias | flow_bias
 //! at_s = 900
 //! area_cm2 = 0.02
+//!
+//! [expect]                # what the run must achieve ([`Expectations`]), checked by the bench
+//! leak_detected_within_s = 60
+//! isolated = "tank_leak"
+//! leak_area_within_pct = 10
+//! no_false_alarm = true
 //! ```
 //!
 //! Unknown keys anywhere are errors; every refusal names the file, the line and the key
@@ -39,6 +45,7 @@ use plant_emulator::node::EmulatorConfig;
 use plant_emulator::sensors::SensorParams;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use tankbench_dbc::msg::{DiagState, IsolatedFault, LeakDegree};
 use toml::value::Datetime;
 
 use crate::profile::RigProfile;
@@ -82,6 +89,70 @@ pub struct DiagnosisSettings {
     pub calibration: Option<PathBuf>,
 }
 
+/// What a run of the scenario must achieve: the `[expect]` table. Every key is optional; the
+/// bench checks the ones present against the run's summary at the end of `bench run` and
+/// `bench replay` (`tankbench::verdict`), one verdict per key. Times after an onset count from
+/// the first `[[fault]]`'s `at_s`; the end state is the diag node's last DiagStatus and
+/// DiagEstimate; the control figures are `summary.json`'s `control` (measured H1 against the
+/// setpoint, after the level entered the settling band and stayed 30 s).
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Expectations {
+    /// DiagState reaches `leak_detected` (or `leak_isolated_sized`) within this many seconds
+    /// of the onset.
+    #[serde(default)]
+    pub leak_detected_within_s: Option<f64>,
+    /// DiagState reaches an isolation (`leak_isolated_sized` or `other_fault`) within this
+    /// many seconds of the onset.
+    #[serde(default)]
+    pub isolated_within_s: Option<f64>,
+    /// The isolated fault at the end of the run (DiagStatus.IsolatedFault's label).
+    #[serde(default, deserialize_with = "dbc_label")]
+    pub isolated: Option<IsolatedFault>,
+    /// The leak degree at the end of the run (DiagStatus.LeakDegree's label).
+    #[serde(default, deserialize_with = "dbc_label")]
+    pub degree: Option<LeakDegree>,
+    /// The diagnosis state at the end of the run (DiagStatus.DiagState's label).
+    #[serde(default, deserialize_with = "dbc_label")]
+    pub final_state: Option<DiagState>,
+    /// The EKF's leak area at the end within this many percent of the true area.
+    #[serde(default)]
+    pub leak_area_within_pct: Option<f64>,
+    /// No stage flag or state rose before the first onset (anywhere in a fault-free run).
+    /// Only `true` is accepted: leave the key out not to check.
+    #[serde(default)]
+    pub no_false_alarm: Option<bool>,
+    /// The level settled (entered the band and stayed 30 s) by this many seconds after the
+    /// start.
+    #[serde(default)]
+    pub setpoint_reached_within_s: Option<f64>,
+    /// Largest |setpoint - H1| after settling, cm.
+    #[serde(default)]
+    pub max_error_after_settling_cm: Option<f64>,
+    /// Mean |setpoint - H1| after settling, cm.
+    #[serde(default)]
+    pub mean_error_after_settling_cm: Option<f64>,
+}
+
+/// A value-table label of tank.dbc (e.g. `"tank_leak"`), parsed into its generated enum; an
+/// unknown label is refused with the table's labels (and the line, by `toml`).
+fn dbc_label<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: std::str::FromStr,
+    T::Err: std::fmt::Display,
+{
+    let s = String::deserialize(d)?;
+    s.parse().map(Some).map_err(serde::de::Error::custom)
+}
+
+impl Expectations {
+    /// True when the table asks for nothing.
+    pub fn is_empty(&self) -> bool {
+        *self == Expectations::default()
+    }
+}
+
 /// The scenario file's schema.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -107,6 +178,8 @@ struct ScenarioFile {
     diagnosis: DiagnosisSettings,
     #[serde(default, rename = "fault")]
     faults: Vec<FaultSpec>,
+    #[serde(default)]
+    expect: Expectations,
 }
 
 /// A scenario with every value in effect (the rig profile's where the file sets none).
@@ -126,6 +199,8 @@ pub struct Scenario {
     pub controller: ControllerConfig,
     pub diagnosis: DiagnosisSettings,
     pub faults: Vec<FaultSpec>,
+    /// What the run must achieve (the `[expect]` table; empty: nothing is checked).
+    pub expect: Expectations,
 }
 
 /// Which rig profile a scenario runs on.
@@ -185,6 +260,7 @@ impl Scenario {
             controller,
             diagnosis: DiagnosisSettings::default(),
             faults: Vec::new(),
+            expect: Expectations::default(),
         }
     }
 
@@ -252,6 +328,7 @@ impl Scenario {
             controller: f.controller,
             diagnosis: f.diagnosis,
             faults: f.faults,
+            expect: f.expect,
         };
         s.validate(|key| {
             let table = key.split('.').next().unwrap_or("");
@@ -367,6 +444,67 @@ impl Scenario {
         if let Err(e) = FaultSchedule::new(self.faults.clone()) {
             return bad("fault", e.to_string());
         }
+        self.validate_expect(|key, reason| origin(key).invalid(key, reason))
+    }
+
+    /// Checks the `[expect]` table against the scenario: limits finite and positive, an onset
+    /// for the keys that count from one, a leak for the one that sizes it.
+    fn validate_expect(&self, bad: impl Fn(&str, String) -> InputError) -> Result<(), InputError> {
+        let e = &self.expect;
+        let has_fault = !self.faults.is_empty();
+        let has_leak = self
+            .faults
+            .iter()
+            .any(|f| f.kind == plant_emulator::faults::FaultKind::Leak);
+        let positive = |key: &str, v: Option<f64>, upper: f64| -> Result<(), InputError> {
+            match v {
+                Some(v) if !(v.is_finite() && v > 0.0 && v <= upper) => Err(bad(
+                    &format!("expect.{key}"),
+                    format!("must be in (0, {upper}], got {v}"),
+                )),
+                _ => Ok(()),
+            }
+        };
+        for (key, v) in [
+            ("leak_detected_within_s", e.leak_detected_within_s),
+            ("isolated_within_s", e.isolated_within_s),
+        ] {
+            positive(key, v, MAX_DURATION_S)?;
+            if v.is_some() && !has_fault {
+                return Err(bad(
+                    &format!("expect.{key}"),
+                    "the scenario has no [[fault]]: there is no onset to count from".into(),
+                ));
+            }
+        }
+        positive("leak_area_within_pct", e.leak_area_within_pct, 1000.0)?;
+        if e.leak_area_within_pct.is_some() && !has_leak {
+            return Err(bad(
+                "expect.leak_area_within_pct",
+                "the scenario has no leak ([[fault]] kind = \"leak\"): there is no true area to size against".into(),
+            ));
+        }
+        if e.no_false_alarm == Some(false) {
+            return Err(bad(
+                "expect.no_false_alarm",
+                "only `true` is an expectation; leave the key out not to check false alarms".into(),
+            ));
+        }
+        positive(
+            "setpoint_reached_within_s",
+            e.setpoint_reached_within_s,
+            self.duration_s,
+        )?;
+        positive(
+            "max_error_after_settling_cm",
+            e.max_error_after_settling_cm,
+            self.plant.height1_cm,
+        )?;
+        positive(
+            "mean_error_after_settling_cm",
+            e.mean_error_after_settling_cm,
+            self.plant.height1_cm,
+        )?;
         Ok(())
     }
 
@@ -480,6 +618,76 @@ area_cm2 = 0.02
             .unwrap_err()
             .to_string();
         assert!(e.contains("start_utc") && e.contains("offset"), "{e}");
+    }
+
+    #[test]
+    fn the_expect_table_parses_labels_into_the_dbc_value_tables() {
+        let s = parse(&format!(
+            "{GOOD}[expect]\nleak_detected_within_s = 60\nisolated = \"tank_leak\"\ndegree = \"medium\"\nfinal_state = \"leak_isolated_sized\"\nleak_area_within_pct = 10\nno_false_alarm = true\nsetpoint_reached_within_s = 50\nmax_error_after_settling_cm = 1.5\n"
+        ))
+        .unwrap();
+        let e = &s.expect;
+        assert_eq!(e.leak_detected_within_s, Some(60.0));
+        assert_eq!(e.isolated, Some(IsolatedFault::TankLeak));
+        assert_eq!(e.degree, Some(LeakDegree::Medium));
+        assert_eq!(e.final_state, Some(DiagState::LeakIsolatedSized));
+        assert_eq!(e.no_false_alarm, Some(true));
+        assert!(!e.is_empty());
+        assert!(parse(GOOD).unwrap().expect.is_empty());
+    }
+
+    #[test]
+    fn a_bad_expectation_names_its_line_and_key() {
+        // GOOD ends on line 11; [expect] is line 12, its key line 13.
+        let with = |body: &str| {
+            parse(&format!("{GOOD}[expect]\n{body}\n"))
+                .unwrap_err()
+                .to_string()
+        };
+        let e = with("isolated = \"tank\"");
+        assert!(e.contains("line 13") && e.contains("tank_leak"), "{e}");
+        let e = with("leak_detectd_within_s = 60");
+        assert!(
+            e.contains("line 13") && e.contains("leak_detectd_within_s"),
+            "{e}"
+        );
+        let e = with("leak_area_within_pct = -5");
+        assert!(
+            e.contains("line 13") && e.contains("expect.leak_area_within_pct"),
+            "{e}"
+        );
+        let e = with("no_false_alarm = false");
+        assert!(
+            e.contains("expect.no_false_alarm") && e.contains("leave the key out"),
+            "{e}"
+        );
+        let e = with("setpoint_reached_within_s = 100");
+        assert!(
+            e.contains("expect.setpoint_reached_within_s") && e.contains("(0, 60]"),
+            "{e}"
+        );
+        // Keys that need an onset or a leak.
+        let no_fault = GOOD
+            .split("[[fault]]")
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        let e = parse(&format!(
+            "{no_fault}[expect]\nleak_detected_within_s = 60\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("no onset"), "{e}");
+        let pump = GOOD
+            .replace("kind = \"leak\"", "kind = \"pump\"")
+            .replace("area_cm2 = 0.02", "gain = 0.8");
+        let e = parse(&format!("{pump}[expect]\nleak_area_within_pct = 10\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("expect.leak_area_within_pct") && e.contains("no leak"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -826,7 +826,9 @@ fn aside(rec: &Recorded, ex: &Extract, summary: &Value, source: &str) -> String 
     let _ = write!(o, "<p class=\"muted\">Summary {}.</p>", esc(source));
     let g = |k: &str| summary.get(k);
     // Verdicts (a list of {name, passed, detail}) when the summary carries them.
-    if let Some(Value::Array(vs)) = g("verdicts") {
+    if let Some(Value::Array(vs)) = g("verdicts")
+        && !vs.is_empty()
+    {
         o.push_str("<h2>Verdicts</h2>");
         let rows: Vec<Vec<String>> = vs
             .iter()
