@@ -6,12 +6,15 @@
 //! - [`codegen`]: the generator (Rust source from a parsed DBC).
 //! - [`generic`]: a run-time decoder for any DBC file, looked up by message and signal name
 //!   (recordings, rigs that bring their own DBC).
+//! - [`channels`]: the bus as Foxglove/MCAP channels (`/can/raw`, `/can/<Message>`): topics,
+//!   JSON Schemas and JSON messages, shared by the MCAP recorder and the live server.
 //! - [`roles`]: which signal carries which quantity of the tank rig (H1, Qi, the pump
 //!   command...), with its unit conversion: what both nodes read and write by.
 //!
 //! No I/O lives here (no tokio, no sockets): the SocketCAN transport and the tokio shell that
 //! puts a [`Node`] on a bus are in the `tankbench-can` crate, as quinn is to quinn-proto.
 
+pub mod channels;
 pub mod codegen;
 mod codegen_shared;
 pub mod frame;

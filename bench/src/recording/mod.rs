@@ -22,7 +22,6 @@
 //! the figures, are in that module and in `bench/examples/mcap_recording_cost.rs`.
 
 pub mod mcap_writer;
-pub mod raw_json;
 pub mod reader;
 
 use std::collections::BTreeMap;
@@ -31,7 +30,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::generic::{Database, DecodeError, MessageDef};
+use tankbench_dbc::channels::{self, write_decoded_json};
+use tankbench_dbc::generic::{Database, DecodeError};
 
 use mcap_writer::{McapWriteError, McapWriter};
 
@@ -39,8 +39,8 @@ pub use reader::{
     Attachment, FrameStream, SessionReader, SessionStatistics, read_frames_streaming, read_session,
 };
 
-/// Topic of the channel that carries every frame.
-pub const RAW_TOPIC: &str = "/can/raw";
+/// The channels' encoding, shared with the live server ([`tankbench_dbc::channels`]).
+pub use tankbench_dbc::channels::{RAW_TOPIC, raw_json};
 /// Media type of the DBC attachment.
 pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 /// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
@@ -233,55 +233,6 @@ impl RecordStats {
     }
 }
 
-/// Appends the decoded values of `frame` as one JSON object (keys = DBC signal names) and
-/// returns its message; nothing is appended on error.
-#[inline]
-fn decoded_json<'a>(
-    bus: &'a Database,
-    frame: &CanFrame,
-    out: &mut Vec<u8>,
-) -> Result<&'a MessageDef, DecodeError> {
-    let d = bus.decode(frame)?;
-    out.push(b'{');
-    for (i, (name, v)) in d.values.iter().enumerate() {
-        if i > 0 {
-            out.push(b',');
-        }
-        out.push(b'"');
-        out.extend_from_slice(name.as_bytes());
-        out.extend_from_slice(b"\":");
-        if v.is_finite() {
-            let mut b = ryu::Buffer::new();
-            out.extend_from_slice(b.format(*v).as_bytes());
-        } else {
-            out.extend_from_slice(b"null");
-        }
-    }
-    out.push(b'}');
-    Ok(d.message)
-}
-
-/// The JSON Schema of the channel of `m`.
-fn decoded_schema(m: &MessageDef) -> String {
-    let props: serde_json::Map<String, serde_json::Value> = m
-        .signals
-        .iter()
-        .map(|s| {
-            (
-                s.name.clone(),
-                serde_json::json!({"type": "number", "description": s.unit}),
-            )
-        })
-        .collect();
-    serde_json::json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": m.name,
-        "type": "object",
-        "properties": props,
-    })
-    .to_string()
-}
-
 /// Records a session to an MCAP file, frame by frame.
 pub struct SessionRecorder {
     path: PathBuf,
@@ -387,10 +338,9 @@ impl SessionRecorder {
             Some(slot) => {
                 let channel = self.slot_channels[usize::from(slot)];
                 let bus = &self.bus;
-                match self
-                    .writer
-                    .write_message_with(channel, t_ns, t_ns, |buf| decoded_json(bus, frame, buf))
-                {
+                match self.writer.write_message_with(channel, t_ns, t_ns, |buf| {
+                    write_decoded_json(bus, frame, buf)
+                }) {
                     Ok(Ok(_)) => Ok(slot),
                     Ok(Err(e)) => Err(e),
                     Err(source) => {
@@ -438,20 +388,20 @@ impl SessionRecorder {
         frame: &CanFrame,
     ) -> Result<Result<u16, DecodeError>, RecordError> {
         self.scratch.clear();
-        let (name, schema_json) = match decoded_json(&self.bus, frame, &mut self.scratch) {
-            Ok(m) => (m.name.clone(), decoded_schema(m)),
+        let (name, schema_json) = match write_decoded_json(&self.bus, frame, &mut self.scratch) {
+            Ok(m) => (m.name.clone(), channels::decoded_schema(m)),
             Err(e) => return Ok(Err(e)),
         };
         let registered = (|| -> Result<u16, McapWriteError> {
             let schema = self.writer.add_schema(
-                &format!("tankbench.{name}"),
-                "jsonschema",
+                &channels::decoded_schema_name(&name),
+                channels::SCHEMA_ENCODING,
                 schema_json.as_bytes(),
             )?;
             let channel = self.writer.add_channel(
                 schema,
-                &format!("/can/{name}"),
-                "json",
+                &channels::decoded_topic(&name),
+                channels::MESSAGE_ENCODING,
                 &BTreeMap::new(),
             )?;
             self.writer

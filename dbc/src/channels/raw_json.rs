@@ -4,8 +4,8 @@
 //! Shape (keys in this order, no whitespace):
 //! `{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}`
 
+use crate::CanFrame;
 use base64::Engine as _;
-use tankbench_dbc::CanFrame;
 
 /// Schema name of the `/can/raw` channel.
 pub const RAW_SCHEMA_NAME: &str = "tankbench.CanFrame";
