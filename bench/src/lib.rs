@@ -9,6 +9,8 @@
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
 //! - [`verdict`]: the scenario's `[expect]` table checked against the summary; JUnit XML.
 //! - [`live`]: SocketCAN sessions (the nodes as processes) and `bench record`.
+//! - [`watch`]: a session watched while it runs: the live Foxglove view, the terminal status
+//!   line, the pace of a lockstep run served live.
 //! - [`report`]: the HTML reports of a session and of a campaign.
 //! - [`calibrate`], [`replay`], [`candump`], [`campaign`], [`perf`]: the other commands.
 
@@ -27,3 +29,4 @@ pub mod session;
 #[cfg(any(test, feature = "test-support"))]
 pub mod testing;
 pub mod verdict;
+pub mod watch;

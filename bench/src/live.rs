@@ -5,6 +5,7 @@
 //! every frame with its kernel receive timestamp. On Ctrl-C or SIGTERM, on the end of the
 //! scenario, or when the bus goes away, the MCAP file is finalized before anything else.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
@@ -17,6 +18,7 @@ use tankbench_rig::{RigProfile, Setup};
 
 use crate::recording::{RecordError, RecordingMode, SessionRecorder};
 use crate::score::{ScoredBus, Scorer, Summary};
+use crate::watch::Watch;
 
 /// Where the node binaries are: `TANKBENCH_BIN_DIR`, else next to this executable.
 pub fn node_binary(name: &str) -> anyhow::Result<PathBuf> {
@@ -79,11 +81,12 @@ const CHUNK_FLUSH: Duration = Duration::from_secs(1);
 
 /// Record `bus` until `done` resolves or a signal arrives. Every frame goes to the recorder
 /// (kernel timestamp) and the scorer (bench time); the open chunk is written every
-/// [`CHUNK_FLUSH`]. A bus error stops the recording with that error (the caller finalizes).
+/// [`CHUNK_FLUSH`]; `watch` sees every frame too (live view, status line). A bus error stops the recording with that error (the caller finalizes).
 pub async fn record_bus(
     bus: &CanBus,
     recorder: &mut SessionRecorder,
     scorer: &mut Scorer,
+    watch: &mut Watch,
     clock: BenchClock,
     done: impl std::future::Future<Output = ()>,
 ) -> Result<RecordStop, LiveError> {
@@ -102,7 +105,9 @@ pub async fn record_bus(
             r = bus.recv() => {
                 let tf = r?;
                 recorder.record(tf.t_ns, &tf.frame)?;
-                scorer.observe(clock.bench_ns(tf.t_ns), &tf.frame);
+                let bench_ns = clock.bench_ns(tf.t_ns);
+                scorer.observe(bench_ns, &tf.frame);
+                watch.on_frame(tf.t_ns, bench_ns, &tf.frame);
             }
         }
     }
@@ -128,10 +133,12 @@ pub fn record(
     out: &Path,
     rig: &RigProfile,
     duration_s: Option<f64>,
+    live: Option<SocketAddr>,
 ) -> anyhow::Result<crate::recording::RecordStats> {
     let mut opts = crate::recording::RecorderOptions::for_rig(rig, RecordingMode::SocketCan, iface);
     opts.metadata = vec![("rig".to_string(), crate::session::rig_metadata(rig))];
     let bus = ScoredBus::of(rig);
+    let mut watch = Watch::start(rig, live, iface, &format!("bench record {iface}"))?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -149,6 +156,7 @@ pub fn record(
             &can,
             &mut recorder,
             &mut scorer,
+            &mut watch,
             BenchClock::start(1.0),
             done,
         )
@@ -191,6 +199,7 @@ pub fn run_socketcan(
     iface: &str,
     speed: f64,
     out_dir: &Path,
+    live: Option<SocketAddr>,
 ) -> anyhow::Result<Summary> {
     let s = &setup.scenario;
     let plant_bin = node_binary("plant-emulator")?;
@@ -217,6 +226,7 @@ pub fn run_socketcan(
         crate::recording::RecorderOptions::for_rig(setup.rig(), RecordingMode::SocketCan, iface);
     opts.metadata = crate::session::session_metadata(setup, Some(speed));
     let mut scorer = crate::session::scorer_for(setup, "socketcan", 0).with_speed(speed);
+    let mut watch = Watch::start(setup.rig(), live, iface, &s.name)?;
 
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -246,7 +256,15 @@ pub fn run_socketcan(
         let plant_done = async {
             let _ = plant.wait().await;
         };
-        let r = record_bus(&bus, &mut recorder, &mut scorer, clock, plant_done).await;
+        let r = record_bus(
+            &bus,
+            &mut recorder,
+            &mut scorer,
+            &mut watch,
+            clock,
+            plant_done,
+        )
+        .await;
         // Stop the diag node and keep recording until it has exited (its last frames are on
         // the bus by then), plus a short drain for frames still in the socket.
         if let Some(pid) = diag.id() {
@@ -262,7 +280,15 @@ pub fn run_socketcan(
                 let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
                 tokio::time::sleep(Duration::from_millis(100)).await;
             };
-            let _ = record_bus(&bus, &mut recorder, &mut scorer, clock, diag_done).await;
+            let _ = record_bus(
+                &bus,
+                &mut recorder,
+                &mut scorer,
+                &mut watch,
+                clock,
+                diag_done,
+            )
+            .await;
         }
         let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
         let _ = tokio::time::timeout(Duration::from_secs(5), plant.wait()).await;

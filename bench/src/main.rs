@@ -52,9 +52,18 @@ enum Cmd {
         /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
         #[arg(long)]
         iface: Option<String>,
-        /// With --iface: run this many times faster than real time.
+        /// With --iface, or lockstep with --live: run this many times faster than real time.
         #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
+        /// Serve the bus live to Foxglove over its WebSocket protocol on ADDR (IP:PORT or PORT;
+        /// default 127.0.0.1:8765; port 0 picks a free one, printed on stderr): the
+        /// recording's channels /can/raw and /can/<Message>; layout
+        /// foxglove/tankbench-layout.json. A lockstep run served live is paced at --speed
+        /// times real time (same frames, same recording), so it can be watched.
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr)]
+        live: Option<std::net::SocketAddr>,
         /// Write the verdicts of the scenario's [expect] table as JUnit XML (one test case per
         /// expectation) to this file, for CI. A failed expectation exits with code 3.
         #[arg(long, value_name = "FILE")]
@@ -75,6 +84,11 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long, value_parser = tankbench_can::shell::parse_duration_s)]
         duration_s: Option<f64>,
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr,
+              help = tankbench_can::live::LIVE_HELP)]
+        live: Option<std::net::SocketAddr>,
     },
     /// Identify the leak-free rig (discharge coefficients, pump model with its AIC table and
     /// poles, Q, R) with a standard error for each, from a leak-free scenario (run lockstep) or
@@ -236,6 +250,27 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
     );
 }
 
+/// `bench run` lockstep; with `live`, served live and paced at `speed` times real time
+/// ([`tankbench::watch`]).
+fn run_lockstep(
+    setup: &Setup,
+    out: &std::path::Path,
+    live: Option<std::net::SocketAddr>,
+    speed: f64,
+) -> anyhow::Result<tankbench::score::Summary> {
+    let Some(addr) = live else {
+        return session::run_lockstep_session(setup, out);
+    };
+    let start_ns = setup.scenario.start_utc_ns;
+    let mut watch =
+        tankbench::watch::Watch::start(setup.rig(), Some(addr), "lockstep", &setup.scenario.name)?;
+    watch.pacer = Some(tankbench::watch::Pacer::new(speed, start_ns));
+    let mut tap = |t_ns: u64, f: &tankbench_dbc::CanFrame| {
+        watch.on_frame(t_ns, t_ns.saturating_sub(start_ns), f)
+    };
+    session::run_lockstep_session_with(setup, out, &mut tap)
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Run {
@@ -246,6 +281,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             iface,
             speed,
             junit,
+            live,
         } => {
             let started = std::time::Instant::now();
             let setup = Setup::load(&scenario, &Overrides { rig, calibration })
@@ -254,9 +290,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 eprintln!("warning: {}: {w}", scenario.display());
             }
             let summary = match iface {
-                None => session::run_lockstep_session(&setup, &out)
+                None => run_lockstep(&setup, &out, live, speed)
                     .with_context(|| format!("running {}", scenario.display()))?,
-                Some(iface) => tankbench::live::run_socketcan(&setup, &iface, speed, &out)
+                Some(iface) => tankbench::live::run_socketcan(&setup, &iface, speed, &out, live)
                     .with_context(|| format!("running {} on {iface}", scenario.display()))?,
             };
             print_summary(&summary, &out);
@@ -274,12 +310,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             out,
             rig,
             duration_s,
+            live,
         } => {
             let rig = match rig {
                 Some(p) => RigProfile::load(&p).map_err(InputError::from)?,
                 None => RigProfile::bundled(),
             };
-            let stats = tankbench::live::record(&iface, &out, &rig, duration_s)?;
+            let stats = tankbench::live::record(&iface, &out, &rig, duration_s, live)?;
             println!(
                 "{}: {} frames recorded ({} undecodable)",
                 out.display(),

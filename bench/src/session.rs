@@ -226,15 +226,34 @@ pub fn run_session_with(
 
 /// `bench run` lockstep: `out_dir/session.mcap` and `out_dir/summary.json`.
 pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Summary> {
+    lockstep_session(setup, out_dir, true, &mut |_, _| {})
+}
+
+/// As [`run_lockstep_session`], handing every frame to `tap` too (e.g. the live view,
+/// [`crate::watch`]), without the progress bar (the tap shows its own status).
+pub fn run_lockstep_session_with(
+    setup: &Setup,
+    out_dir: &Path,
+    tap: &mut dyn FnMut(u64, &CanFrame),
+) -> anyhow::Result<Summary> {
+    lockstep_session(setup, out_dir, false, tap)
+}
+
+fn lockstep_session(
+    setup: &Setup,
+    out_dir: &Path,
+    progress: bool,
+    tap: &mut dyn FnMut(u64, &CanFrame),
+) -> anyhow::Result<Summary> {
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let opts = SessionOptions {
         record: Some(RecordTo {
             path: out_dir.join("session.mcap"),
             background_compression: true,
         }),
-        progress: true,
+        progress,
     };
-    let out = run_session(setup, &opts)?;
+    let out = run_session_with(setup, &opts, tap)?;
     write_summary(&out_dir.join("summary.json"), &out.summary)?;
     Ok(out.summary)
 }

@@ -124,6 +124,20 @@ pub async fn drive<N: Node>(
     stats: &mut DriveStats,
     shutdown: impl Future<Output = ()>,
 ) -> Result<StopReason, TransportError> {
+    drive_observed(node, bus, opts, stats, shutdown, &mut |_, _| {}).await
+}
+
+/// As [`drive`], handing every frame the node sends (after it went out, at the wall clock's
+/// time) and receives (at its kernel receive time) to `observe`, with its time in ns since
+/// the epoch: e.g. to serve the node's view of the bus live.
+pub async fn drive_observed<N: Node>(
+    node: &mut N,
+    bus: &CanBus,
+    opts: DriveOptions,
+    stats: &mut DriveStats,
+    shutdown: impl Future<Output = ()>,
+    observe: &mut dyn FnMut(u64, &CanFrame),
+) -> Result<StopReason, TransportError> {
     let speed = if opts.speed.is_finite() && opts.speed > 0.0 {
         opts.speed
     } else {
@@ -151,6 +165,7 @@ pub async fn drive<N: Node>(
         }
         for f in tx.drain(..) {
             bus.send(&f).await?;
+            observe(epoch_ns(), &f);
             stats.tx_frames += 1;
             *stats
                 .tx_by_id
@@ -179,6 +194,7 @@ pub async fn drive<N: Node>(
                     .rx_by_id
                     .entry(FrameKey { id: tf.frame.id, extended: tf.frame.extended })
                     .or_insert(0) += 1;
+                observe(tf.t_ns, &tf.frame);
                 // Kernel timestamp into bench time; never before what the node has seen.
                 let t = to_bench(tf.t_ns).clamp(last, now_bench().max(last));
                 last = t;

@@ -7,9 +7,11 @@
 //!   skipped by name).
 //! - [`driver`]: the tokio loop that drives a [`tankbench_dbc::Node`] on a bus, in bench time,
 //!   until a shutdown future resolves.
+//! - [`live`]: the live view, a bus served over the Foxglove WebSocket protocol (`--live`).
 //! - [`shell`]: what both node processes share (logging, the runtime, the typed stats file).
 //! - the binaries `plant-emulator` and `diag-node` (`src/bin/`).
 
 pub mod driver;
+pub mod live;
 pub mod shell;
 pub mod transport;

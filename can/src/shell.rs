@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use serde::{Deserialize, Serialize};
 use tankbench_dbc::Node;
 
-use crate::driver::{DriveOptions, DriveStats, StopReason, drive, shutdown_signal};
+use crate::driver::{DriveOptions, DriveStats, StopReason, drive_observed, shutdown_signal};
 use crate::transport::{CanBus, TransportError};
 
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default `default`).
@@ -65,12 +65,14 @@ pub fn parse_duration_s(s: &str) -> Result<f64, String> {
 }
 
 /// Opens `iface` and drives `node` on it until Ctrl-C/SIGTERM, the duration, or a bus error,
-/// on a current-thread tokio runtime.
+/// on a current-thread tokio runtime; every frame the node sends or receives is handed to
+/// `observe` ([`crate::driver::drive_observed`]).
 pub fn run_on_bus<N: Node>(
     node: &mut N,
     iface: &str,
     opts: DriveOptions,
     stats: &mut DriveStats,
+    observe: &mut dyn FnMut(u64, &tankbench_dbc::CanFrame),
 ) -> Result<StopReason, TransportError> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -83,7 +85,7 @@ pub fn run_on_bus<N: Node>(
     rt.block_on(async {
         let bus = CanBus::open(iface)?;
         tracing::info!(iface, speed = opts.speed, "running");
-        drive(node, &bus, opts, stats, shutdown_signal()).await
+        drive_observed(node, &bus, opts, stats, shutdown_signal(), observe).await
     })
 }
 

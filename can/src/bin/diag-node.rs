@@ -7,6 +7,7 @@
 //! bus (on the bundled bus: DiagStatus, DiagEstimate, DiagCounters, DiagHeartbeat). A silent
 //! level sensor raises the sensor-timeout fault and commands the pump off.
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -17,6 +18,7 @@ use diag_node::diagnosis::DiagReport;
 use diag_node::node::NodeCounters;
 use serde::Serialize;
 use tankbench_can::driver::{DriveOptions, DriveStats, StopReason};
+use tankbench_can::live::{self, LiveServer};
 use tankbench_can::shell::{self, InputError, NodeStats};
 use tankbench_rig::{DiagSetup, Overrides, RigProfile, Setup};
 
@@ -52,6 +54,10 @@ struct Args {
     /// Override the sensor timeout, ms.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=60_000))]
     sensor_timeout_ms: Option<u32>,
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+          default_missing_value = "127.0.0.1:8765", value_parser = live::parse_live_addr,
+          help = live::LIVE_HELP)]
+    live: Option<SocketAddr>,
     /// Write the frame counters and the last diagnosis report as JSON to this file at exit.
     #[arg(long)]
     stats_out: Option<PathBuf>,
@@ -119,6 +125,17 @@ fn run(args: Args) -> anyhow::Result<()> {
             "diagnosis refused: {why}; the loop runs, only stage 1 diagnoses (DiagTrust.RigCheck = refused)"
         );
     }
+    let mut live = match args.live {
+        Some(addr) => {
+            let l = LiveServer::start(addr, d.rig.bus.clone(), &args.iface, "tankbench diag-node")?;
+            eprintln!(
+                "diag-node: live view on {} (Foxglove: Open connection, Foxglove WebSocket)",
+                l.url()
+            );
+            Some(l)
+        }
+        None => None,
+    };
     let mut stats = DriveStats::default();
     let result = shell::run_on_bus(
         &mut node,
@@ -128,6 +145,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             stop_after_ns: args.duration_s.map(|d| (d * 1e9) as u64),
         },
         &mut stats,
+        &mut |t_ns, f| {
+            if let Some(l) = live.as_mut() {
+                l.publish(t_ns, f);
+            }
+        },
     );
     if let Some(path) = &args.stats_out {
         let s = NodeStats {

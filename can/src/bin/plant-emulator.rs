@@ -6,6 +6,7 @@
 //! publishes the emulator-only ground truth (with the bus's emulator extras), and stops the
 //! pump when pump commands stop arriving for the watchdog time (safe state).
 
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -15,6 +16,7 @@ use plant_emulator::faults::FaultSchedule;
 use plant_emulator::node::{EmulatorCounters, EmulatorNode};
 use serde::Serialize;
 use tankbench_can::driver::{DriveOptions, DriveStats, StopReason};
+use tankbench_can::live::{self, LiveServer};
 use tankbench_can::shell::{self, InputError, NodeStats};
 use tankbench_rig::{Overrides, RigProfile, Setup};
 
@@ -46,6 +48,10 @@ struct Args {
     /// Override the watchdog: stop the pump after this many ms without a pump command.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=60_000))]
     watchdog_ms: Option<u32>,
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+          default_missing_value = "127.0.0.1:8765", value_parser = live::parse_live_addr,
+          help = live::LIVE_HELP)]
+    live: Option<SocketAddr>,
     /// Write the frame counters as JSON to this file at exit.
     #[arg(long)]
     stats_out: Option<PathBuf>,
@@ -66,8 +72,23 @@ fn main() -> ExitCode {
     }
 }
 
+/// The live view of what this node sends and receives, when `--live` asks for it.
+fn live_server(
+    addr: Option<SocketAddr>,
+    bus: tankbench_dbc::generic::Database,
+    iface: &str,
+) -> anyhow::Result<Option<LiveServer>> {
+    let Some(addr) = addr else { return Ok(None) };
+    let l = LiveServer::start(addr, bus, iface, "tankbench plant-emulator")?;
+    eprintln!(
+        "plant-emulator: live view on {} (Foxglove: Open connection, Foxglove WebSocket)",
+        l.url()
+    );
+    Ok(Some(l))
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
-    let (mut node, duration_s) = match &args.scenario {
+    let (mut node, duration_s, bus) = match &args.scenario {
         Some(p) => {
             let o = Overrides {
                 rig: args.rig.clone(),
@@ -80,7 +101,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             let node = setup
                 .emulator_node()
                 .map_err(|e| InputError(e.to_string()))?;
-            (node, Some(setup.scenario.duration_s))
+            (
+                node,
+                Some(setup.scenario.duration_s),
+                setup.rig().bus.clone(),
+            )
         }
         None => {
             let rig = match &args.rig {
@@ -101,7 +126,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 rig.emulator_bus(),
             )
             .map_err(|e| InputError(e.to_string()))?;
-            (node, None)
+            (node, None, rig.bus.clone())
         }
     };
     let duration = if args.forever {
@@ -109,6 +134,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     } else {
         args.duration_s.or(duration_s)
     };
+    let mut live = live_server(args.live, bus, &args.iface)?;
     let mut stats = DriveStats::default();
     let result = shell::run_on_bus(
         &mut node,
@@ -118,6 +144,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             stop_after_ns: duration.map(|d| (d * 1e9) as u64),
         },
         &mut stats,
+        &mut |t_ns, f| {
+            if let Some(l) = live.as_mut() {
+                l.publish(t_ns, f);
+            }
+        },
     );
     if let Some(path) = &args.stats_out {
         let s = NodeStats {
