@@ -456,3 +456,120 @@ pub fn write_scenario(dir: &TempDir, file: &str, text: &str) -> PathBuf {
     std::fs::write(&p, text).unwrap_or_else(|e| panic!("cannot write {}: {e}", p.display()));
     p
 }
+
+/// A process serving the live view (`--live=127.0.0.1:0`): the `ws://` address it printed on
+/// stderr, its output read by background threads.
+pub struct LiveChild {
+    /// The child (e.g. to signal it).
+    pub child: Child,
+    /// The first `ws://HOST:PORT` it printed.
+    pub url: String,
+    out: std::thread::JoinHandle<Vec<u8>>,
+    err: std::thread::JoinHandle<String>,
+}
+
+/// Starts `cmd` (which serves the live view) and waits up to `timeout` for the `ws://` address
+/// it prints on stderr; kills it and fails with what it printed when none comes.
+pub fn spawn_live(cmd: &mut Command, timeout: Duration) -> anyhow::Result<LiveChild> {
+    use std::io::BufRead;
+    let what = format!("{cmd:?}");
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot start {what}"))?;
+    let mut so = child.stdout.take().context("no stdout pipe")?;
+    let se = child.stderr.take().context("no stderr pipe")?;
+    let out = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        let _ = so.read_to_end(&mut v);
+        v
+    });
+    let (tx, rx) = std::sync::mpsc::channel();
+    let err = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(se).lines().map_while(Result::ok) {
+            if let Some(i) = line.find("ws://") {
+                let url: String = line[i..]
+                    .chars()
+                    .take_while(|c| !c.is_whitespace())
+                    .collect();
+                let _ = tx.send(url);
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    match rx.recv_timeout(timeout) {
+        Ok(url) => Ok(LiveChild {
+            child,
+            url,
+            out,
+            err,
+        }),
+        Err(_) => {
+            let _ = child.kill();
+            let _ = child.wait();
+            bail!(
+                "{what} printed no ws:// address within {timeout:?}:\n{}",
+                err.join().unwrap_or_default()
+            )
+        }
+    }
+}
+
+impl LiveChild {
+    /// Waits up to `timeout` for the child to exit (then kills it and fails).
+    pub fn wait(mut self, timeout: Duration) -> anyhow::Result<Output> {
+        let t0 = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().context("waiting for the child")? {
+                break s;
+            }
+            if t0.elapsed() > timeout {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                bail!(
+                    "did not finish within {timeout:?} (killed):\n{}",
+                    self.err.join().unwrap_or_default()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        Ok(Output {
+            status,
+            stdout: String::from_utf8_lossy(&self.out.join().unwrap_or_default()).into_owned(),
+            stderr: self.err.join().unwrap_or_default(),
+            wall: t0.elapsed(),
+        })
+    }
+}
+
+/// Watches the live view at `url` with tests/py/foxglove_client.py (a Foxglove WebSocket
+/// client on the pinned `websockets`) until every advertised channel delivered 3 messages and
+/// every topic of `expect` is advertised; returns its JSON report, panicking (with it) when the
+/// client found an error or timed out.
+pub fn watch_live(url: &str, expect: &[&str], timeout: Duration) -> serde_json::Value {
+    let mut c = python().command();
+    c.arg("tests/py/foxglove_client.py")
+        .arg(url)
+        .args(["--timeout", &timeout.as_secs().to_string()])
+        .args(["--min", "3", "--settle", "2"]);
+    for t in expect {
+        c.args(["--expect-topic", t]);
+    }
+    let o = run_timeout(&mut c, timeout + Duration::from_secs(30));
+    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the Foxglove client's report: {e}\nstdout:\n{}\nstderr:\n{}",
+            o.stdout, o.stderr
+        )
+    });
+    assert!(
+        o.status.success() && report["errors"] == serde_json::json!([]),
+        "the Foxglove client at {url}: {report}\nstderr:\n{}",
+        o.stderr
+    );
+    report
+}

@@ -5,13 +5,10 @@
 //! vcan guest (tests/tests/vcan.rs).
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::Stdio;
-use std::sync::mpsc;
 use std::time::Duration;
 
-use tankbench_tests::{TempDir, bench_run, command, python, run_timeout, write_scenario};
+use tankbench_tests::{TempDir, bench_run, command, spawn_live, watch_live, write_scenario};
 
 /// A leak-free PI run of 120 simulated s: 12 s of wall time at --speed 10.
 const SCENARIO: &str = "name = \"live\"\nduration_s = 120\nseed = 3\n\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n";
@@ -44,45 +41,14 @@ fn lockstep_run_served_live_delivers_every_channel_of_its_recording_and_records_
     let tmp = TempDir::new("live-lockstep");
     let sc = write_scenario(&tmp, "live.toml", SCENARIO);
     let out = tmp.join("live");
-    let py = python();
     let mut c = command("bench");
     c.arg("run")
         .arg(&sc)
         .arg("--out")
         .arg(&out)
-        .args(["--live=127.0.0.1:0", "--speed", "10"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    let mut bench = c.spawn().expect("start bench run --live");
-    // The address (port 0: a free one) is the first thing on stderr.
-    let stderr = bench.stderr.take().expect("stderr");
-    let (tx, rx) = mpsc::channel();
-    let reader = std::thread::spawn(move || {
-        let mut all = String::new();
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if let Some(i) = line.find("ws://") {
-                let url: String = line[i..]
-                    .chars()
-                    .take_while(|c| !c.is_whitespace())
-                    .collect();
-                let _ = tx.send(url);
-            }
-            all.push_str(&line);
-            all.push('\n');
-        }
-        all
-    });
-    let url = match rx.recv_timeout(Duration::from_secs(60)) {
-        Ok(u) => u,
-        Err(_) => {
-            let _ = bench.kill();
-            let _ = bench.wait();
-            panic!(
-                "bench run --live printed no ws:// address:\n{}",
-                reader.join().unwrap_or_default()
-            );
-        }
-    };
+        .args(["--live=127.0.0.1:0", "--speed", "10"]);
+    // The address (port 0: a free one) is printed on stderr.
+    let bench = spawn_live(&mut c, Duration::from_secs(60)).expect("bench run --live");
     let expected = [
         "/can/raw",
         "/can/PlantLevels",
@@ -97,26 +63,11 @@ fn lockstep_run_served_live_delivers_every_channel_of_its_recording_and_records_
         "/can/TruthLeak",
         "/can/TruthState",
     ];
-    let mut client = py.command();
-    client.arg("tests/py/foxglove_client.py").arg(&url).args([
-        "--timeout",
-        "60",
-        "--min",
-        "3",
-        "--settle",
-        "2",
-    ]);
-    for t in expected {
-        client.args(["--expect-topic", t]);
-    }
-    let o = run_timeout(&mut client, Duration::from_secs(90));
-    let status = bench.wait().expect("bench run ends");
-    let bench_err = reader.join().unwrap_or_default();
-    assert!(status.success(), "bench run --live: {status}\n{bench_err}");
-    o.assert_success("the Foxglove client (every advertised channel delivered messages)");
-    let report: serde_json::Value = serde_json::from_str(&o.stdout)
-        .unwrap_or_else(|e| panic!("client report: {e}\n{}", o.stdout));
-    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    let report = watch_live(&bench.url, &expected, Duration::from_secs(60));
+    bench
+        .wait(Duration::from_secs(120))
+        .expect("bench run ends")
+        .assert_success("bench run --live");
     assert_eq!(report["server"], "tankbench live");
     // The live channels are the recording's: same topics, schema names, encodings, schemas.
     let live: BTreeMap<String, (String, String, String)> = report["channels"]
@@ -138,6 +89,15 @@ fn lockstep_run_served_live_delivers_every_channel_of_its_recording_and_records_
         .collect();
     let recorded = recorded_channels(&out.join("session.mcap"));
     assert_eq!(live, recorded);
+    // Every channel the bundled Foxglove layout plots is served.
+    for (topic, _) in layout_paths() {
+        if !topic.starts_with("/studio_script/") {
+            assert!(
+                live.contains_key(&topic),
+                "the layout plots {topic}, not served"
+            );
+        }
+    }
     // Decoded values arrive as numbers under the DBC's signal names, at simulated UTC time.
     let levels = &report["channels"]["/can/PlantLevels"];
     assert!(levels["sample"]["H1_cm"].is_number(), "{levels}");
@@ -159,6 +119,108 @@ fn lockstep_run_served_live_delivers_every_channel_of_its_recording_and_records_
     assert_eq!(
         std::fs::read_to_string(out.join("summary.json")).unwrap(),
         std::fs::read_to_string(plain.join("summary.json")).unwrap()
+    );
+}
+
+/// (topic, field) of every message path the bundled layout plots or shows.
+fn layout_paths() -> Vec<(String, Option<String>)> {
+    let layout = layout();
+    let mut out = Vec::new();
+    for (id, cfg) in layout["configById"].as_object().expect("configById") {
+        if let Some(paths) = cfg["paths"].as_array() {
+            for p in paths {
+                let v = p["value"]
+                    .as_str()
+                    .unwrap_or_else(|| panic!("{id}: path {p}"));
+                let (topic, field) = v
+                    .rsplit_once('.')
+                    .unwrap_or_else(|| panic!("{id}: {v} has no field"));
+                out.push((topic.to_string(), Some(field.to_string())));
+            }
+        }
+        if let Some(t) = cfg["topicPath"].as_str() {
+            out.push((t.to_string(), None));
+        }
+    }
+    out
+}
+
+fn layout() -> serde_json::Value {
+    let p = tankbench_tests::ws_path("foxglove/tankbench-layout.json");
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The panel ids at the leaves of a layout's mosaic tree.
+fn mosaic_leaves(node: &serde_json::Value, out: &mut Vec<String>) {
+    match node {
+        serde_json::Value::String(id) => out.push(id.clone()),
+        serde_json::Value::Object(m) => {
+            for k in ["first", "second"] {
+                mosaic_leaves(m.get(k).unwrap_or_else(|| panic!("split without {k}")), out);
+            }
+        }
+        other => panic!("not a mosaic node: {other}"),
+    }
+}
+
+#[test]
+fn the_foxglove_layout_shows_signals_of_tank_dbc_and_every_panel_is_placed() {
+    let layout = layout();
+    let mut plotted = std::collections::BTreeSet::new();
+    for (topic, field) in layout_paths() {
+        if let Some(msg) = topic.strip_prefix("/can/") {
+            let m = tankbench_dbc::msg::MESSAGES
+                .iter()
+                .find(|m| m.name == msg)
+                .unwrap_or_else(|| panic!("the layout names {topic}: no such message in tank.dbc"));
+            if let Some(f) = field {
+                assert!(
+                    m.signal(&f).is_some(),
+                    "{topic}.{f}: no such signal in tank.dbc"
+                );
+                plotted.insert(format!("{msg}.{f}"));
+            }
+        } else {
+            // The layout's own script: the setpoint is not on the bus.
+            assert_eq!(topic, "/studio_script/setpoint", "{topic}");
+            let f = field.unwrap_or_default();
+            assert!(["setpoint_cm", "error_cm"].contains(&f.as_str()), "{f}");
+        }
+    }
+    // What the issue asks the layout for: levels, pump and inflow, residual and CUSUM, leak
+    // estimate, states.
+    for want in [
+        "PlantLevels.H1_cm",
+        "PlantLevels.H2_cm",
+        "PumpCmd.PumpCmd_pct",
+        "PlantInflow.Qi_cm3s",
+        "DiagStatus.ResidualNorm",
+        "DiagStatus.CusumStat",
+        "DiagEstimate.LeakArea_cm2",
+        "DiagStatus.DiagState",
+    ] {
+        assert!(plotted.contains(want), "the layout does not show {want}");
+    }
+    let scripts = layout["userNodes"].as_object().expect("userNodes");
+    let src = scripts.values().next().expect("the setpoint script")["sourceCode"]
+        .as_str()
+        .expect("sourceCode");
+    assert!(src.contains("export const output = \"/studio_script/setpoint\";"));
+    assert!(src.contains("export const inputs = [\"/can/PlantLevels\"];"));
+    let mut leaves = Vec::new();
+    mosaic_leaves(&layout["layout"], &mut leaves);
+    leaves.sort();
+    let mut ids: Vec<String> = layout["configById"]
+        .as_object()
+        .expect("configById")
+        .keys()
+        .cloned()
+        .collect();
+    ids.sort();
+    assert_eq!(
+        leaves, ids,
+        "every configured panel placed once, no unknown panel"
     );
 }
 

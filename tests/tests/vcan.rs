@@ -16,8 +16,8 @@ use tankbench::recording::read_session;
 use tankbench_dbc::CanFrame;
 use tankbench_dbc::msg::{DiagStatus, PlantHeartbeat, PumpCmd, TruthState};
 use tankbench_tests::{
-    Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap, read_summary,
-    signal, spawn_captured, write_scenario, ws_path,
+    LiveChild, Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap,
+    read_summary, signal, spawn_captured, spawn_live, watch_live, write_scenario, ws_path,
 };
 
 const IFACE: &str = "vcan0";
@@ -709,4 +709,136 @@ fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
     );
     let meta = s.metadata_record("tankbench").expect("tankbench metadata");
     assert_eq!(meta.get("interface").map(String::as_str), Some(IFACE));
+}
+
+/// Starts `cmd`, which opens vcan0 and serves the live view (`--live=127.0.0.1:0`), and waits
+/// until it listens on the bus.
+fn start_live(cmd: &mut Command, what: &str) -> LiveChild {
+    let before = receivers(IFACE);
+    let c = spawn_live(cmd, Duration::from_secs(60)).unwrap_or_else(|e| panic!("{what}: {e:#}"));
+    wait_for_receiver(IFACE, before, what);
+    c
+}
+
+/// Every message a plant emulator and a diag node put on the bundled bus, and `/can/raw`.
+const BUS_TOPICS: [&str; 12] = [
+    "/can/raw",
+    "/can/PlantLevels",
+    "/can/PlantInflow",
+    "/can/PumpCmd",
+    "/can/DiagStatus",
+    "/can/DiagEstimate",
+    "/can/DiagCounters",
+    "/can/DiagTrust",
+    "/can/PlantHeartbeat",
+    "/can/DiagHeartbeat",
+    "/can/TruthLeak",
+    "/can/TruthState",
+];
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_live_view_of_bench_run_bench_record_and_both_nodes_and_the_verdicts_of_an_iface_run() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-live");
+    let speed_s = speed().to_string();
+    // bench run --iface, served live, with expectations a PI loop meets (the limits of
+    // vcan_each_controller_holds_the_setpoint) checked at the end and written as JUnit.
+    let text = format!(
+        "{}\n[expect]\nno_false_alarm = true\nsetpoint_reached_within_s = 120\nmax_error_after_settling_cm = 1.0\n",
+        scenario_text("live", "pi", 150, "")
+    );
+    let sc = write_scenario(&tmp, "live.toml", &text);
+    let out = tmp.join("run");
+    let junit = tmp.join("run.xml");
+    let mut c = command("bench");
+    c.arg("run")
+        .arg(&sc)
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--iface",
+            IFACE,
+            "--speed",
+            &speed_s,
+            "--live=127.0.0.1:0",
+            "--junit",
+        ])
+        .arg(&junit);
+    let run = spawn_live(&mut c, Duration::from_secs(60)).expect("bench run --iface --live");
+    let report = watch_live(&run.url, &BUS_TOPICS, Duration::from_secs(120));
+    println!(
+        "bench run --live: {} channels",
+        report["channels"].as_object().map_or(0, |m| m.len())
+    );
+    let o = run
+        .wait(wall(150.0) * 3 + Duration::from_secs(60))
+        .expect("bench run --iface ends");
+    o.assert_success("bench run --iface --live, every expectation met");
+    let s = read_summary(&out);
+    let verdicts = s["verdicts"].as_array().expect("verdicts");
+    assert_eq!(verdicts.len(), 3, "{}", s["verdicts"]);
+    assert!(
+        verdicts.iter().all(|v| v["passed"] == true),
+        "{}",
+        s["verdicts"]
+    );
+    let xml = std::fs::read_to_string(&junit).expect("the JUnit file");
+    assert!(
+        xml.contains("tests=\"3\"") && xml.contains("failures=\"0\""),
+        "{xml}"
+    );
+
+    // The two nodes and bench record, each serving its own view of the bus.
+    let mut plant = command("plant-emulator");
+    plant.args(["--iface", IFACE, "--speed", &speed_s, "--live=127.0.0.1:0"]);
+    let plant = start_live(&mut plant, "plant-emulator --live");
+    let mut diag = command("diag-node");
+    diag.args(["--iface", IFACE, "--speed", &speed_s, "--live=127.0.0.1:0"])
+        .args(["--controller", "pi", "--setpoint-cm", "30"]);
+    let diag = start_live(&mut diag, "diag-node --live");
+    let mcap = tmp.join("record.mcap");
+    let mut rec = command("bench");
+    rec.args(["record", "--iface", IFACE, "--live=127.0.0.1:0", "--out"])
+        .arg(&mcap);
+    let rec = start_live(&mut rec, "bench record --live");
+    // What each sends and what it receives from the others.
+    watch_live(
+        &plant.url,
+        &[
+            "/can/raw",
+            "/can/PlantLevels",
+            "/can/TruthState",
+            "/can/PumpCmd",
+            "/can/DiagStatus",
+        ],
+        Duration::from_secs(60),
+    );
+    watch_live(
+        &diag.url,
+        &[
+            "/can/raw",
+            "/can/DiagStatus",
+            "/can/PumpCmd",
+            "/can/PlantLevels",
+            "/can/PlantInflow",
+        ],
+        Duration::from_secs(60),
+    );
+    watch_live(&rec.url, &BUS_TOPICS, Duration::from_secs(60));
+    signal(&rec.child, SIGINT);
+    rec.wait(Duration::from_secs(60))
+        .expect("bench record exits after SIGINT")
+        .assert_success("bench record --live (SIGINT)");
+    for n in [diag, plant] {
+        signal(&n.child, SIGTERM);
+        let _ = n.wait(Duration::from_secs(10));
+    }
+    assert!(
+        read_mcap(&mcap).is_ok(),
+        "bench record --live left a complete MCAP"
+    );
 }
