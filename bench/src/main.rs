@@ -19,7 +19,8 @@ use tankbench_rig::{Overrides, RigProfile, Setup};
 /// emulator's ground truth in summary.json.
 ///
 /// Exit codes: 0 success, 1 runtime failure (bus, file system), 2 bad input (scenario,
-/// calibration, configuration, arguments).
+/// calibration, configuration, arguments), 3 the run finished but an expectation of the
+/// scenario's [expect] table failed (`bench run`, `bench replay`).
 #[derive(Parser)]
 #[command(name = "bench", version, about, long_about)]
 struct Cli {
@@ -53,9 +54,22 @@ enum Cmd {
         /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
         #[arg(long)]
         iface: Option<String>,
-        /// With --iface: run this many times faster than real time.
+        /// With --iface, or lockstep with --live: run this many times faster than real time.
         #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
+        /// Serve the bus live to Foxglove over its WebSocket protocol on ADDR (IP:PORT or PORT;
+        /// default 127.0.0.1:8765; port 0 picks a free one, printed on stderr): the
+        /// recording's channels /can/raw and /can/<Message>; layout
+        /// foxglove/tankbench-layout.json. A lockstep run served live is paced at --speed
+        /// times real time (same frames, same recording), so it can be watched.
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr)]
+        live: Option<std::net::SocketAddr>,
+        /// Write the verdicts of the scenario's [expect] table as JUnit XML (one test case per
+        /// expectation) to this file, for CI. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Record a live bus (a real rig, or vcan0) to MCAP until Ctrl-C or SIGTERM, then finalize.
     Record {
@@ -72,6 +86,11 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long, value_parser = tankbench_can::shell::parse_duration_s)]
         duration_s: Option<f64>,
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr,
+              help = tankbench_can::live::LIVE_HELP)]
+        live: Option<std::net::SocketAddr>,
     },
     /// Identify the leak-free rig (discharge coefficients, pump model with its AIC table and
     /// poles, Q, R) with a standard error for each, from a leak-free scenario (run lockstep) or
@@ -116,6 +135,10 @@ enum Cmd {
         /// Write the replay's summary.json here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write the verdicts of the scenario's [expect] table, checked on the replay, as
+        /// JUnit XML to this file. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Export a recording to another format: candump -L (for canplayer, cantools, python-can).
     Export {
@@ -302,6 +325,28 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
     );
 }
 
+/// `bench run` lockstep; with `live`, served live and paced at `speed` times real time
+/// ([`tankbench::watch`]).
+fn run_lockstep(
+    setup: &Setup,
+    out: &std::path::Path,
+    live: Option<std::net::SocketAddr>,
+    speed: f64,
+    interrupt: Interrupt,
+) -> anyhow::Result<tankbench::score::Summary> {
+    let Some(addr) = live else {
+        return session::run_lockstep_session_with(setup, out, Some(interrupt), None);
+    };
+    let start_ns = setup.scenario.start_utc_ns;
+    let mut watch =
+        tankbench::watch::Watch::start(setup.rig(), Some(addr), "lockstep", &setup.scenario.name)?;
+    watch.pacer = Some(tankbench::watch::Pacer::new(speed, start_ns));
+    let mut tap = |t_ns: u64, f: &tankbench_dbc::CanFrame| {
+        watch.on_frame(t_ns, t_ns.saturating_sub(start_ns), f)
+    };
+    session::run_lockstep_session_with(setup, out, Some(interrupt), Some(&mut tap))
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Run {
@@ -311,7 +356,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             rig,
             iface,
             speed,
+            junit,
+            live,
         } => {
+            let started = std::time::Instant::now();
             for file in tankbench::session::SESSION_FILES {
                 refuse_overwrite(
                     &out.join(file),
@@ -332,9 +380,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 None => {
                     let interrupt =
                         Interrupt::install().context("installing the signal handlers")?;
-                    let summary =
-                        session::run_lockstep_session_with(&setup, &out, Some(interrupt.clone()))
-                            .with_context(|| format!("running {}", scenario.display()))?;
+                    let summary = run_lockstep(&setup, &out, live, speed, interrupt.clone())
+                        .with_context(|| format!("running {}", scenario.display()))?;
                     if summary.interrupted {
                         print_summary(&summary, &out);
                         eprintln!(
@@ -351,24 +398,32 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 Some(iface) => {
                     let _dir = OutputDir::claim(&out, "--out")?;
-                    tankbench::live::run_socketcan(&setup, &iface, speed, &out)
+                    tankbench::live::run_socketcan(&setup, &iface, speed, &out, live)
                         .with_context(|| format!("running {} on {iface}", scenario.display()))?
                 }
             };
             print_summary(&summary, &out);
-            Ok(ExitCode::SUCCESS)
+            if let Some(path) = &junit {
+                let command = format!("bench run {}", scenario.display());
+                tankbench::verdict::write_junit(path, &summary, &command, started.elapsed())?;
+            }
+            Ok(tankbench::verdict::print(
+                &summary.scenario,
+                &summary.verdicts,
+            ))
         }
         Cmd::Record {
             iface,
             out,
             rig,
             duration_s,
+            live,
         } => {
             let rig = match rig {
                 Some(p) => RigProfile::load(&p).map_err(InputError::from)?,
                 None => RigProfile::bundled(),
             };
-            let stats = tankbench::live::record(&iface, &out, &rig, duration_s)?;
+            let stats = tankbench::live::record(&iface, &out, &rig, duration_s, live)?;
             println!(
                 "{}: {} frames recorded ({} undecodable)",
                 out.display(),
@@ -418,6 +473,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             scenario,
             rig,
             out,
+            junit,
         } => {
             if let Some(o) = &out {
                 refuse_overwrite(
@@ -440,6 +496,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     scenario,
                     rig,
                     out,
+                    junit,
                 },
                 Some(&interrupt),
             )

@@ -69,6 +69,8 @@ pub struct ReplayOptions {
     /// Write the replay's summary.json here (a `.json` path, else a directory that gets
     /// `summary.json`).
     pub out: Option<PathBuf>,
+    /// Write the verdicts of the scenario's `[expect]` table as JUnit XML here.
+    pub junit: Option<PathBuf>,
 }
 
 /// Where the frames came from, which decides the time base and whether exactness is owed.
@@ -713,6 +715,7 @@ pub fn replay_with(
             summary.reached_s
         };
     }
+    summary.verdicts = crate::verdict::check(&setup.scenario.expect, &summary);
     Ok(ReplayReport {
         bus,
         source,
@@ -890,7 +893,9 @@ fn summary_path(out: &Path) -> anyhow::Result<PathBuf> {
 }
 
 /// Run the replay; prints a report and returns the process exit code: 1 when a lockstep
-/// session does not replay exactly (a bug), else 0.
+/// session does not replay exactly (a bug), else 3 when an expectation of the scenario's
+/// `[expect]` table failed on the replay ([`crate::verdict::EXIT_EXPECTATION_FAILED`]),
+/// else 0.
 pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<std::process::ExitCode> {
     run_replay_with(opts, None)
 }
@@ -902,6 +907,7 @@ pub fn run_replay_with(
     interrupt: Option<&Interrupt>,
 ) -> anyhow::Result<std::process::ExitCode> {
     use std::io::Write;
+    let started = std::time::Instant::now();
     let report = replay_with(opts, interrupt)?;
     let mut lines = report_lines(&report, &opts.input);
     if let Some(out) = &opts.out {
@@ -919,6 +925,12 @@ pub fn run_replay_with(
         }
     }
     drop(stdout);
+    let s = &report.summary;
+    let verdicts = crate::verdict::print(&s.scenario, &s.verdicts);
+    if let Some(path) = &opts.junit {
+        let command = format!("bench replay {}", opts.input.display());
+        crate::verdict::write_junit(path, s, &command, started.elapsed())?;
+    }
     if let Some(i) = interrupt.filter(|_| report.summary.interrupted) {
         return Ok(ExitCode::from(i.exit_code()));
     }
@@ -929,7 +941,7 @@ pub fn run_replay_with(
         );
         return Ok(ExitCode::from(1));
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(verdicts)
 }
 
 #[cfg(test)]
@@ -997,6 +1009,7 @@ area_cm2 = 0.02
             scenario: None,
             rig: None,
             out: None,
+            junit: None,
         }
     }
 

@@ -138,7 +138,7 @@ pub struct SessionOptions {
     pub record: Option<RecordTo>,
     /// A progress bar on stderr once the run has taken a few seconds.
     pub progress: bool,
-    /// Stop early when this is set (checked every simulated minute): the recording is
+    /// Stop early when this is set (checked every simulated second): the recording is
     /// finalized and the summary says `interrupted` and how far the run got.
     pub interrupt: Option<Interrupt>,
 }
@@ -183,8 +183,9 @@ pub fn run_session_with(
         s.name.clone(),
         opts.progress,
     );
-    // One simulated minute per step: the interrupt check and the progress bar's grain.
-    let step_ns = 60_000_000_000u64;
+    // One simulated second per step: the interrupt check and the progress bar's grain (a
+    // paced run, --live at --speed 1, stops within a second of wall time).
+    let step_ns = 1_000_000_000u64;
     let mut t = start_ns;
     let mut interrupted = false;
     let result = loop {
@@ -223,6 +224,7 @@ pub fn run_session_with(
         summary.interrupted = true;
         summary.reached_s = (t - start_ns) as f64 * 1e-9;
     }
+    summary.verdicts = crate::verdict::check(&s.expect, &summary);
     Ok(SessionOutcome {
         summary,
         record: stats,
@@ -231,7 +233,7 @@ pub fn run_session_with(
 
 /// `bench run` lockstep: `out_dir/session.mcap` and `out_dir/summary.json`.
 pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Summary> {
-    run_lockstep_session_with(setup, out_dir, None)
+    run_lockstep_session_with(setup, out_dir, None, None)
 }
 
 /// Files of a session directory that belong to one run (removed before a new run's files
@@ -239,15 +241,18 @@ pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Sum
 pub const SESSION_FILES: [&str; 3] = ["session.mcap", "summary.json", "report.html"];
 
 /// As [`run_lockstep_session`], stopping at `interrupt` (the recording is finalized and the
-/// summary says `"interrupted": true`). The directory is held with a lock for the run (a
-/// second bench on it is refused); the files are written as `session.mcap.partial` and
-/// `summary.json.partial` and renamed in place at the end, after the previous run's files are
-/// removed: the directory never holds the files of two runs. A crash leaves
-/// `session.mcap.partial`, readable up to its last complete chunk.
+/// summary says `"interrupted": true`) and handing every frame to `tap` too (e.g. the live
+/// view, [`crate::watch`]; the progress bar is left out then, the tap shows its own status).
+/// The directory is held with a lock for the run (a second bench on it is refused); the
+/// files are written as `session.mcap.partial` and `summary.json.partial` and renamed in
+/// place at the end, after the previous run's files are removed: the directory never holds
+/// the files of two runs. A crash leaves `session.mcap.partial`, readable up to its last
+/// complete chunk.
 pub fn run_lockstep_session_with(
     setup: &Setup,
     out_dir: &Path,
     interrupt: Option<Interrupt>,
+    tap: Option<&mut dyn FnMut(u64, &CanFrame)>,
 ) -> anyhow::Result<Summary> {
     let dir = OutputDir::claim(out_dir, "--out")?;
     let mcap = dir.join("session.mcap");
@@ -257,10 +262,13 @@ pub fn run_lockstep_session_with(
             path: partial_path(&mcap),
             background_compression: true,
         }),
-        progress: true,
+        progress: tap.is_none(),
         interrupt,
     };
-    let out = run_session(setup, &opts)?;
+    let out = match tap {
+        Some(tap) => run_session_with(setup, &opts, tap)?,
+        None => run_session(setup, &opts)?,
+    };
     write_summary(&partial_path(&summary_json), &out.summary)?;
     dir.publish(
         &SESSION_FILES,

@@ -7,6 +7,8 @@
 //! - [`generic`]: a run-time decoder for any DBC file, as wide as cantools (multiplexing, IEEE
 //!   floats, CAN FD, exact 64-bit values, value-table labels), looked up by ID or name
 //!   (recordings, rigs that bring their own DBC).
+//! - [`channels`]: the bus as Foxglove/MCAP channels (`/can/raw`, `/can/<Message>`): topics,
+//!   JSON Schemas and JSON messages, shared by the MCAP recorder and the live server.
 //! - [`roles`]: which signal carries which quantity of the tank rig (H1, Qi, the pump
 //!   command...), with its unit conversion: what both nodes read and write by.
 //!
@@ -14,6 +16,7 @@
 //! puts a [`Node`] on a bus are in the `tankbench-can` crate, as quinn is to quinn-proto.
 //! - [`json`]: decoded frames as JSON, the shape written by the recorder (with labels).
 
+pub mod channels;
 pub mod codegen;
 mod codegen_shared;
 pub mod frame;

@@ -22,7 +22,6 @@
 //! the figures, are in that module and in `bench/examples/mcap_recording_cost.rs`.
 
 pub mod mcap_writer;
-pub mod raw_json;
 pub mod reader;
 
 use std::collections::BTreeMap;
@@ -31,8 +30,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::generic::{Database, DecodeError, MessageDef};
-use tankbench_dbc::json::JsonStyle;
+use tankbench_dbc::channels::{self, write_decoded_json};
+use tankbench_dbc::generic::{Database, DecodeError};
 
 use mcap_writer::{McapWriteError, McapWriter};
 
@@ -40,8 +39,8 @@ pub use reader::{
     Attachment, FrameStream, SessionReader, SessionStatistics, read_frames_streaming, read_session,
 };
 
-/// Topic of the channel that carries every frame.
-pub const RAW_TOPIC: &str = "/can/raw";
+/// The channels' encoding, shared with the live server ([`tankbench_dbc::channels`]).
+pub use tankbench_dbc::channels::{RAW_TOPIC, raw_json};
 /// Media type of the DBC attachment.
 pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 /// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
@@ -263,23 +262,6 @@ impl RecordStats {
     }
 }
 
-/// Appends the decoded values of `frame` as one JSON object (keys = DBC signal names, value
-/// table labels as `<Signal>_label` beside the numbers, integers exact; shape in
-/// [`tankbench_dbc::json`]) and returns its message; nothing is appended on error.
-#[inline]
-fn decoded_json<'a>(
-    bus: &'a Database,
-    frame: &CanFrame,
-    out: &mut Vec<u8>,
-) -> Result<&'a MessageDef, DecodeError> {
-    bus.write_json(frame, out, JsonStyle::Labels)
-}
-
-/// The JSON Schema of the channel of `m` (what [`decoded_json`] writes).
-fn decoded_schema(m: &MessageDef) -> String {
-    m.json_schema(JsonStyle::Labels)
-}
-
 /// Records a session to an MCAP file, frame by frame.
 pub struct SessionRecorder {
     path: PathBuf,
@@ -385,10 +367,9 @@ impl SessionRecorder {
             Some(slot) => {
                 let channel = self.slot_channels[usize::from(slot)];
                 let bus = &self.bus;
-                match self
-                    .writer
-                    .write_message_with(channel, t_ns, t_ns, |buf| decoded_json(bus, frame, buf))
-                {
+                match self.writer.write_message_with(channel, t_ns, t_ns, |buf| {
+                    write_decoded_json(bus, frame, buf)
+                }) {
                     Ok(Ok(_)) => Ok(slot),
                     Ok(Err(e)) => Err(e),
                     Err(source) => {
@@ -436,20 +417,20 @@ impl SessionRecorder {
         frame: &CanFrame,
     ) -> Result<Result<u16, DecodeError>, RecordError> {
         self.scratch.clear();
-        let (name, schema_json) = match decoded_json(&self.bus, frame, &mut self.scratch) {
-            Ok(m) => (m.name.clone(), decoded_schema(m)),
+        let (name, schema_json) = match write_decoded_json(&self.bus, frame, &mut self.scratch) {
+            Ok(m) => (m.name.clone(), channels::decoded_schema(m)),
             Err(e) => return Ok(Err(e)),
         };
         let registered = (|| -> Result<u16, McapWriteError> {
             let schema = self.writer.add_schema(
-                &format!("tankbench.{name}"),
-                "jsonschema",
+                &channels::decoded_schema_name(&name),
+                channels::SCHEMA_ENCODING,
                 schema_json.as_bytes(),
             )?;
             let channel = self.writer.add_channel(
                 schema,
-                &format!("/can/{name}"),
-                "json",
+                &channels::decoded_topic(&name),
+                channels::MESSAGE_ENCODING,
                 &BTreeMap::new(),
             )?;
             self.writer
