@@ -952,7 +952,7 @@ mod tests {
         let inflow = db
             .message_by_name("PlantInflow")
             .unwrap_or_else(|| panic!("PlantInflow"));
-        assert_eq!((inflow.dlc, inflow.cycle_time_ms), (4, Some(100)));
+        assert_eq!((inflow.dlc, inflow.cycle_time_ms), (5, Some(100)));
         assert_eq!(inflow.senders, vec!["PlantEmulator".to_string()]);
         assert!(inflow.comment.contains("Inflow sensor"));
         let fs = inflow.signal("FlowStatus").map(|s| s.values.len());
@@ -1002,7 +1002,7 @@ mod tests {
         let e = db.decode(&f).unwrap_err();
         assert_eq!(
             e.to_string(),
-            "frame 0x101 (PlantInflow): DLC 3, the DBC says 4"
+            "frame 0x101 (PlantInflow): DLC 3, the DBC says 5"
         );
         let e = db.decode(&CanFrame::new(0x123, &[])).unwrap_err();
         assert!(
@@ -1026,7 +1026,7 @@ mod tests {
         assert!(matches!(
             b.decode(&f),
             Err(DecodeError::WrongDlc {
-                expected: 4,
+                expected: 5,
                 got: 3,
                 ..
             })
@@ -1041,7 +1041,7 @@ mod tests {
         );
         assert_eq!(
             (b.id(), b.extended(), b.dlc(), b.message()),
-            (0x101, false, 4, "PlantInflow")
+            (0x101, false, 5, "PlantInflow")
         );
     }
 

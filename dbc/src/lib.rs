@@ -12,10 +12,12 @@
 //!
 //! No I/O lives here (no tokio, no sockets): the SocketCAN transport and the tokio shell that
 //! puts a [`Node`] on a bus are in the `tankbench-can` crate, as quinn is to quinn-proto.
+//! - [`e2e`]: end-to-end protection (alive counter and CRC-8, AUTOSAR E2E style) of a message.
 //! - [`json`]: decoded frames as JSON, the shape written by the recorder (with labels).
 
 pub mod codegen;
 mod codegen_shared;
+pub mod e2e;
 pub mod frame;
 pub mod generic;
 pub mod json;

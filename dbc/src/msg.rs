@@ -478,11 +478,12 @@ mod tests {
         assert_eq!(PlantLevels::NAME, "PlantLevels");
         assert_eq!(PlantLevels::DLC, 8);
         assert_eq!(PlantLevels::CYCLE_TIME_MS, 100);
-        assert_eq!(PlantInflow::DLC, 4);
+        assert_eq!(PlantInflow::DLC, 5);
+        assert_eq!(PumpCmd::DLC, 5);
         assert_eq!(DiagEstimate::CYCLE_TIME_MS, 1000);
         assert_eq!(BenchFaultCmd::CYCLE_TIME_MS, 0);
         assert_eq!(PlantHeartbeat::DLC, 1);
-        assert_eq!(MESSAGES.len(), 12);
+        assert_eq!(MESSAGES.len(), 14);
         for m in MESSAGES {
             assert_eq!(meta_by_id(m.id, m.extended).map(|x| x.name), Some(m.name));
         }
@@ -522,6 +523,7 @@ mod tests {
             interlock: 0,
             sensor_timeout: 0,
             cmd_seq: 9,
+            cmd_crc: 0xA5,
         };
         let s = DiagStatus {
             residual_norm: -1.25,
@@ -536,6 +538,7 @@ mod tests {
             qi_cm3s: 12.34,
             flow_seq: 200,
             flow_status: 1,
+            flow_crc: 0x3C,
         };
         assert_eq!(Message::decode(&i.encode()), Ok(Message::PlantInflow(i)));
         assert_eq!(Message::from(i).name(), "PlantInflow");
@@ -550,10 +553,11 @@ mod tests {
             h2_cm: -0.05,
             level_seq: 17,
             level_status: 2,
+            level_crc: 0x5E,
         }
         .encode();
         // 3012 = 0x0BC4, -5 = 0xFFFB
-        assert_eq!(f.data, [0xC4, 0x0B, 0xFB, 0xFF, 17, 2, 0, 0]);
+        assert_eq!(f.data, [0xC4, 0x0B, 0xFB, 0xFF, 17, 2, 0, 0x5E]);
         assert_eq!(
             (f.id, f.dlc, f.extended, f.rtr, f.error),
             (0x100, 8, false, false, false)
@@ -562,7 +566,7 @@ mod tests {
         assert_eq!(write_json(&f, &mut out), Ok("PlantLevels"));
         assert_eq!(
             std::str::from_utf8(&out),
-            Ok(r#"{"H1_cm":30.12,"H2_cm":-0.05,"LevelSeq":17,"LevelStatus":2}"#)
+            Ok(r#"{"H1_cm":30.12,"H2_cm":-0.05,"LevelSeq":17,"LevelStatus":2,"LevelCrc":94}"#)
         );
     }
 
@@ -573,6 +577,7 @@ mod tests {
             h2_cm: -1e9,
             level_seq: 255,
             level_status: 7,
+            level_crc: 0,
         }
         .encode();
         let d = PlantLevels::decode(&f).unwrap_or_default();
@@ -659,13 +664,13 @@ mod tests {
             DecodeError::WrongDlc {
                 name: "PlantInflow",
                 id: 0x101,
-                expected: 4,
+                expected: 5,
                 got: 3
             }
         );
         assert_eq!(
             e.to_string(),
-            "frame 0x101 (PlantInflow): DLC 3, the DBC says 4"
+            "frame 0x101 (PlantInflow): DLC 3, the DBC says 5"
         );
         assert_eq!(Message::decode(&f), Err(e));
         let mut out = Vec::new();

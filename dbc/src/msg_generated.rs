@@ -1474,10 +1474,12 @@ pub struct PlantLevels {
     pub h1_cm: f64,
     /// Measured level in tank 2. DBC `H2_cm`, unit cm, range [-327.68, 327.67], factor 0.01 offset 0.
     pub h2_cm: f64,
-    /// Sample sequence number, shared with PlantInflow.FlowSeq of the same sample. DBC `LevelSeq`, range [0, 255].
+    /// Sample sequence number, shared with PlantInflow.FlowSeq of the same sample. The E2E alive counter of this message. DBC `LevelSeq`, range [0, 255].
     pub level_seq: u8,
     /// DBC `LevelStatus`, range [0, 3], values: 0 = ok, 1 = overflow, 2 = sensor_fault, 3 = not_available (see [`LevelStatus`]).
     pub level_status: u8,
+    /// E2E CRC: CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF) over the data ID 0x0100 (low byte, then high byte) and bytes 0-6 of this frame. DBC `LevelCrc`, range [0, 255].
+    pub level_crc: u8,
 }
 
 impl PlantLevels {
@@ -1515,6 +1517,8 @@ impl PlantLevels {
         le |= (raw_level_seq & 0xFF) << 32;
         let raw_level_status: u64 = (self.level_status as u64).clamp(0, 3);
         le |= (raw_level_status & 0x3) << 40;
+        let raw_level_crc: u64 = (self.level_crc as u64).clamp(0, 255);
+        le |= (raw_level_crc & 0xFF) << 56;
         CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
     }
 
@@ -1528,6 +1532,7 @@ impl PlantLevels {
             h2_cm: (((((le >> 16) & 0xFFFF) << 48) as i64) >> 48) as f64 * 0.01,
             level_seq: ((le >> 32) & 0xFF) as u8,
             level_status: ((le >> 40) & 0x3) as u8,
+            level_crc: ((le >> 56) & 0xFF) as u8,
         })
     }
 
@@ -1537,7 +1542,7 @@ impl PlantLevels {
     pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
         check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
         let le = u64::from_le_bytes(frame.data);
-        out.reserve(143);
+        out.reserve(179);
         out.extend_from_slice(b"{\"H1_cm\":");
         push_fixed(out, ((((le & 0xFFFF) << 48) as i64) >> 48), 2);
         out.extend_from_slice(b",\"H2_cm\":");
@@ -1546,6 +1551,8 @@ impl PlantLevels {
         push_u64(out, ((le >> 32) & 0xFF));
         out.extend_from_slice(b",\"LevelStatus\":");
         out.push(b'0' + ((le >> 40) & 0x3) as u8);
+        out.extend_from_slice(b",\"LevelCrc\":");
+        push_u64(out, ((le >> 56) & 0xFF));
         out.push(b'}');
         Ok(())
     }
@@ -1563,12 +1570,13 @@ impl PlantLevels {
             h2_cm: v[1],
             level_seq: v[2] as u8,
             level_status: v[3] as u8,
+            level_crc: v[4] as u8,
         }
     }
 
     #[cfg(test)]
     pub(crate) fn values_f64(&self) -> Vec<f64> {
-        vec![self.h1_cm, self.h2_cm, self.level_seq as f64, self.level_status as f64]
+        vec![self.h1_cm, self.h2_cm, self.level_seq as f64, self.level_status as f64, self.level_crc as f64]
     }
 }
 
@@ -1580,15 +1588,17 @@ impl From<PlantLevels> for Message {
 
 /// Inflow sensor (pump discharge) Qi.
 ///
-/// DBC message `PlantInflow`: ID 0x101, DLC 4, sent by PlantEmulator, cycle 100 ms.
+/// DBC message `PlantInflow`: ID 0x101, DLC 5, sent by PlantEmulator, cycle 100 ms.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PlantInflow {
     /// DBC `Qi_cm3s`, unit cm3/s, range [-327.68, 327.67], factor 0.01 offset 0.
     pub qi_cm3s: f64,
-    /// DBC `FlowSeq`, range [0, 255].
+    /// Sample sequence number (LevelSeq of the same sample). The E2E alive counter of this message. DBC `FlowSeq`, range [0, 255].
     pub flow_seq: u8,
     /// DBC `FlowStatus`, range [0, 3], values: 0 = ok, 1 = saturated, 2 = sensor_fault, 3 = not_available (see [`FlowStatus`]).
     pub flow_status: u8,
+    /// E2E CRC: CRC-8/AUTOSAR over the data ID 0x0101 (low byte, then high byte) and bytes 0-3 of this frame. DBC `FlowCrc`, range [0, 255].
+    pub flow_crc: u8,
 }
 
 impl PlantInflow {
@@ -1599,7 +1609,7 @@ impl PlantInflow {
     /// The DBC message name.
     pub const NAME: &'static str = "PlantInflow";
     /// Data length code.
-    pub const DLC: u8 = 4;
+    pub const DLC: u8 = 5;
     /// `GenMsgCycleTime` in ms, 0 if none (event message).
     pub const CYCLE_TIME_MS: u32 = 100;
     /// The message's metadata in [`MESSAGES`].
@@ -1621,6 +1631,8 @@ impl PlantInflow {
         le |= (raw_flow_seq & 0xFF) << 16;
         let raw_flow_status: u64 = (self.flow_status as u64).clamp(0, 3);
         le |= (raw_flow_status & 0x3) << 24;
+        let raw_flow_crc: u64 = (self.flow_crc as u64).clamp(0, 255);
+        le |= (raw_flow_crc & 0xFF) << 32;
         CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
     }
 
@@ -1633,6 +1645,7 @@ impl PlantInflow {
             qi_cm3s: ((((le & 0xFFFF) << 48) as i64) >> 48) as f64 * 0.01,
             flow_seq: ((le >> 16) & 0xFF) as u8,
             flow_status: ((le >> 24) & 0x3) as u8,
+            flow_crc: ((le >> 32) & 0xFF) as u8,
         })
     }
 
@@ -1642,13 +1655,15 @@ impl PlantInflow {
     pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
         check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
         let le = u64::from_le_bytes(frame.data);
-        out.reserve(110);
+        out.reserve(145);
         out.extend_from_slice(b"{\"Qi_cm3s\":");
         push_fixed(out, ((((le & 0xFFFF) << 48) as i64) >> 48), 2);
         out.extend_from_slice(b",\"FlowSeq\":");
         push_u64(out, ((le >> 16) & 0xFF));
         out.extend_from_slice(b",\"FlowStatus\":");
         out.push(b'0' + ((le >> 24) & 0x3) as u8);
+        out.extend_from_slice(b",\"FlowCrc\":");
+        push_u64(out, ((le >> 32) & 0xFF));
         out.push(b'}');
         Ok(())
     }
@@ -1665,12 +1680,13 @@ impl PlantInflow {
             qi_cm3s: v[0],
             flow_seq: v[1] as u8,
             flow_status: v[2] as u8,
+            flow_crc: v[3] as u8,
         }
     }
 
     #[cfg(test)]
     pub(crate) fn values_f64(&self) -> Vec<f64> {
-        vec![self.qi_cm3s, self.flow_seq as f64, self.flow_status as f64]
+        vec![self.qi_cm3s, self.flow_seq as f64, self.flow_status as f64, self.flow_crc as f64]
     }
 }
 
@@ -1682,7 +1698,7 @@ impl From<PlantInflow> for Message {
 
 /// Pump command from the level controller. The emulator stops the pump when it stops arriving (watchdog).
 ///
-/// DBC message `PumpCmd`: ID 0x200, DLC 4, sent by DiagNode, cycle 100 ms.
+/// DBC message `PumpCmd`: ID 0x200, DLC 5, sent by DiagNode, cycle 100 ms.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PumpCmd {
     /// DBC `PumpCmd_pct`, unit %, range [0, 100], factor 0.01 offset 0.
@@ -1693,8 +1709,10 @@ pub struct PumpCmd {
     pub interlock: u8,
     /// DBC `SensorTimeout`, range [0, 1], values: 0 = ok, 1 = timeout (see [`SensorTimeout`]).
     pub sensor_timeout: u8,
-    /// DBC `CmdSeq`, range [0, 255].
+    /// Command counter. The E2E alive counter of this message. DBC `CmdSeq`, range [0, 255].
     pub cmd_seq: u8,
+    /// E2E CRC: CRC-8/AUTOSAR over the data ID 0x0200 (low byte, then high byte) and bytes 0-3 of this frame. DBC `CmdCrc`, range [0, 255].
+    pub cmd_crc: u8,
 }
 
 impl PumpCmd {
@@ -1705,7 +1723,7 @@ impl PumpCmd {
     /// The DBC message name.
     pub const NAME: &'static str = "PumpCmd";
     /// Data length code.
-    pub const DLC: u8 = 4;
+    pub const DLC: u8 = 5;
     /// `GenMsgCycleTime` in ms, 0 if none (event message).
     pub const CYCLE_TIME_MS: u32 = 100;
     /// The message's metadata in [`MESSAGES`].
@@ -1731,6 +1749,8 @@ impl PumpCmd {
         le |= (raw_sensor_timeout & 0x1) << 20;
         let raw_cmd_seq: u64 = (self.cmd_seq as u64).clamp(0, 255);
         le |= (raw_cmd_seq & 0xFF) << 24;
+        let raw_cmd_crc: u64 = (self.cmd_crc as u64).clamp(0, 255);
+        le |= (raw_cmd_crc & 0xFF) << 32;
         CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
     }
 
@@ -1745,6 +1765,7 @@ impl PumpCmd {
             interlock: ((le >> 19) & 0x1) as u8,
             sensor_timeout: ((le >> 20) & 0x1) as u8,
             cmd_seq: ((le >> 24) & 0xFF) as u8,
+            cmd_crc: ((le >> 32) & 0xFF) as u8,
         })
     }
 
@@ -1754,7 +1775,7 @@ impl PumpCmd {
     pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
         check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
         let le = u64::from_le_bytes(frame.data);
-        out.reserve(189);
+        out.reserve(223);
         out.extend_from_slice(b"{\"PumpCmd_pct\":");
         push_fixed(out, (le & 0xFFFF) as i64, 2);
         out.extend_from_slice(b",\"CtrlMode\":");
@@ -1765,6 +1786,8 @@ impl PumpCmd {
         out.push(b'0' + ((le >> 20) & 0x1) as u8);
         out.extend_from_slice(b",\"CmdSeq\":");
         push_u64(out, ((le >> 24) & 0xFF));
+        out.extend_from_slice(b",\"CmdCrc\":");
+        push_u64(out, ((le >> 32) & 0xFF));
         out.push(b'}');
         Ok(())
     }
@@ -1795,12 +1818,13 @@ impl PumpCmd {
             interlock: v[2] as u8,
             sensor_timeout: v[3] as u8,
             cmd_seq: v[4] as u8,
+            cmd_crc: v[5] as u8,
         }
     }
 
     #[cfg(test)]
     pub(crate) fn values_f64(&self) -> Vec<f64> {
-        vec![self.pump_cmd_pct, self.ctrl_mode as f64, self.interlock as f64, self.sensor_timeout as f64, self.cmd_seq as f64]
+        vec![self.pump_cmd_pct, self.ctrl_mode as f64, self.interlock as f64, self.sensor_timeout as f64, self.cmd_seq as f64, self.cmd_crc as f64]
     }
 }
 
@@ -2564,6 +2588,107 @@ impl From<DiagTrust> for Message {
     }
 }
 
+/// End-to-end protection as the diag node checks it on the sensor messages (PlantLevels, PlantInflow): frames accepted, lost (alive-counter gaps), repeated (same or older counter: a duplicate or a late frame) and with a wrong CRC. Rejected frames' values are never used. Counters wrap at 65536.
+///
+/// DBC message `DiagE2E`: ID 0x214, DLC 8, sent by DiagNode, cycle 1000 ms.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct DiagE2E {
+    /// DBC `E2eOkFrames`, range [0, 65535].
+    pub e2e_ok_frames: u16,
+    /// DBC `E2eLostFrames`, range [0, 65535].
+    pub e2e_lost_frames: u16,
+    /// DBC `E2eRepeatedFrames`, range [0, 65535].
+    pub e2e_repeated_frames: u16,
+    /// DBC `E2eCrcErrors`, range [0, 65535].
+    pub e2e_crc_errors: u16,
+}
+
+impl DiagE2E {
+    /// CAN identifier (without flag bits).
+    pub const ID: u32 = 0x214;
+    /// True for a 29-bit identifier.
+    pub const EXTENDED: bool = false;
+    /// The DBC message name.
+    pub const NAME: &'static str = "DiagE2E";
+    /// Data length code.
+    pub const DLC: u8 = 8;
+    /// `GenMsgCycleTime` in ms, 0 if none (event message).
+    pub const CYCLE_TIME_MS: u32 = 1000;
+    /// The message's metadata in [`MESSAGES`].
+    pub fn meta() -> &'static MessageMeta {
+        &MESSAGES[7]
+    }
+
+    /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
+    /// to the DBC `[min|max]`; NaN encodes as raw 0 (clamped into that range).
+    #[inline]
+    pub fn encode(&self) -> CanFrame {
+        let mut le: u64 = 0;
+        let raw_e2e_ok_frames: u64 = (self.e2e_ok_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_ok_frames & 0xFFFF);
+        let raw_e2e_lost_frames: u64 = (self.e2e_lost_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_lost_frames & 0xFFFF) << 16;
+        let raw_e2e_repeated_frames: u64 = (self.e2e_repeated_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_repeated_frames & 0xFFFF) << 32;
+        let raw_e2e_crc_errors: u64 = (self.e2e_crc_errors as u64).clamp(0, 65535);
+        le |= (raw_e2e_crc_errors & 0xFFFF) << 48;
+        CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
+    }
+
+    /// Frame -> physical. Checks the ID, the extended flag, RTR/error flags and the DLC.
+    #[inline]
+    pub fn decode(frame: &CanFrame) -> Result<Self, DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        Ok(Self {
+            e2e_ok_frames: (le & 0xFFFF) as u16,
+            e2e_lost_frames: ((le >> 16) & 0xFFFF) as u16,
+            e2e_repeated_frames: ((le >> 32) & 0xFFFF) as u16,
+            e2e_crc_errors: ((le >> 48) & 0xFFFF) as u16,
+        })
+    }
+
+    /// Appends the physical values of `frame` as one compact JSON object (keys = DBC signal
+    /// names). Nothing is appended on error.
+    #[inline]
+    pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        out.reserve(167);
+        out.extend_from_slice(b"{\"E2eOkFrames\":");
+        push_u64(out, (le & 0xFFFF));
+        out.extend_from_slice(b",\"E2eLostFrames\":");
+        push_u64(out, ((le >> 16) & 0xFFFF));
+        out.extend_from_slice(b",\"E2eRepeatedFrames\":");
+        push_u64(out, ((le >> 32) & 0xFFFF));
+        out.extend_from_slice(b",\"E2eCrcErrors\":");
+        push_u64(out, ((le >> 48) & 0xFFFF));
+        out.push(b'}');
+        Ok(())
+    }
+
+    #[cfg(test)]
+    pub(crate) fn from_f64s(v: &[f64]) -> Self {
+        Self {
+            e2e_ok_frames: v[0] as u16,
+            e2e_lost_frames: v[1] as u16,
+            e2e_repeated_frames: v[2] as u16,
+            e2e_crc_errors: v[3] as u16,
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn values_f64(&self) -> Vec<f64> {
+        vec![self.e2e_ok_frames as f64, self.e2e_lost_frames as f64, self.e2e_repeated_frames as f64, self.e2e_crc_errors as f64]
+    }
+}
+
+impl From<DiagE2E> for Message {
+    fn from(m: DiagE2E) -> Message {
+        Message::DiagE2E(m)
+    }
+}
+
 /// Bench control: inject or clear a fault in the emulator. FaultMagnitude is the leak area in cm2, the pump or level gain factor, the level bias in cm, or the flow bias in cm3/s.
 ///
 /// DBC message `BenchFaultCmd`: ID 0x300, DLC 8, sent by Bench, cycle none (event).
@@ -2592,7 +2717,7 @@ impl BenchFaultCmd {
     pub const CYCLE_TIME_MS: u32 = 0;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[7]
+        &MESSAGES[8]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2705,7 +2830,7 @@ impl PlantHeartbeat {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[8]
+        &MESSAGES[9]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2794,7 +2919,7 @@ impl DiagHeartbeat {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[9]
+        &MESSAGES[10]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -2861,6 +2986,107 @@ impl From<DiagHeartbeat> for Message {
     }
 }
 
+/// Emulator-only: end-to-end protection as the emulator checks it on PumpCmd: commands accepted, lost, repeated (same or older counter) and with a wrong CRC; a rejected command is not applied. Counters wrap at 65536.
+///
+/// DBC message `PlantE2E`: ID 0x603, DLC 8, sent by PlantEmulator, cycle 1000 ms.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct PlantE2E {
+    /// DBC `E2eOkFrames`, range [0, 65535].
+    pub e2e_ok_frames: u16,
+    /// DBC `E2eLostFrames`, range [0, 65535].
+    pub e2e_lost_frames: u16,
+    /// DBC `E2eRepeatedFrames`, range [0, 65535].
+    pub e2e_repeated_frames: u16,
+    /// DBC `E2eCrcErrors`, range [0, 65535].
+    pub e2e_crc_errors: u16,
+}
+
+impl PlantE2E {
+    /// CAN identifier (without flag bits).
+    pub const ID: u32 = 0x603;
+    /// True for a 29-bit identifier.
+    pub const EXTENDED: bool = false;
+    /// The DBC message name.
+    pub const NAME: &'static str = "PlantE2E";
+    /// Data length code.
+    pub const DLC: u8 = 8;
+    /// `GenMsgCycleTime` in ms, 0 if none (event message).
+    pub const CYCLE_TIME_MS: u32 = 1000;
+    /// The message's metadata in [`MESSAGES`].
+    pub fn meta() -> &'static MessageMeta {
+        &MESSAGES[11]
+    }
+
+    /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
+    /// to the DBC `[min|max]`; NaN encodes as raw 0 (clamped into that range).
+    #[inline]
+    pub fn encode(&self) -> CanFrame {
+        let mut le: u64 = 0;
+        let raw_e2e_ok_frames: u64 = (self.e2e_ok_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_ok_frames & 0xFFFF);
+        let raw_e2e_lost_frames: u64 = (self.e2e_lost_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_lost_frames & 0xFFFF) << 16;
+        let raw_e2e_repeated_frames: u64 = (self.e2e_repeated_frames as u64).clamp(0, 65535);
+        le |= (raw_e2e_repeated_frames & 0xFFFF) << 32;
+        let raw_e2e_crc_errors: u64 = (self.e2e_crc_errors as u64).clamp(0, 65535);
+        le |= (raw_e2e_crc_errors & 0xFFFF) << 48;
+        CanFrame { id: Self::ID, extended: Self::EXTENDED, rtr: false, error: false, dlc: Self::DLC, data: le.to_le_bytes() }
+    }
+
+    /// Frame -> physical. Checks the ID, the extended flag, RTR/error flags and the DLC.
+    #[inline]
+    pub fn decode(frame: &CanFrame) -> Result<Self, DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        Ok(Self {
+            e2e_ok_frames: (le & 0xFFFF) as u16,
+            e2e_lost_frames: ((le >> 16) & 0xFFFF) as u16,
+            e2e_repeated_frames: ((le >> 32) & 0xFFFF) as u16,
+            e2e_crc_errors: ((le >> 48) & 0xFFFF) as u16,
+        })
+    }
+
+    /// Appends the physical values of `frame` as one compact JSON object (keys = DBC signal
+    /// names). Nothing is appended on error.
+    #[inline]
+    pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<(), DecodeError> {
+        check_frame(frame, Self::ID, Self::EXTENDED, Self::DLC, Self::NAME)?;
+        let le = u64::from_le_bytes(frame.data);
+        out.reserve(167);
+        out.extend_from_slice(b"{\"E2eOkFrames\":");
+        push_u64(out, (le & 0xFFFF));
+        out.extend_from_slice(b",\"E2eLostFrames\":");
+        push_u64(out, ((le >> 16) & 0xFFFF));
+        out.extend_from_slice(b",\"E2eRepeatedFrames\":");
+        push_u64(out, ((le >> 32) & 0xFFFF));
+        out.extend_from_slice(b",\"E2eCrcErrors\":");
+        push_u64(out, ((le >> 48) & 0xFFFF));
+        out.push(b'}');
+        Ok(())
+    }
+
+    #[cfg(test)]
+    pub(crate) fn from_f64s(v: &[f64]) -> Self {
+        Self {
+            e2e_ok_frames: v[0] as u16,
+            e2e_lost_frames: v[1] as u16,
+            e2e_repeated_frames: v[2] as u16,
+            e2e_crc_errors: v[3] as u16,
+        }
+    }
+
+    #[cfg(test)]
+    pub(crate) fn values_f64(&self) -> Vec<f64> {
+        vec![self.e2e_ok_frames as f64, self.e2e_lost_frames as f64, self.e2e_repeated_frames as f64, self.e2e_crc_errors as f64]
+    }
+}
+
+impl From<PlantE2E> for Message {
+    fn from(m: PlantE2E) -> Message {
+        Message::PlantE2E(m)
+    }
+}
+
 /// Emulator-only ground truth (0x780-0x7FF): the true leak and the active fault. Never read by the diag node.
 ///
 /// DBC message `TruthLeak`: ID 0x780, DLC 8, sent by PlantEmulator, cycle 1000 ms.
@@ -2891,7 +3117,7 @@ impl TruthLeak {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[10]
+        &MESSAGES[12]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -3019,7 +3245,7 @@ impl TruthState {
     pub const CYCLE_TIME_MS: u32 = 1000;
     /// The message's metadata in [`MESSAGES`].
     pub fn meta() -> &'static MessageMeta {
-        &MESSAGES[11]
+        &MESSAGES[13]
     }
 
     /// Physical -> frame: rounds to the nearest raw value, saturates to the raw range and
@@ -3121,12 +3347,16 @@ pub enum Message {
     DiagCounters(DiagCounters),
     /// `DiagTrust` (0x213).
     DiagTrust(DiagTrust),
+    /// `DiagE2E` (0x214).
+    DiagE2E(DiagE2E),
     /// `BenchFaultCmd` (0x300).
     BenchFaultCmd(BenchFaultCmd),
     /// `PlantHeartbeat` (0x601).
     PlantHeartbeat(PlantHeartbeat),
     /// `DiagHeartbeat` (0x602).
     DiagHeartbeat(DiagHeartbeat),
+    /// `PlantE2E` (0x603).
+    PlantE2E(PlantE2E),
     /// `TruthLeak` (0x780).
     TruthLeak(TruthLeak),
     /// `TruthState` (0x781).
@@ -3148,9 +3378,11 @@ impl Message {
             (0x211, false) => DiagEstimate::decode(frame).map(Message::DiagEstimate),
             (0x212, false) => DiagCounters::decode(frame).map(Message::DiagCounters),
             (0x213, false) => DiagTrust::decode(frame).map(Message::DiagTrust),
+            (0x214, false) => DiagE2E::decode(frame).map(Message::DiagE2E),
             (0x300, false) => BenchFaultCmd::decode(frame).map(Message::BenchFaultCmd),
             (0x601, false) => PlantHeartbeat::decode(frame).map(Message::PlantHeartbeat),
             (0x602, false) => DiagHeartbeat::decode(frame).map(Message::DiagHeartbeat),
+            (0x603, false) => PlantE2E::decode(frame).map(Message::PlantE2E),
             (0x780, false) => TruthLeak::decode(frame).map(Message::TruthLeak),
             (0x781, false) => TruthState::decode(frame).map(Message::TruthState),
             (id, extended) => Err(DecodeError::UnknownId { id, extended }),
@@ -3167,9 +3399,11 @@ impl Message {
             Message::DiagEstimate(_) => DiagEstimate::NAME,
             Message::DiagCounters(_) => DiagCounters::NAME,
             Message::DiagTrust(_) => DiagTrust::NAME,
+            Message::DiagE2E(_) => DiagE2E::NAME,
             Message::BenchFaultCmd(_) => BenchFaultCmd::NAME,
             Message::PlantHeartbeat(_) => PlantHeartbeat::NAME,
             Message::DiagHeartbeat(_) => DiagHeartbeat::NAME,
+            Message::PlantE2E(_) => PlantE2E::NAME,
             Message::TruthLeak(_) => TruthLeak::NAME,
             Message::TruthState(_) => TruthState::NAME,
         }
@@ -3185,9 +3419,11 @@ impl Message {
             Message::DiagEstimate(_) => DiagEstimate::ID,
             Message::DiagCounters(_) => DiagCounters::ID,
             Message::DiagTrust(_) => DiagTrust::ID,
+            Message::DiagE2E(_) => DiagE2E::ID,
             Message::BenchFaultCmd(_) => BenchFaultCmd::ID,
             Message::PlantHeartbeat(_) => PlantHeartbeat::ID,
             Message::DiagHeartbeat(_) => DiagHeartbeat::ID,
+            Message::PlantE2E(_) => PlantE2E::ID,
             Message::TruthLeak(_) => TruthLeak::ID,
             Message::TruthState(_) => TruthState::ID,
         }
@@ -3204,9 +3440,11 @@ impl Message {
             Message::DiagEstimate(m) => m.encode(),
             Message::DiagCounters(m) => m.encode(),
             Message::DiagTrust(m) => m.encode(),
+            Message::DiagE2E(m) => m.encode(),
             Message::BenchFaultCmd(m) => m.encode(),
             Message::PlantHeartbeat(m) => m.encode(),
             Message::DiagHeartbeat(m) => m.encode(),
+            Message::PlantE2E(m) => m.encode(),
             Message::TruthLeak(m) => m.encode(),
             Message::TruthState(m) => m.encode(),
         }
@@ -3230,9 +3468,11 @@ pub fn write_json(frame: &CanFrame, out: &mut Vec<u8>) -> Result<&'static str, D
         (0x211, false) => DiagEstimate::write_json(frame, out).map(|()| DiagEstimate::NAME),
         (0x212, false) => DiagCounters::write_json(frame, out).map(|()| DiagCounters::NAME),
         (0x213, false) => DiagTrust::write_json(frame, out).map(|()| DiagTrust::NAME),
+        (0x214, false) => DiagE2E::write_json(frame, out).map(|()| DiagE2E::NAME),
         (0x300, false) => BenchFaultCmd::write_json(frame, out).map(|()| BenchFaultCmd::NAME),
         (0x601, false) => PlantHeartbeat::write_json(frame, out).map(|()| PlantHeartbeat::NAME),
         (0x602, false) => DiagHeartbeat::write_json(frame, out).map(|()| DiagHeartbeat::NAME),
+        (0x603, false) => PlantE2E::write_json(frame, out).map(|()| PlantE2E::NAME),
         (0x780, false) => TruthLeak::write_json(frame, out).map(|()| TruthLeak::NAME),
         (0x781, false) => TruthState::write_json(frame, out).map(|()| TruthState::NAME),
         (id, extended) => Err(DecodeError::UnknownId { id, extended }),
@@ -3252,29 +3492,31 @@ pub static MESSAGES: &[MessageMeta] = &[
         signals: &[
             SignalMeta { name: "H1_cm", start_bit: 0, size: 16, little_endian: true, signed: true, factor: 0.01, offset: 0.0, min: -327.68, max: 327.67, unit: "cm", receivers: &["DiagNode", "Bench"], values: &[], comment: "Measured level in tank 1 (noise and quantisation included)." },
             SignalMeta { name: "H2_cm", start_bit: 16, size: 16, little_endian: true, signed: true, factor: 0.01, offset: 0.0, min: -327.68, max: 327.67, unit: "cm", receivers: &["DiagNode", "Bench"], values: &[], comment: "Measured level in tank 2." },
-            SignalMeta { name: "LevelSeq", start_bit: 32, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "Sample sequence number, shared with PlantInflow.FlowSeq of the same sample." },
+            SignalMeta { name: "LevelSeq", start_bit: 32, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "Sample sequence number, shared with PlantInflow.FlowSeq of the same sample. The E2E alive counter of this message." },
             SignalMeta { name: "LevelStatus", start_bit: 40, size: 2, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 3.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[(0, "ok"), (1, "overflow"), (2, "sensor_fault"), (3, "not_available")], comment: "" },
+            SignalMeta { name: "LevelCrc", start_bit: 56, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "E2E CRC: CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF) over the data ID 0x0100 (low byte, then high byte) and bytes 0-6 of this frame." },
         ],
     },
     MessageMeta {
         name: "PlantInflow",
         id: 0x101,
         extended: false,
-        dlc: 4,
+        dlc: 5,
         cycle_time_ms: 100,
         senders: &["PlantEmulator"],
         comment: "Inflow sensor (pump discharge) Qi.",
         signals: &[
             SignalMeta { name: "Qi_cm3s", start_bit: 0, size: 16, little_endian: true, signed: true, factor: 0.01, offset: 0.0, min: -327.68, max: 327.67, unit: "cm3/s", receivers: &["DiagNode", "Bench"], values: &[], comment: "" },
-            SignalMeta { name: "FlowSeq", start_bit: 16, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "" },
+            SignalMeta { name: "FlowSeq", start_bit: 16, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "Sample sequence number (LevelSeq of the same sample). The E2E alive counter of this message." },
             SignalMeta { name: "FlowStatus", start_bit: 24, size: 2, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 3.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[(0, "ok"), (1, "saturated"), (2, "sensor_fault"), (3, "not_available")], comment: "" },
+            SignalMeta { name: "FlowCrc", start_bit: 32, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["DiagNode", "Bench"], values: &[], comment: "E2E CRC: CRC-8/AUTOSAR over the data ID 0x0101 (low byte, then high byte) and bytes 0-3 of this frame." },
         ],
     },
     MessageMeta {
         name: "PumpCmd",
         id: 0x200,
         extended: false,
-        dlc: 4,
+        dlc: 5,
         cycle_time_ms: 100,
         senders: &["DiagNode"],
         comment: "Pump command from the level controller. The emulator stops the pump when it stops arriving (watchdog).",
@@ -3283,7 +3525,8 @@ pub static MESSAGES: &[MessageMeta] = &[
             SignalMeta { name: "CtrlMode", start_bit: 16, size: 3, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 4.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[(0, "manual"), (1, "onoff"), (2, "p"), (3, "pi"), (4, "pid")], comment: "" },
             SignalMeta { name: "Interlock", start_bit: 19, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[(0, "inactive"), (1, "active")], comment: "1 when the overfill interlock forced the pump off." },
             SignalMeta { name: "SensorTimeout", start_bit: 20, size: 1, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 1.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[(0, "ok"), (1, "timeout")], comment: "" },
-            SignalMeta { name: "CmdSeq", start_bit: 24, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[], comment: "" },
+            SignalMeta { name: "CmdSeq", start_bit: 24, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[], comment: "Command counter. The E2E alive counter of this message." },
+            SignalMeta { name: "CmdCrc", start_bit: 32, size: 8, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 255.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[], comment: "E2E CRC: CRC-8/AUTOSAR over the data ID 0x0200 (low byte, then high byte) and bytes 0-3 of this frame." },
         ],
     },
     MessageMeta {
@@ -3370,6 +3613,21 @@ pub static MESSAGES: &[MessageMeta] = &[
         ],
     },
     MessageMeta {
+        name: "DiagE2E",
+        id: 0x214,
+        extended: false,
+        dlc: 8,
+        cycle_time_ms: 1000,
+        senders: &["DiagNode"],
+        comment: "End-to-end protection as the diag node checks it on the sensor messages (PlantLevels, PlantInflow): frames accepted, lost (alive-counter gaps), repeated (same or older counter: a duplicate or a late frame) and with a wrong CRC. Rejected frames' values are never used. Counters wrap at 65536.",
+        signals: &[
+            SignalMeta { name: "E2eOkFrames", start_bit: 0, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eLostFrames", start_bit: 16, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eRepeatedFrames", start_bit: 32, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eCrcErrors", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+        ],
+    },
+    MessageMeta {
         name: "BenchFaultCmd",
         id: 0x300,
         extended: false,
@@ -3408,6 +3666,21 @@ pub static MESSAGES: &[MessageMeta] = &[
         signals: &[
             SignalMeta { name: "DiagAlive", start_bit: 0, size: 4, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 15.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[], comment: "" },
             SignalMeta { name: "DiagNodeState", start_bit: 4, size: 3, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 3.0, unit: "", receivers: &["PlantEmulator", "Bench"], values: &[(0, "init"), (1, "running"), (2, "safe_state"), (3, "fault")], comment: "" },
+        ],
+    },
+    MessageMeta {
+        name: "PlantE2E",
+        id: 0x603,
+        extended: false,
+        dlc: 8,
+        cycle_time_ms: 1000,
+        senders: &["PlantEmulator"],
+        comment: "Emulator-only: end-to-end protection as the emulator checks it on PumpCmd: commands accepted, lost, repeated (same or older counter) and with a wrong CRC; a rejected command is not applied. Counters wrap at 65536.",
+        signals: &[
+            SignalMeta { name: "E2eOkFrames", start_bit: 0, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eLostFrames", start_bit: 16, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eRepeatedFrames", start_bit: 32, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
+            SignalMeta { name: "E2eCrcErrors", start_bit: 48, size: 16, little_endian: true, signed: false, factor: 1.0, offset: 0.0, min: 0.0, max: 65535.0, unit: "", receivers: &["Bench"], values: &[], comment: "" },
         ],
     },
     MessageMeta {
@@ -3453,11 +3726,13 @@ pub fn meta_by_id(id: u32, extended: bool) -> Option<&'static MessageMeta> {
         (0x211, false) => Some(&MESSAGES[4]),
         (0x212, false) => Some(&MESSAGES[5]),
         (0x213, false) => Some(&MESSAGES[6]),
-        (0x300, false) => Some(&MESSAGES[7]),
-        (0x601, false) => Some(&MESSAGES[8]),
-        (0x602, false) => Some(&MESSAGES[9]),
-        (0x780, false) => Some(&MESSAGES[10]),
-        (0x781, false) => Some(&MESSAGES[11]),
+        (0x214, false) => Some(&MESSAGES[7]),
+        (0x300, false) => Some(&MESSAGES[8]),
+        (0x601, false) => Some(&MESSAGES[9]),
+        (0x602, false) => Some(&MESSAGES[10]),
+        (0x603, false) => Some(&MESSAGES[11]),
+        (0x780, false) => Some(&MESSAGES[12]),
+        (0x781, false) => Some(&MESSAGES[13]),
         _ => None,
     }
 }
@@ -3472,11 +3747,13 @@ pub(crate) fn test_encode(i: usize, v: &[f64]) -> Option<CanFrame> {
         4 => Some(DiagEstimate::from_f64s(v).encode()),
         5 => Some(DiagCounters::from_f64s(v).encode()),
         6 => Some(DiagTrust::from_f64s(v).encode()),
-        7 => Some(BenchFaultCmd::from_f64s(v).encode()),
-        8 => Some(PlantHeartbeat::from_f64s(v).encode()),
-        9 => Some(DiagHeartbeat::from_f64s(v).encode()),
-        10 => Some(TruthLeak::from_f64s(v).encode()),
-        11 => Some(TruthState::from_f64s(v).encode()),
+        7 => Some(DiagE2E::from_f64s(v).encode()),
+        8 => Some(BenchFaultCmd::from_f64s(v).encode()),
+        9 => Some(PlantHeartbeat::from_f64s(v).encode()),
+        10 => Some(DiagHeartbeat::from_f64s(v).encode()),
+        11 => Some(PlantE2E::from_f64s(v).encode()),
+        12 => Some(TruthLeak::from_f64s(v).encode()),
+        13 => Some(TruthState::from_f64s(v).encode()),
         _ => None,
     }
 }
@@ -3492,9 +3769,11 @@ pub(crate) fn test_decode(frame: &CanFrame) -> Result<Vec<f64>, DecodeError> {
         Message::DiagEstimate(m) => m.values_f64(),
         Message::DiagCounters(m) => m.values_f64(),
         Message::DiagTrust(m) => m.values_f64(),
+        Message::DiagE2E(m) => m.values_f64(),
         Message::BenchFaultCmd(m) => m.values_f64(),
         Message::PlantHeartbeat(m) => m.values_f64(),
         Message::DiagHeartbeat(m) => m.values_f64(),
+        Message::PlantE2E(m) => m.values_f64(),
         Message::TruthLeak(m) => m.values_f64(),
         Message::TruthState(m) => m.values_f64(),
     })

@@ -20,10 +20,25 @@
 //!   `flow_status` in Qi's message;
 //! - no message carries both a sensor role and the pump command (they go opposite ways);
 //! - `scale` is finite and non-zero, `offset` finite.
+//!
+//! End-to-end protection ([`crate::e2e`]) is bound the same way: `level_crc`, `flow_crc` and
+//! `cmd_crc` name the CRC signal of H1's, Qi's and the pump command's message with the
+//! message's data ID, and protect that message with its counter (`level_seq`, `flow_seq`,
+//! `cmd_seq`, which must be bound):
+//!
+//! ```toml
+//! [roles.level_crc]
+//! message = "PlantLevels"
+//! signal = "LevelCrc"
+//! data_id = 0x0100
+//! ```
+//!
+//! A rig without them runs unprotected; the bundled bus protects all three messages.
 
 use serde::{Deserialize, Serialize};
 
 use crate::CanFrame;
+use crate::e2e::E2eProtection;
 use crate::generic::{Database, DbcError, DecodeError, MessageDef, SignalBinding};
 
 /// A signal named by message and signal, with a linear conversion to the bench's unit:
@@ -57,6 +72,28 @@ impl SignalRef {
             signal: signal.into(),
             scale: 1.0,
             offset: 0.0,
+        }
+    }
+}
+
+/// The CRC signal of an end-to-end protected message, with the message's data ID
+/// ([`crate::e2e`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CrcRef {
+    pub message: String,
+    pub signal: String,
+    /// The 16-bit data ID the CRC covers (not sent): distinct for every protected message.
+    pub data_id: u16,
+}
+
+impl CrcRef {
+    /// The CRC `signal` of `message` with `data_id`.
+    pub fn new(message: &str, signal: &str, data_id: u16) -> Self {
+        CrcRef {
+            message: message.into(),
+            signal: signal.into(),
+            data_id,
         }
     }
 }
@@ -100,6 +137,15 @@ pub struct RoleBindings {
     /// Counter of the pump command message.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cmd_seq: Option<SignalRef>,
+    /// E2E CRC of H1's message (its counter is `level_seq`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level_crc: Option<CrcRef>,
+    /// E2E CRC of Qi's message (its counter is `flow_seq`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_crc: Option<CrcRef>,
+    /// E2E CRC of the pump command's message (its counter is `cmd_seq`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cmd_crc: Option<CrcRef>,
 }
 
 impl Default for RoleBindings {
@@ -117,6 +163,9 @@ impl Default for RoleBindings {
             interlock: Some(SignalRef::new("PumpCmd", "Interlock")),
             sensor_timeout: Some(SignalRef::new("PumpCmd", "SensorTimeout")),
             cmd_seq: Some(SignalRef::new("PumpCmd", "CmdSeq")),
+            level_crc: Some(CrcRef::new("PlantLevels", "LevelCrc", 0x0100)),
+            flow_crc: Some(CrcRef::new("PlantInflow", "FlowCrc", 0x0101)),
+            cmd_crc: Some(CrcRef::new("PumpCmd", "CmdCrc", 0x0200)),
         }
     }
 }
@@ -224,8 +273,53 @@ pub struct ResolvedRoles {
     pub interlock: Option<Bound>,
     pub sensor_timeout: Option<Bound>,
     pub cmd_seq: Option<Bound>,
+    /// E2E protection of H1's, Qi's and the pump command's message, when bound.
+    pub level_e2e: Option<E2eProtection>,
+    pub flow_e2e: Option<E2eProtection>,
+    pub cmd_e2e: Option<E2eProtection>,
     /// The messages carrying sensor roles, H1's first, then in role order.
     pub sensor_messages: Vec<SensorMessage>,
+}
+
+/// The E2E protection a CRC role binds, with its message's counter `seq` (role `seq_role`).
+fn e2e(
+    db: &Database,
+    role: &'static str,
+    crc: &Option<CrcRef>,
+    seq: Option<&Bound>,
+    seq_role: &str,
+) -> Result<Option<E2eProtection>, RoleError> {
+    let Some(c) = crc else { return Ok(None) };
+    let binding = db
+        .signal(&c.message, &c.signal)
+        .map_err(|source| RoleError::Lookup { role, source })?;
+    let Some(seq) = seq else {
+        return Err(RoleError::Shape {
+            role,
+            reason: format!("needs the counter role {seq_role}, which is not bound"),
+        });
+    };
+    if !seq.in_message(binding.id(), binding.extended()) {
+        return Err(RoleError::Shape {
+            role,
+            reason: format!(
+                "must be a signal of {seq_role}'s message {} (it is in {})",
+                seq.binding.message(),
+                binding.message()
+            ),
+        });
+    }
+    if seq.scale != 1.0 || seq.offset != 0.0 {
+        return Err(RoleError::Shape {
+            role,
+            reason: format!(
+                "the counter {seq_role} must have no unit conversion (scale 1, offset 0)"
+            ),
+        });
+    }
+    E2eProtection::new(&seq.binding, &binding, c.data_id)
+        .map(Some)
+        .map_err(|reason| RoleError::Shape { role, reason })
 }
 
 fn template(m: &MessageDef) -> CanFrame {
@@ -324,9 +418,52 @@ impl ResolvedRoles {
             h1_cm: h1,
             qi_cm3s: qi,
             pump_cmd_pct: pump,
+            level_e2e: None,
+            flow_e2e: None,
+            cmd_e2e: None,
             sensor_messages: Vec::new(),
         };
         let mut r = r;
+        r.level_e2e = e2e(
+            db,
+            "level_crc",
+            &b.level_crc,
+            r.level_seq.as_ref(),
+            "level_seq",
+        )?;
+        r.flow_e2e = e2e(db, "flow_crc", &b.flow_crc, r.flow_seq.as_ref(), "flow_seq")?;
+        r.cmd_e2e = e2e(db, "cmd_crc", &b.cmd_crc, r.cmd_seq.as_ref(), "cmd_seq")?;
+        if let (Some(l), Some(f)) = (&r.level_e2e, &r.flow_e2e)
+            && l.message() == f.message()
+        {
+            return Err(RoleError::Shape {
+                role: "flow_crc",
+                reason: format!(
+                    "{} is protected by level_crc already (H1 and Qi share it): bind one CRC",
+                    f.message()
+                ),
+            });
+        }
+        let ids = [
+            ("level_crc", &r.level_e2e),
+            ("flow_crc", &r.flow_e2e),
+            ("cmd_crc", &r.cmd_e2e),
+        ];
+        for (i, (role, a)) in ids.iter().enumerate() {
+            for (other, b) in &ids[..i] {
+                if let (Some(a), Some(b)) = (a, b)
+                    && a.data_id() == b.data_id()
+                {
+                    return Err(RoleError::Shape {
+                        role,
+                        reason: format!(
+                            "data_id 0x{:04X} is {other}'s too: every protected message needs its own",
+                            a.data_id()
+                        ),
+                    });
+                }
+            }
+        }
         for (role, s) in r.sensor_roles() {
             if s.in_message(
                 r.pump_cmd_pct.binding.id(),
@@ -430,6 +567,9 @@ BO_ 1536 PumpDrive: 2 Ctrl
             interlock: None,
             sensor_timeout: None,
             cmd_seq: None,
+            level_crc: None,
+            flow_crc: None,
+            cmd_crc: None,
         }
     }
 
@@ -497,6 +637,63 @@ BO_ 1536 PumpDrive: 2 Ctrl
         b.h1_cm.scale = 0.0;
         let e = ResolvedRoles::resolve(&db, &b).unwrap_err().to_string();
         assert!(e.contains("non-zero"), "{e}");
+    }
+
+    #[test]
+    fn the_bundled_bus_protects_levels_inflow_and_command_and_rules_name_the_crc_role() {
+        let db = Database::bundled();
+        let r = ResolvedRoles::resolve(&db, &RoleBindings::default()).unwrap();
+        let names: Vec<&str> = [&r.level_e2e, &r.flow_e2e, &r.cmd_e2e]
+            .iter()
+            .map(|p| p.as_ref().unwrap().message())
+            .collect();
+        assert_eq!(names, ["PlantLevels", "PlantInflow", "PumpCmd"]);
+
+        let b = RoleBindings {
+            level_seq: None,
+            ..RoleBindings::default()
+        };
+        let e = ResolvedRoles::resolve(&db, &b).unwrap_err();
+        assert_eq!(e.role(), "level_crc");
+        assert!(e.to_string().contains("level_seq"), "{e}");
+
+        let b = RoleBindings {
+            flow_crc: Some(CrcRef::new("PlantLevels", "LevelCrc", 7)),
+            ..RoleBindings::default()
+        };
+        let e = ResolvedRoles::resolve(&db, &b).unwrap_err().to_string();
+        assert!(
+            e.starts_with("roles.flow_crc") && e.contains("PlantInflow"),
+            "{e}"
+        );
+
+        let mut b = RoleBindings::default();
+        b.cmd_crc.as_mut().unwrap().data_id = 0x0100;
+        let e = ResolvedRoles::resolve(&db, &b).unwrap_err().to_string();
+        assert!(
+            e.starts_with("roles.cmd_crc") && e.contains("level_crc"),
+            "{e}"
+        );
+
+        let mut b = RoleBindings::default();
+        b.cmd_crc.as_mut().unwrap().signal = "CtrlMode".into();
+        let e = ResolvedRoles::resolve(&db, &b).unwrap_err().to_string();
+        assert!(e.contains("8-bit"), "{e}");
+
+        // Without the CRC roles the bus is unprotected.
+        let mut b = RoleBindings::default();
+        (b.level_crc, b.flow_crc, b.cmd_crc) = (None, None, None);
+        let r = ResolvedRoles::resolve(&db, &b).unwrap();
+        assert!(r.level_e2e.is_none() && r.flow_e2e.is_none() && r.cmd_e2e.is_none());
+
+        let t: RoleBindings = toml::from_str(
+            "[h1_cm]\nmessage = \"PlantLevels\"\nsignal = \"H1_cm\"\n\
+             [pump_cmd_pct]\nmessage = \"PumpCmd\"\nsignal = \"PumpCmd_pct\"\n\
+             [level_seq]\nmessage = \"PlantLevels\"\nsignal = \"LevelSeq\"\n\
+             [level_crc]\nmessage = \"PlantLevels\"\nsignal = \"LevelCrc\"\ndata_id = 0x0100\n",
+        )
+        .unwrap();
+        assert_eq!(t.level_crc, RoleBindings::default().level_crc);
     }
 
     #[test]
