@@ -544,6 +544,7 @@ mod tests_vcan {
             h2_cm: 15.07,
             level_seq: 17,
             level_status: 0,
+            level_crc: 0,
         }
         .encode();
         a.send(&sent).await.unwrap_or_else(|e| panic!("{e}"));

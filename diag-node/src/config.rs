@@ -6,7 +6,9 @@
 //! `tankbench_rig::DiagSetup` from a rig profile and a scenario (one typed path for every
 //! mode); it is not a file format of its own.
 
-use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust};
+use tankbench_dbc::msg::{
+    DiagCounters, DiagE2E, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust,
+};
 use tankbench_dbc::roles::RoleBindings;
 
 use crate::control::ControllerConfig;
@@ -26,16 +28,20 @@ pub struct DiagPublish {
     pub heartbeat: bool,
     /// DiagTrust (rig check, faults, noise ratios), every `slow_period_ms` and on a change.
     pub trust: bool,
+    /// DiagE2E (the E2E checks of the sensor messages), every `slow_period_ms`, when the roles
+    /// protect a sensor message.
+    pub e2e: bool,
 }
 
 impl DiagPublish {
     /// The message names, in the order of the fields.
-    pub const ALL_NAMES: [&'static str; 5] = [
+    pub const ALL_NAMES: [&'static str; 6] = [
         DiagStatus::NAME,
         DiagEstimate::NAME,
         DiagCounters::NAME,
         DiagHeartbeat::NAME,
         DiagTrust::NAME,
+        DiagE2E::NAME,
     ];
 
     /// Every status message.
@@ -46,6 +52,7 @@ impl DiagPublish {
             counters: true,
             heartbeat: true,
             trust: true,
+            e2e: true,
         }
     }
 
@@ -59,6 +66,7 @@ impl DiagPublish {
                 n if n == DiagCounters::NAME => p.counters = true,
                 n if n == DiagHeartbeat::NAME => p.heartbeat = true,
                 n if n == DiagTrust::NAME => p.trust = true,
+                n if n == DiagE2E::NAME => p.e2e = true,
                 other => {
                     return Err(format!(
                         "{other:?} is not a diag node message; the diag node can send {}",
@@ -78,6 +86,7 @@ impl DiagPublish {
             self.counters,
             self.heartbeat,
             self.trust,
+            self.e2e,
         ]
         .iter()
         .zip(DiagPublish::ALL_NAMES)
@@ -87,7 +96,7 @@ impl DiagPublish {
 
     /// True when any message of the slow timer is sent.
     pub fn any_slow(&self) -> bool {
-        self.estimate || self.counters || self.heartbeat || self.trust
+        self.estimate || self.counters || self.heartbeat || self.trust || self.e2e
     }
 }
 
@@ -240,6 +249,9 @@ BO_ 1536 PumpDrive: 2 Ctrl
             interlock: None,
             sensor_timeout: None,
             cmd_seq: None,
+            level_crc: None,
+            flow_crc: None,
+            cmd_crc: None,
         };
         c
     }

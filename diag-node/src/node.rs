@@ -12,13 +12,20 @@
 //! A sensor that stops arriving raises the sensor-timeout fault: the node commands the pump
 //! off (safe state) and says so on the bus; a stale value is never reused for control or
 //! diagnosis.
+//!
+//! End-to-end protection ([`tankbench_dbc::e2e`]): a sensor message the roles protect is
+//! checked on intake, before any of its values is read; a corrupted or repeated frame is
+//! dropped whole (its sample is missing, as if the frame were lost: the sensor-timeout and
+//! stale-sample paths take it from there), and the counts go out in DiagE2E. The pump command
+//! gets its CRC after every other signal.
 
 use std::collections::BTreeMap;
 
+use tankbench_dbc::e2e::{E2eCounts, E2eReceiver};
 use tankbench_dbc::generic::Database;
 use tankbench_dbc::msg::{
-    DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust, NodeState, TruthLeak,
-    TruthState,
+    DiagCounters, DiagE2E, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust, NodeState,
+    TruthLeak, TruthState,
 };
 use tankbench_dbc::roles::ResolvedRoles;
 use tankbench_dbc::{CanFrame, Node};
@@ -47,6 +54,8 @@ pub struct NodeCounters {
     pub stale_samples: u64,
     /// Control steps run.
     pub control_steps: u64,
+    /// E2E checks of the sensor messages, summed (all zero when none is protected).
+    pub sensor_e2e: E2eCounts,
     /// Frames received and sent per CAN ID.
     pub rx_by_id: BTreeMap<u32, u64>,
     pub tx_by_id: BTreeMap<u32, u64>,
@@ -86,6 +95,8 @@ pub struct DiagNode {
     pump_flags: Option<(bool, bool)>,
     /// (RigCheck, Rig* flags, Fault* flags) of the last DiagTrust sent.
     trust_sent: Option<(u8, u8, u8)>,
+    /// E2E checks of the protected sensor messages.
+    e2e_rx: Vec<E2eReceiver>,
 }
 
 impl DiagNode {
@@ -159,7 +170,14 @@ impl DiagNode {
         if let Some(m) = &b.ctrl_mode {
             m.write(params.kind.dbc_code() as f64, &mut pump_template.data);
         }
+        let e2e_rx = [&b.level_e2e, &b.flow_e2e]
+            .into_iter()
+            .flatten()
+            .cloned()
+            .map(E2eReceiver::new)
+            .collect();
         Ok(DiagNode {
+            e2e_rx,
             period_ns: cfg.period_ms as u64 * 1_000_000,
             timeout_ns: cfg.sensor_timeout_ms as u64 * 1_000_000,
             next_status_ns: start_ns,
@@ -241,6 +259,9 @@ impl DiagNode {
         b.pump_cmd_pct.write(u_pct, &mut f.data);
         if let Some(s) = &b.cmd_seq {
             s.write(self.cmd_seq as f64, &mut f.data);
+        }
+        if let Some(p) = &b.cmd_e2e {
+            p.protect(&mut f.data);
         }
         self.cmd_seq = self.cmd_seq.wrapping_add(1);
         f
@@ -426,11 +447,22 @@ impl DiagNode {
         .encode();
         self.alive = (self.alive + 1) & 0x0F;
         let trust = self.trust_frame();
+        // The E2E counts wrap at the signals' 16 bits (the bench unwraps them).
+        let e = self.counters.sensor_e2e;
+        let w = |x: u64| (x & 0xFFFF) as u16;
+        let e2e = DiagE2E {
+            e2e_ok_frames: w(e.ok),
+            e2e_lost_frames: w(e.lost),
+            e2e_repeated_frames: w(e.repeated),
+            e2e_crc_errors: w(e.crc_errors),
+        }
+        .encode();
         for (on, f) in [
             (p.estimate, est),
             (p.counters, counters),
             (p.heartbeat, hb),
             (p.trust, trust),
+            (p.e2e && !self.e2e_rx.is_empty(), e2e),
         ] {
             if on {
                 self.send(f, tx);
@@ -452,6 +484,17 @@ impl Node for DiagNode {
         if def.dlc != frame.dlc {
             self.counters.bad_dlc_frames += 1;
             return;
+        }
+        if let Some(rx) = self.e2e_rx.iter_mut().find(|rx| rx.matches(frame)) {
+            let verdict = rx.check(frame);
+            let mut sum = E2eCounts::default();
+            for rx in &self.e2e_rx {
+                sum += rx.counts();
+            }
+            self.counters.sensor_e2e = sum;
+            if !verdict.accepted() {
+                return;
+            }
         }
         let mut got_h1 = None;
         if let Some(r) = self.b.h1_cm.read(frame) {

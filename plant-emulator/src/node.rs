@@ -10,11 +10,18 @@
 //! sends `PlantHeartbeat` every second and the emulator-only ground truth `TruthLeak` (every
 //! second and at every fault change) and `TruthState` (every second), in the ID range
 //! 0x780-0x7FF, and obeys `BenchFaultCmd`.
+//!
+//! End-to-end protection ([`tankbench_dbc::e2e`]): a sensor message the roles protect gets its
+//! CRC after every other signal is written; a protected pump command is checked before it is
+//! applied (a corrupted or repeated command is dropped, as if it had not arrived: the watchdog
+//! still counts from the last good one), and with the extras the emulator publishes its counts
+//! in `PlantE2E` beside the heartbeat.
 
 use serde::{Deserialize, Serialize};
+use tankbench_dbc::e2e::{E2eCounts, E2eProtection, E2eReceiver};
 use tankbench_dbc::msg::{
-    BenchFaultCmd, FaultAction, FlowStatus, LevelStatus, NodeState, PlantHeartbeat, TruthLeak,
-    TruthState,
+    BenchFaultCmd, FaultAction, FlowStatus, LevelStatus, NodeState, PlantE2E, PlantHeartbeat,
+    TruthLeak, TruthState,
 };
 use tankbench_dbc::roles::{Bound, ResolvedRoles};
 use tankbench_dbc::{CanFrame, Node};
@@ -67,6 +74,8 @@ enum Quantity {
 struct SensorFrame {
     template: CanFrame,
     fields: Vec<(Quantity, Bound)>,
+    /// The message's E2E protection (its CRC is written last).
+    e2e: Option<E2eProtection>,
 }
 
 /// Counters of the emulator.
@@ -78,6 +87,8 @@ pub struct EmulatorCounters {
     pub rejected_fault_cmds: u64,
     pub bad_frames: u64,
     pub watchdog_trips: u64,
+    /// E2E checks of the pump command (all zero when it is not protected).
+    pub cmd_e2e: E2eCounts,
 }
 
 /// The emulator node.
@@ -98,6 +109,8 @@ pub struct EmulatorNode {
     roles: ResolvedRoles,
     sensor_frames: Vec<SensorFrame>,
     extras: bool,
+    /// E2E check of the pump command, when the roles protect it.
+    cmd_rx: Option<E2eReceiver>,
 }
 
 impl EmulatorNode {
@@ -136,6 +149,11 @@ impl EmulatorNode {
                 SensorFrame {
                     template: m.template,
                     fields,
+                    e2e: [&r.level_e2e, &r.flow_e2e]
+                        .into_iter()
+                        .flatten()
+                        .find(|p| p.matches(&m.template))
+                        .cloned(),
                 }
             })
             .collect();
@@ -155,6 +173,7 @@ impl EmulatorNode {
             last_truth_fault: (0, false),
             cfg,
             counters: EmulatorCounters::default(),
+            cmd_rx: bus.roles.cmd_e2e.clone().map(E2eReceiver::new),
             roles: bus.roles,
             sensor_frames,
             extras: bus.extras,
@@ -230,6 +249,13 @@ impl Node for EmulatorNode {
                 self.counters.bad_frames += 1;
                 return;
             };
+            if let Some(rx) = &mut self.cmd_rx {
+                let verdict = rx.check(frame);
+                self.counters.cmd_e2e = rx.counts();
+                if !verdict.accepted() {
+                    return;
+                }
+            }
             self.advance(now_ns);
             self.counters.pump_cmds += 1;
             self.last_cmd_ns = now_ns;
@@ -322,6 +348,9 @@ impl Node for EmulatorNode {
                     };
                     b.write(v, &mut f.data);
                 }
+                if let Some(p) = &sf.e2e {
+                    p.protect(&mut f.data);
+                }
                 tx.push(f);
             }
             self.seq = self.seq.wrapping_add(1);
@@ -348,6 +377,20 @@ impl Node for EmulatorNode {
                 .encode(),
             );
             self.alive = (self.alive + 1) & 0x0F;
+            if self.cmd_rx.is_some() {
+                // The counts wrap at the signals' 16 bits (the bench unwraps them).
+                let c = self.counters.cmd_e2e;
+                let w = |x: u64| (x & 0xFFFF) as u16;
+                tx.push(
+                    PlantE2E {
+                        e2e_ok_frames: w(c.ok),
+                        e2e_lost_frames: w(c.lost),
+                        e2e_repeated_frames: w(c.repeated),
+                        e2e_crc_errors: w(c.crc_errors),
+                    }
+                    .encode(),
+                );
+            }
             self.truth_frames(now_ns, tx);
             self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;
             if self.next_slow_ns <= now_ns {

@@ -67,8 +67,8 @@ pub struct BusSettings {
     /// on a rig's own DBC.
     #[serde(default)]
     pub diag_publish: Option<Vec<String>>,
-    /// The emulator's PlantHeartbeat, TruthLeak, TruthState and its BenchFaultCmd input
-    /// (tank.dbc 0x601, 0x780, 0x781, 0x300). Default true. Only an emulator sends them; a real
+    /// The emulator's PlantHeartbeat, PlantE2E, TruthLeak, TruthState and its BenchFaultCmd
+    /// input (tank.dbc 0x601, 0x603, 0x780, 0x781, 0x300). Default true. Only an emulator sends them; a real
     /// rig has none.
     #[serde(default = "yes")]
     pub emulator_extras: bool,
@@ -133,9 +133,10 @@ pub struct RigProfile {
 }
 
 /// The tank.dbc messages of the emulator's extras.
-const EMULATOR_EXTRAS: [&str; 4] = [
+const EMULATOR_EXTRAS: [&str; 5] = [
     msg::BenchFaultCmd::NAME,
     msg::PlantHeartbeat::NAME,
+    msg::PlantE2E::NAME,
     msg::TruthLeak::NAME,
     msg::TruthState::NAME,
 ];
@@ -349,6 +350,9 @@ mod tests {
         assert_eq!(p.plant, PlantParams::default());
         assert_eq!(p.publish, DiagPublish::all());
         assert!(p.emulator_extras);
+        // The bundled profile's [roles] are the bundled bus's defaults, E2E included.
+        assert_eq!(p.roles, tankbench_dbc::roles::RoleBindings::default());
+        assert!(p.resolved.level_e2e.is_some() && p.resolved.cmd_e2e.is_some());
     }
 
     #[test]

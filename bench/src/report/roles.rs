@@ -262,6 +262,7 @@ mod tests {
             h2_cm: 14.25,
             level_seq: 3,
             level_status: 0,
+            level_crc: 0,
         }
         .encode();
         assert!(map.decode(&f, &mut v));

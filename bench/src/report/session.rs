@@ -1350,6 +1350,7 @@ area_cm2 = 0.02
                     h2_cm: 15.0 + 0.05 * noise,
                     level_seq: (k % 256) as u8,
                     level_status: 0,
+                    level_crc: 0,
                 }
                 .encode(),
             );
@@ -1359,6 +1360,7 @@ area_cm2 = 0.02
                     qi_cm3s: 42.9 + 0.3 * noise,
                     flow_seq: (k % 256) as u8,
                     flow_status: 0,
+                    flow_crc: 0,
                 }
                 .encode(),
             );
@@ -1652,6 +1654,7 @@ BO_ 1536 PumpDrive: 2 Ctrl\n SG_ Speed_pct : 0|16@1+ (0.01,0) [0|100] \"%\" Rig\
                 h2_cm: 15.0,
                 level_seq: (k % 256) as u8,
                 level_status: 0,
+                level_crc: 0,
             };
             rec.record(t0 + k * 20_000_000, &f.encode()).unwrap();
         }
