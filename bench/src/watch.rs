@@ -292,6 +292,7 @@ mod tests {
             h2_cm: 15.0,
             level_seq: 1,
             level_status: 0,
+            level_crc: 0,
         };
         s.observe(900.0, &levels.encode());
         let cmd = PumpCmd {

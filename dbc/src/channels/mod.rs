@@ -66,6 +66,7 @@ mod tests {
             h2_cm: 15.0,
             level_seq: 3,
             level_status: 0,
+            level_crc: 0,
         }
         .encode();
         let mut out = Vec::new();
