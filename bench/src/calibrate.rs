@@ -3,8 +3,8 @@
 //! can pin the model and hold no fault, and write the calibration the diag node loads.
 //!
 //! Everything comes from the frames that crossed the bus (so a real rig's recording works the
-//! same), turned into aligned samples by [`aligned_samples`] (the one place that knows which
-//! messages carry H1, H2, Qi and the pump command). Two streaming passes over the samples keep
+//! same), turned into aligned samples by [`SampleAligner`] (the one place that turns frames
+//! into H1, H2, Qi and the pump command, through the rig's roles). Two streaming passes over the samples keep
 //! the memory flat whatever the length of the recording (fixed-size sums, one window buffer,
 //! window records merged pairwise past a cap); the time is linear in the samples, with a
 //! bounded cost per sample.
@@ -63,8 +63,10 @@ use diag_node::diagnosis::{
 };
 use diag_node::estimation::arx::{self, ArxMoments, ArxOrder};
 use tankbench_dbc::TimedFrame;
-use tankbench_dbc::msg::{PlantInflow, PlantLevels, PumpCmd};
+use tankbench_dbc::roles::ResolvedRoles;
+use tankbench_rig::{Scenario, Setup};
 
+use crate::recorded::{self, RecordedOverrides};
 use crate::session::InputError;
 
 /// One aligned sample of a run: what the diagnosis sees.
@@ -79,63 +81,91 @@ pub struct CalSample {
     pub u_pct: f64,
 }
 
-/// Assembles samples from frames in bus order: a PlantLevels frame opens a sample, the
-/// PlantInflow with the same sequence number and the next PumpCmd complete it. Incomplete
-/// samples are dropped (never patched with stale values). Times are relative to the first
-/// sample (recordings carry epoch timestamps).
-#[derive(Clone, Debug, Default)]
+/// A sample being assembled: the H1 frame's time, H1, H2, the level counter, Qi.
+#[derive(Clone, Copy, Debug)]
+struct OpenSample {
+    t_ns: u64,
+    h1_cm: f64,
+    h2_cm: f64,
+    level_seq: Option<f64>,
+    qi_cm3s: Option<f64>,
+}
+
+/// Assembles samples from frames in bus order, through the rig's roles: the frame carrying H1
+/// opens a sample (with H2 and the level counter if they share its message), the inflow of
+/// the same sample completes it (same counter when both counters are bound, else within half
+/// a period), and the next pump command closes it. Incomplete samples are dropped (never
+/// patched with stale values); a rig without H2 gives NaN for H2. Times are relative to the
+/// first sample (recordings carry epoch timestamps).
+#[derive(Clone, Debug)]
 pub struct SampleAligner {
+    roles: ResolvedRoles,
+    half_period_ns: u64,
     t0_ns: Option<u64>,
-    open: Option<(u64, PlantLevels, Option<f64>)>,
+    open: Option<OpenSample>,
 }
 
 impl SampleAligner {
+    /// An aligner for the rig whose roles are `roles`, sampled every `period_s`.
+    pub fn new(roles: &ResolvedRoles, period_s: f64) -> Self {
+        SampleAligner {
+            roles: roles.clone(),
+            half_period_ns: (period_s * 0.5e9) as u64,
+            t0_ns: None,
+            open: None,
+        }
+    }
+
     /// Feed one frame; returns the sample it completes, if any.
     pub fn push(&mut self, tf: &TimedFrame) -> Option<CalSample> {
         let f = &tf.frame;
-        if f.extended || f.rtr || f.error {
+        if f.rtr || f.error {
             return None;
         }
-        match f.id {
-            PlantLevels::ID => {
-                if let Ok(l) = PlantLevels::decode(f) {
-                    self.open = Some((tf.t_ns, l, None));
-                }
-                None
-            }
-            PlantInflow::ID => {
-                if let (Ok(q), Some((_, l, qi))) = (PlantInflow::decode(f), self.open.as_mut())
-                    && q.flow_seq == l.level_seq
-                {
-                    *qi = Some(q.qi_cm3s);
-                }
-                None
-            }
-            PumpCmd::ID => {
-                let (Ok(c), Some((t, l, Some(qi)))) = (PumpCmd::decode(f), self.open) else {
-                    return None;
-                };
-                self.open = None;
-                let t0 = *self.t0_ns.get_or_insert(t);
-                Some(CalSample {
-                    t_s: t.saturating_sub(t0) as f64 * 1e-9,
-                    h1_cm: l.h1_cm,
-                    h2_cm: l.h2_cm,
-                    qi_cm3s: qi,
-                    u_pct: c.pump_cmd_pct,
-                })
-            }
-            _ => None,
+        let r = &self.roles;
+        let read = |b: Option<&tankbench_dbc::roles::Bound>| b.and_then(|b| b.read(f)?.ok());
+        if let Some(Ok(h1_cm)) = r.h1_cm.read(f) {
+            self.open = Some(OpenSample {
+                t_ns: tf.t_ns,
+                h1_cm,
+                h2_cm: read(r.h2_cm.as_ref()).unwrap_or(f64::NAN),
+                level_seq: read(r.level_seq.as_ref()),
+                qi_cm3s: read(r.qi_cm3s.as_ref()),
+            });
+            return None;
         }
+        if r.is_command(f) {
+            let u_pct = read(Some(&r.pump_cmd_pct))?;
+            let o = self.open.take()?;
+            let qi_cm3s = o.qi_cm3s?;
+            let t0 = *self.t0_ns.get_or_insert(o.t_ns);
+            return Some(CalSample {
+                t_s: o.t_ns.saturating_sub(t0) as f64 * 1e-9,
+                h1_cm: o.h1_cm,
+                h2_cm: o.h2_cm,
+                qi_cm3s,
+                u_pct,
+            });
+        }
+        let half = self.half_period_ns;
+        if let Some(o) = self.open.as_mut() {
+            if let Some(qi) = read(r.qi_cm3s.as_ref()) {
+                let same = match (o.level_seq, read(r.flow_seq.as_ref())) {
+                    (Some(a), Some(b)) => a == b,
+                    _ => tf.t_ns.abs_diff(o.t_ns) <= half,
+                };
+                if same {
+                    o.qi_cm3s = Some(qi);
+                }
+            }
+            if let Some(h2) = read(r.h2_cm.as_ref())
+                && tf.t_ns.abs_diff(o.t_ns) <= half
+            {
+                o.h2_cm = h2;
+            }
+        }
+        None
     }
-}
-
-/// Aligned samples from frames in bus order (see [`SampleAligner`]).
-pub fn aligned_samples(
-    frames: impl IntoIterator<Item = TimedFrame>,
-) -> impl Iterator<Item = CalSample> {
-    let mut a = SampleAligner::default();
-    frames.into_iter().filter_map(move |f| a.push(&f))
 }
 
 /// What the calibration is told about the rig: its construction (the declared geometry) and
@@ -158,7 +188,7 @@ pub struct RigDeclaration {
 
 impl RigDeclaration {
     /// From a scenario's `[plant]`, `[sensors]` and `[controller]`.
-    pub fn from_scenario(s: &crate::scenario::Scenario) -> Self {
+    pub fn from_scenario(s: &Scenario) -> Self {
         RigDeclaration {
             single_tank: matches!(
                 s.plant.config,
@@ -178,66 +208,64 @@ impl RigDeclaration {
 
 /// Where the samples come from; every pass reads them again (memory stays flat).
 pub enum SampleSource<'a> {
-    /// A scenario, run lockstep (deterministic: every pass sees the same frames).
-    Scenario(&'a crate::scenario::Scenario),
-    /// A recording.
-    Recording(&'a Path),
-    /// Frames in memory (tests).
-    Frames(&'a [TimedFrame]),
+    /// A scenario's setup, run lockstep with a control-only diag node (deterministic: every
+    /// pass sees the same frames).
+    Scenario(&'a Setup),
+    /// A recording of the rig whose roles are given.
+    Recording(&'a Path, &'a ResolvedRoles),
+    /// Frames in memory (tests) of the rig whose roles are given.
+    Frames(&'a [TimedFrame], &'a ResolvedRoles),
 }
 
 impl SampleSource<'_> {
     /// Feed every sample to `f`, in order.
-    pub fn for_each(&self, f: &mut dyn FnMut(&CalSample)) -> anyhow::Result<()> {
-        let mut aligner = SampleAligner::default();
+    pub fn for_each(&self, period_s: f64, f: &mut dyn FnMut(&CalSample)) -> anyhow::Result<()> {
         match self {
-            SampleSource::Scenario(s) => {
-                struct Sink<'b> {
-                    aligner: &'b mut SampleAligner,
-                    f: &'b mut dyn FnMut(&CalSample),
-                }
-                impl crate::lockstep::FrameSink for Sink<'_> {
-                    type Error = std::convert::Infallible;
-                    fn on_frame(
-                        &mut self,
-                        t_ns: u64,
-                        frame: &tankbench_dbc::CanFrame,
-                        _: crate::lockstep::Sender,
-                    ) -> Result<(), Self::Error> {
+            SampleSource::Scenario(setup) => {
+                let mut aligner = SampleAligner::new(&setup.rig().resolved, period_s);
+                crate::session::run_session_with(
+                    setup,
+                    &crate::session::SessionOptions {
+                        progress: true,
+                        ..Default::default()
+                    },
+                    &mut |t_ns, frame| {
                         let tf = TimedFrame {
                             t_ns,
                             frame: *frame,
                         };
-                        if let Some(s) = self.aligner.push(&tf) {
-                            (self.f)(&s);
+                        if let Some(s) = aligner.push(&tf) {
+                            f(&s);
                         }
-                        Ok(())
-                    }
-                }
-                // The run's own diag node only closes the loop here; its calibration (the
-                // nominal one) shapes nothing but a P controller's bias.
-                let mut ls = crate::lockstep::Lockstep::new(s, Calibration::nominal())
-                    .context("building the calibration run")?;
-                let mut sink = Sink {
-                    aligner: &mut aligner,
-                    f,
-                };
-                match ls.run(&mut sink) {
-                    Ok(()) => {}
-                    Err(e) => match e {},
-                }
+                    },
+                )
+                .context("running the calibration run")?;
             }
-            SampleSource::Recording(path) => {
+            SampleSource::Recording(path, roles) => {
+                let mut aligner = SampleAligner::new(roles, period_s);
                 let reader = crate::recording::read_session(path)
                     .with_context(|| format!("reading {}", path.display()))?;
-                for tf in reader.frames() {
+                let mut frames = reader.frames();
+                let mut bar = crate::progress::Progress::bytes(
+                    frames.progress().1,
+                    format!("reading {}", path.display()),
+                    true,
+                );
+                let mut n = 0u64;
+                while let Some(tf) = frames.next() {
                     let tf = tf.with_context(|| format!("reading frames of {}", path.display()))?;
                     if let Some(s) = aligner.push(&tf) {
                         f(&s);
                     }
+                    n += 1;
+                    if n.is_multiple_of(4096) {
+                        bar.set_position(frames.progress().0);
+                    }
                 }
+                bar.finish();
             }
-            SampleSource::Frames(frames) => {
+            SampleSource::Frames(frames, roles) => {
+                let mut aligner = SampleAligner::new(roles, period_s);
                 for tf in frames.iter() {
                     if let Some(s) = aligner.push(tf) {
                         f(&s);
@@ -642,8 +670,9 @@ impl Pass1 {
     }
 
     fn sample(&mut self, s: &CalSample) {
+        // A single-tank rig needs no H2 (tank 2 only drains): a rig without its sensor is fine.
         let finite = s.h1_cm.is_finite()
-            && s.h2_cm.is_finite()
+            && (self.decl.single_tank || s.h2_cm.is_finite())
             && s.qi_cm3s.is_finite()
             && s.u_pct.is_finite();
         if !finite {
@@ -774,7 +803,7 @@ pub fn identify(
 ) -> anyhow::Result<CalibrationResult> {
     // ---- Pass 1.
     let mut p1 = Pass1::new(decl);
-    src.for_each(&mut |s| p1.sample(s))?;
+    src.for_each(decl.period_s, &mut |s| p1.sample(s))?;
     let period = decl.period_s;
     if p1.samples < 100 {
         return Err(refuse(
@@ -1053,7 +1082,12 @@ pub fn identify(
             reached_setpoint_s: reached,
             pump_steps: p1.pump_steps,
             h1_range_cm: p1.ranges[0],
-            h2_range_cm: p1.ranges[1],
+            // A single-tank rig without an H2 sensor covered no H2 range: recorded as [0, 0].
+            h2_range_cm: if p1.ranges[1][0] <= p1.ranges[1][1] {
+                p1.ranges[1]
+            } else {
+                [0.0, 0.0]
+            },
             qi_range_cm3s: p1.ranges[2],
             u_range_pct: p1.ranges[3],
         },
@@ -1100,7 +1134,7 @@ pub fn identify(
     };
     // ---- Pass 2.
     let mut p2 = Pass2::new(&cal, reached);
-    src.for_each(&mut |s| p2.sample(s))?;
+    src.for_each(decl.period_s, &mut |s| p2.sample(s))?;
     // The noise (R, eq. 11) as the rig check measures it (`NoiseMeter`).
     let (level, level_se) = p2.noise.level();
     let (flow_sigma, flow_se) = p2.noise.flow();
@@ -1162,7 +1196,7 @@ pub fn identify(
     cal.fit.flow_model_residual_cm3s = p2.flow_resid_rms();
     // ---- Pass 3: Q by likelihood, the stage-3 residual's long-run variance, stage 2's spread.
     let mut p3 = Pass3::new(&cal, reached)?;
-    src.for_each(&mut |s| p3.sample(s))?;
+    src.for_each(decl.period_s, &mut |s| p3.sample(s))?;
     let best = p3.best();
     thresholds.kalman_q_scale = best.q;
     cal.thresholds = thresholds;
@@ -1687,67 +1721,57 @@ pub fn report(c: &Calibration) -> String {
     s
 }
 
-/// Calibrate from a scenario file (run lockstep, leak-free) or a recording.
+/// Calibrate from a scenario file (run lockstep, leak-free, the diag node closing the loop
+/// without a diagnosis) or a recording (its own rig, scenario and metadata unless overridden).
 pub fn calibrate_from_path(
     input: &Path,
-    scenario_for_recording: Option<&Path>,
+    o: &RecordedOverrides,
 ) -> anyhow::Result<CalibrationResult> {
     let is_mcap = input.extension().is_some_and(|e| e == "mcap");
     if is_mcap {
         let reader = crate::recording::read_session(input)
             .with_context(|| format!("reading {}", input.display()))?;
-        // The scenario recorded in the file (or given) says what the rig is.
-        let scenario_text = match scenario_for_recording {
-            Some(p) => Some(
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            ),
-            None => reader
-                .metadata_record("scenario")
-                .and_then(|m| m.get("toml").cloned()),
-        };
-        let scenario = scenario_text
-            .as_deref()
-            .map(|t| crate::scenario::Scenario::parse(t, scenario_for_recording.unwrap_or(input)))
-            .transpose()
-            .map_err(InputError::from)?;
-        let Some(s) = &scenario else {
-            return Err(InputError::Other(format!(
-                "{}: the recording carries no scenario; pass --scenario with the rig's [plant], [sensors] and [controller] tables",
-                input.display()
-            ))
-            .into());
-        };
+        let setup = recorded::setup_of(&reader, o, recorded::Diagnosis::Off)
+            .map_err(InputError::from)?
+            .ok_or_else(|| {
+                InputError::Other(format!(
+                    "{}: the recording carries no scenario; pass --scenario with the rig's [plant], [sensors] and [controller] tables (and --rig for its bus)",
+                    input.display()
+                ))
+            })?;
         // The data are checked for faults whatever the scenario says (see `identify`).
         identify(
-            &SampleSource::Recording(input),
+            &SampleSource::Recording(input, &setup.rig().resolved),
             &input.display().to_string(),
-            &RigDeclaration::from_scenario(s),
+            &RigDeclaration::from_scenario(&setup.scenario),
         )
     } else {
-        let ls =
-            crate::scenario::Scenario::load(input).map_err(crate::session::InputError::from)?;
-        let s = &ls.scenario;
-        if !s.faults.is_empty() {
-            return Err(crate::session::InputError::Other(format!(
+        let overrides = tankbench_rig::Overrides {
+            rig: o.rig.clone(),
+            calibration: None,
+        };
+        let setup = Setup::load_control_only(input, &overrides).map_err(InputError::from)?;
+        if !setup.scenario.faults.is_empty() {
+            return Err(InputError::Other(format!(
                 "{}: the scenario has [[fault]] entries; calibration needs a leak-free run",
                 input.display()
             ))
             .into());
         }
-        calibrate_scenario(s, &input.display().to_string())
+        calibrate_setup(&setup, &input.display().to_string())
     }
 }
 
 /// Calibrate from a leak-free scenario run lockstep (what `bench calibrate SCENARIO.toml`
-/// does; the random-rig campaign calls it for each rig).
-pub fn calibrate_scenario(
-    s: &crate::scenario::Scenario,
-    source: &str,
-) -> anyhow::Result<CalibrationResult> {
+/// does; the random-rig campaign calls it for each rig). The setup's diag node is run
+/// control-only whatever it says.
+pub fn calibrate_setup(setup: &Setup, source: &str) -> anyhow::Result<CalibrationResult> {
+    let mut run = setup.clone();
+    run.diag.diagnosis = false;
     identify(
-        &SampleSource::Scenario(s),
+        &SampleSource::Scenario(&run),
         source,
-        &RigDeclaration::from_scenario(s),
+        &RigDeclaration::from_scenario(&setup.scenario),
     )
 }
 

@@ -5,17 +5,22 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use tankbench::scenario::Scenario;
-use tankbench::session::{self, InputError, LockstepOptions};
+use tankbench::interrupt::Interrupt;
+use tankbench::output::{OutputDir, refuse_overwrite};
+use tankbench::recorded::RecordedOverrides;
+use tankbench::session::{self, InputError};
+use tankbench_rig::{Overrides, RigProfile, Setup};
 
 /// tankbench: a hardware-in-the-loop bench for leak diagnosis on a two-tank rig over CAN.
 ///
-/// The plant emulator and the diagnosis node exchange CAN frames described by dbc/tank.dbc;
-/// every frame is recorded to MCAP (open it in Foxglove, or with the `mcap` Python package)
-/// and the run is scored against the emulator's ground truth in summary.json.
+/// The plant emulator and the diagnosis node exchange CAN frames described by the rig's DBC
+/// (the bundled dbc/tank.dbc, or a rig profile's own: --rig); every frame is recorded to MCAP
+/// (open it in Foxglove, or with the `mcap` Python package) and the run is scored against the
+/// emulator's ground truth in summary.json.
 ///
 /// Exit codes: 0 success, 1 runtime failure (bus, file system), 2 bad input (scenario,
-/// calibration, configuration, arguments).
+/// calibration, configuration, arguments), 3 the run finished but an expectation of the
+/// scenario's [expect] table failed (`bench run`, `bench replay`).
 #[derive(Parser)]
 #[command(name = "bench", version, about, long_about)]
 struct Cli {
@@ -42,12 +47,29 @@ enum Cmd {
         /// [diagnosis] calibration, else the bundled calibration of the default rig.
         #[arg(long)]
         calibration: Option<PathBuf>,
+        /// Rig profile (TOML: the rig's DBC, the roles of its signals, its plant); default:
+        /// the scenario's `rig`, else the bundled rigs/tank.toml. Both nodes speak this bus.
+        #[arg(long)]
+        rig: Option<PathBuf>,
         /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
         #[arg(long)]
         iface: Option<String>,
-        /// With --iface: run this many times faster than real time.
-        #[arg(long, default_value_t = 1.0)]
+        /// With --iface, or lockstep with --live: run this many times faster than real time.
+        #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
+        /// Serve the bus live to Foxglove over its WebSocket protocol on ADDR (IP:PORT or PORT;
+        /// default 127.0.0.1:8765; port 0 picks a free one, printed on stderr): the
+        /// recording's channels /can/raw and /can/<Message>; layout
+        /// foxglove/tankbench-layout.json. A lockstep run served live is paced at --speed
+        /// times real time (same frames, same recording), so it can be watched.
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr)]
+        live: Option<std::net::SocketAddr>,
+        /// Write the verdicts of the scenario's [expect] table as JUnit XML (one test case per
+        /// expectation) to this file, for CI. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Record a live bus (a real rig, or vcan0) to MCAP until Ctrl-C or SIGTERM, then finalize.
     Record {
@@ -57,13 +79,18 @@ enum Cmd {
         /// Output file.
         #[arg(long)]
         out: PathBuf,
-        /// The rig's DBC, attached to the recording (default: the bundled tank.dbc). Decoded
-        /// channels are written for the messages of the bundled tank.dbc.
+        /// Rig profile of the bus (its DBC: every message gets a decoded channel, attached
+        /// with the profile to the file). Default: the bundled rigs/tank.toml (tank.dbc).
         #[arg(long)]
-        dbc: Option<PathBuf>,
+        rig: Option<PathBuf>,
         /// Stop after this many seconds.
-        #[arg(long)]
+        #[arg(long, value_parser = tankbench_can::shell::parse_duration_s)]
         duration_s: Option<f64>,
+        #[arg(long, value_name = "ADDR", num_args = 0..=1, require_equals = true,
+              default_missing_value = "127.0.0.1:8765",
+              value_parser = tankbench_can::live::parse_live_addr,
+              help = tankbench_can::live::LIVE_HELP)]
+        live: Option<std::net::SocketAddr>,
     },
     /// Identify the leak-free rig (discharge coefficients, pump model with its AIC table and
     /// poles, Q, R) with a standard error for each, from a leak-free scenario (run lockstep) or
@@ -80,9 +107,12 @@ enum Cmd {
         /// Output calibration file.
         #[arg(long)]
         out: PathBuf,
-        /// For a recording without a scenario in its metadata: the scenario describing the rig.
+        /// For a recording without a scenario in its metadata: the scenario that was run.
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// Rig profile (default: the scenario's, or the one a recording carries).
+        #[arg(long)]
+        rig: Option<PathBuf>,
     },
     /// Run the diagnosis offline over a recording (MCAP, or a candump -L log with --candump),
     /// with the same code as the live diag node. For a lockstep session it reproduces the
@@ -99,9 +129,16 @@ enum Cmd {
         /// Scenario describing the run (default: the one recorded in the MCAP metadata).
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// Rig profile of the recording's bus (default: the one the recording carries).
+        #[arg(long)]
+        rig: Option<PathBuf>,
         /// Write the replay's summary.json here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write the verdicts of the scenario's [expect] table, checked on the replay, as
+        /// JUnit XML to this file. A failed expectation exits with code 3.
+        #[arg(long, value_name = "FILE")]
+        junit: Option<PathBuf>,
     },
     /// Export a recording to another format: candump -L (for canplayer, cantools, python-can).
     Export {
@@ -118,21 +155,22 @@ enum Cmd {
         iface: Option<String>,
     },
     /// Monte-Carlo sweep: leak sizes x the four controllers x seeds, leak-free runs and the
-    /// other fault kinds, in parallel on all cores. Writes OUT/campaign.md and OUT/campaign.csv:
-    /// per stage and controller, detection rate, delay, false alarms per hour, leak-size
-    /// error, degree and isolation accuracy.
+    /// other fault kinds, in parallel on all cores. Writes OUT/campaign.md, OUT/campaign.csv,
+    /// OUT/runs.jsonl and OUT/campaign.html: per stage and controller, detection rate, delay,
+    /// false alarms per hour, leak-size error, degree and isolation accuracy.
     Campaign {
         /// Output directory.
         #[arg(long, default_value = "out/campaign")]
         out: PathBuf,
-        /// Seeds per (controller, leak size) cell.
-        #[arg(long, default_value_t = 3)]
+        /// Seeds per (controller, leak size) cell, at most 1000.
+        #[arg(long, default_value_t = 3,
+              value_parser = clap::value_parser!(u64).range(0..=tankbench::campaign::MAX_SEEDS))]
         seeds: u64,
-        /// Leak-free simulated hours per controller.
-        #[arg(long, default_value_t = 10.0)]
+        /// Leak-free simulated hours per controller, in [0, 10000].
+        #[arg(long, default_value_t = 10.0, value_parser = parse_leak_free_hours)]
         leak_free_hours: f64,
-        /// Worker threads (0 = all cores).
-        #[arg(long, default_value_t = 0)]
+        /// Worker threads (0 = all cores), at most 256.
+        #[arg(long, default_value_t = 0, value_parser = parse_threads)]
         threads: usize,
         /// Calibration file (default: the bundled one).
         #[arg(long)]
@@ -149,23 +187,107 @@ enum Cmd {
         /// With --rigs: the seed the rigs are drawn from (the same seed, the same rigs).
         #[arg(long, default_value_t = tankbench::rig_campaign::RIG_CAMPAIGN_SEED)]
         rig_seed: u64,
+        /// Continue an interrupted campaign in --out (same options): the runs already in
+        /// its runs.jsonl are kept, only the others run.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Write a self-contained HTML report (opens offline): for a session (a directory with
+    /// session.mcap, or a .mcap file) the levels, pump and inflow, Kalman residual with its
+    /// LRT, CUSUM, RLS and EKF estimates and a timeline of the stage flags on one time axis,
+    /// beside the detection table, control figures and verdicts of summary.json (computed
+    /// from the frames when there is none); for a campaign directory, campaign.html.
+    Report {
+        /// Session directory, recording (.mcap) or campaign directory.
+        input: PathBuf,
+        /// Output file (default: DIR/report.html, FILE.html beside a recording, or
+        /// DIR/campaign.html).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// For a session: show this summary.json (e.g. from `bench replay --out`) beside the
+        /// figures instead of the session directory's.
+        #[arg(long)]
+        summary: Option<PathBuf>,
+    },
+    /// Check, print or decode with a DBC file, like cantools: `bench dbc check|dump|decode`.
+    Dbc {
+        #[command(subcommand)]
+        cmd: tankbench::dbc_tool::DbcCmd,
     },
     /// Measure the lockstep loop on simulated hours at a 100 ms sample period: with full
-    /// recording, without recording, and the plant + controller alone; and peak memory.
+    /// recording, without recording, and the plant + controller alone; `bench report` of the
+    /// recorded session; and peak memory.
     Perf {
-        /// Simulated hours per run.
-        #[arg(long, default_value_t = 1.0)]
+        /// Simulated hours per run, in (0, 720].
+        #[arg(long, default_value_t = 1.0, value_parser = parse_perf_hours)]
         hours: f64,
-        /// Runs per case (the best is reported).
-        #[arg(long, default_value_t = 3)]
+        /// Runs per case (the best is reported), 1 to 100.
+        #[arg(long, default_value_t = 3, value_parser = parse_repeat)]
         repeat: usize,
         /// Run only this case in this process (used internally for clean peak-RSS figures).
-        #[arg(long)]
+        #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(tankbench::perf::CASES))]
         case: Option<String>,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// Compare `bench run` of the simulated hours, process start to summary, with this
+        /// Python peer bench (../shared/peer/peer_bench.py), in turn, on this machine.
+        #[arg(long)]
+        peer: Option<PathBuf>,
+        /// With --peer: the interpreter that has python-can, cantools, mcap and numpy.
+        #[arg(long, default_value = "python3")]
+        python: PathBuf,
+        /// With --peer: pairs of runs (medians of the pairwise ratios are reported).
+        #[arg(long, default_value_t = 5)]
+        pairs: usize,
+        /// With --peer: also time this scenario on the tankbench side (e.g. a rig's own bus).
+        #[arg(long)]
+        peer_scenario: Option<PathBuf>,
     },
+}
+
+/// A finite number in `[lo, hi]` (`open_lo`: `lo` excluded), for clap.
+fn parse_f64_in(s: &str, lo: f64, hi: f64, open_lo: bool) -> Result<f64, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    let above = if open_lo { v > lo } else { v >= lo };
+    if v.is_finite() && above && v <= hi {
+        Ok(v)
+    } else {
+        Err(format!(
+            "must be in {}{lo}, {hi}], got {s}",
+            if open_lo { "(" } else { "[" }
+        ))
+    }
+}
+
+fn parse_leak_free_hours(s: &str) -> Result<f64, String> {
+    parse_f64_in(s, 0.0, tankbench::campaign::MAX_LEAK_FREE_HOURS, false)
+}
+
+fn parse_perf_hours(s: &str) -> Result<f64, String> {
+    parse_f64_in(s, 0.0, 720.0, true)
+}
+
+/// An integer in `[lo, hi]`, for clap.
+fn parse_usize_in(s: &str, lo: usize, hi: usize) -> Result<usize, String> {
+    let v: usize = s
+        .parse()
+        .map_err(|e| format!("{s:?} is not a whole number: {e}"))?;
+    if (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("must be in [{lo}, {hi}], got {s}"))
+    }
+}
+
+fn parse_threads(s: &str) -> Result<usize, String> {
+    parse_usize_in(s, 0, tankbench::campaign::MAX_THREADS)
+}
+
+fn parse_repeat(s: &str) -> Result<usize, String> {
+    parse_usize_in(s, 1, 100)
 }
 
 fn main() -> ExitCode {
@@ -182,9 +304,17 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             let input = e.chain().any(|c| {
                 c.is::<InputError>()
-                    || c.is::<tankbench::scenario::ScenarioError>()
+                    || c.is::<tankbench_rig::InputError>()
                     || c.is::<diag_node::diagnosis::CalibrationError>()
                     || c.is::<diag_node::config::ConfigError>()
+                    || c.downcast_ref::<tankbench::report::ReportError>()
+                        .is_some_and(|r| r.is_input())
+                    || c.downcast_ref::<tankbench::dbc_tool::DbcToolError>()
+                        .is_some_and(|e| e.is_input())
+                    || c.downcast_ref::<tankbench::recording::RecordError>()
+                        .is_some_and(|r| r.is_input())
+                    || c.downcast_ref::<tankbench::candump::CandumpError>()
+                        .is_some_and(|r| r.is_input())
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
@@ -195,7 +325,7 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
     println!(
         "{}: {} s simulated ({}), {} frames recorded, {} detections, {} false alarms; state {}, isolated {}, leak {:.5} cm^2 -> {}",
         s.scenario,
-        s.duration_s,
+        s.reached_s,
         s.mode,
         s.frames.values().map(|c| c.recorded).sum::<u64>(),
         s.detections.len(),
@@ -207,46 +337,105 @@ fn print_summary(s: &tankbench::score::Summary, out: &std::path::Path) {
     );
 }
 
+/// `bench run` lockstep; with `live`, served live and paced at `speed` times real time
+/// ([`tankbench::watch`]).
+fn run_lockstep(
+    setup: &Setup,
+    out: &std::path::Path,
+    live: Option<std::net::SocketAddr>,
+    speed: f64,
+    interrupt: Interrupt,
+) -> anyhow::Result<tankbench::score::Summary> {
+    let Some(addr) = live else {
+        return session::run_lockstep_session_with(setup, out, Some(interrupt), None);
+    };
+    let start_ns = setup.scenario.start_utc_ns;
+    let mut watch =
+        tankbench::watch::Watch::start(setup.rig(), Some(addr), "lockstep", &setup.scenario.name)?;
+    watch.pacer = Some(tankbench::watch::Pacer::new(speed, start_ns));
+    let mut tap = |t_ns: u64, f: &tankbench_dbc::CanFrame| {
+        watch.on_frame(t_ns, t_ns.saturating_sub(start_ns), f)
+    };
+    session::run_lockstep_session_with(setup, out, Some(interrupt), Some(&mut tap))
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Run {
             scenario,
             out,
             calibration,
+            rig,
             iface,
             speed,
+            junit,
+            live,
         } => {
-            let ls = Scenario::load(&scenario).map_err(InputError::from)?;
+            let started = std::time::Instant::now();
+            for file in tankbench::session::SESSION_FILES {
+                refuse_overwrite(
+                    &out.join(file),
+                    "--out",
+                    &[
+                        ("scenario", Some(&scenario)),
+                        ("--calibration", calibration.as_deref()),
+                        ("--rig", rig.as_deref()),
+                    ],
+                )?;
+            }
+            let setup = Setup::load(&scenario, &Overrides { rig, calibration })
+                .map_err(InputError::from)?;
+            for w in &setup.warnings {
+                eprintln!("warning: {}: {w}", scenario.display());
+            }
             let summary = match iface {
                 None => {
-                    let cal = session::load_calibration(calibration.as_deref(), Some(&ls))?;
-                    session::run_lockstep_session(
-                        &ls,
-                        LockstepOptions {
-                            out_dir: &out,
-                            calibration: cal,
-                            progress: true,
-                        },
-                    )
-                    .with_context(|| format!("running {}", scenario.display()))?
+                    let interrupt =
+                        Interrupt::install().context("installing the signal handlers")?;
+                    let summary = run_lockstep(&setup, &out, live, speed, interrupt.clone())
+                        .with_context(|| format!("running {}", scenario.display()))?;
+                    if summary.interrupted {
+                        print_summary(&summary, &out);
+                        eprintln!(
+                            "interrupted by {} at {:.1} of {} simulated s: {} and {} are finalized and say so (\"interrupted\": true)",
+                            interrupt.name(),
+                            summary.reached_s,
+                            summary.duration_s,
+                            out.join("session.mcap").display(),
+                            out.join("summary.json").display()
+                        );
+                        return Ok(ExitCode::from(interrupt.exit_code()));
+                    }
+                    summary
                 }
                 Some(iface) => {
-                    // Check the calibration here so a bad file is a clear input error.
-                    session::load_calibration(calibration.as_deref(), Some(&ls))?;
-                    tankbench::live::run_socketcan(&ls, &iface, speed, &out, calibration.as_deref())
+                    let _dir = OutputDir::claim(&out, "--out")?;
+                    tankbench::live::run_socketcan(&setup, &iface, speed, &out, live)
                         .with_context(|| format!("running {} on {iface}", scenario.display()))?
                 }
             };
             print_summary(&summary, &out);
-            Ok(ExitCode::SUCCESS)
+            if let Some(path) = &junit {
+                let command = format!("bench run {}", scenario.display());
+                tankbench::verdict::write_junit(path, &summary, &command, started.elapsed())?;
+            }
+            Ok(tankbench::verdict::print(
+                &summary.scenario,
+                &summary.verdicts,
+            ))
         }
         Cmd::Record {
             iface,
             out,
-            dbc,
+            rig,
             duration_s,
+            live,
         } => {
-            let stats = tankbench::live::record(&iface, &out, dbc.as_deref(), duration_s)?;
+            let rig = match rig {
+                Some(p) => RigProfile::load(&p).map_err(InputError::from)?,
+                None => RigProfile::bundled(),
+            };
+            let stats = tankbench::live::record(&iface, &out, &rig, duration_s, live)?;
             println!(
                 "{}: {} frames recorded ({} undecodable)",
                 out.display(),
@@ -259,8 +448,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             input,
             out,
             scenario,
+            rig,
         } => {
-            let r = tankbench::calibrate::calibrate_from_path(&input, scenario.as_deref())?;
+            refuse_overwrite(
+                &out,
+                "--out",
+                &[
+                    ("input", Some(&input)),
+                    ("--scenario", scenario.as_deref()),
+                    ("--rig", rig.as_deref()),
+                ],
+            )?;
+            let o = RecordedOverrides {
+                scenario,
+                rig,
+                calibration: None,
+            };
+            let r = tankbench::calibrate::calibrate_from_path(&input, &o)?;
             let text = format!(
                 "# tankbench calibration, written by `bench calibrate {}`.\n# {} samples.\n{}",
                 input.display(),
@@ -279,14 +483,36 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             candump,
             calibration,
             scenario,
+            rig,
             out,
-        } => tankbench::replay::run_replay(&tankbench::replay::ReplayOptions {
-            input,
-            candump,
-            calibration,
-            scenario,
-            out,
-        }),
+            junit,
+        } => {
+            if let Some(o) = &out {
+                refuse_overwrite(
+                    &tankbench::replay::summary_path_of(o),
+                    "--out",
+                    &[
+                        ("input", Some(&input)),
+                        ("--calibration", calibration.as_deref()),
+                        ("--scenario", scenario.as_deref()),
+                        ("--rig", rig.as_deref()),
+                    ],
+                )?;
+            }
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            tankbench::replay::run_replay_with(
+                &tankbench::replay::ReplayOptions {
+                    input,
+                    candump,
+                    calibration,
+                    scenario,
+                    rig,
+                    out,
+                    junit,
+                },
+                Some(&interrupt),
+            )
+        }
         Cmd::Export {
             input,
             candump,
@@ -298,7 +524,30 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     InputError::Other("bench export: choose a format (--candump)".into()).into(),
                 );
             }
-            let n = tankbench::candump::export_candump(&input, out.as_deref(), iface.as_deref())?;
+            if let Some(o) = &out {
+                refuse_overwrite(o, "--out", &[("input", Some(&input))])?;
+            }
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            let n = tankbench::candump::export_candump_with(
+                &input,
+                out.as_deref(),
+                iface.as_deref(),
+                Some(&interrupt),
+            )?;
+            if interrupt.is_set() {
+                match &out {
+                    Some(o) => eprintln!(
+                        "interrupted by {} after {n} frames: {} not written",
+                        interrupt.name(),
+                        o.display()
+                    ),
+                    None => eprintln!(
+                        "interrupted by {}: stdout holds the first {n} frames",
+                        interrupt.name()
+                    ),
+                }
+                return Ok(ExitCode::from(interrupt.exit_code()));
+            }
             if out.is_some() {
                 eprintln!("{n} frames exported");
             }
@@ -331,27 +580,150 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             leak_free_hours,
             threads,
             calibration,
+            resume,
             rigs: None,
             ..
         } => {
-            let table = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
+            let r = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
                 out_dir: out,
                 seeds,
                 leak_free_hours,
                 threads,
                 calibration,
+                resume,
+                interrupt: Some(interrupt),
+            });
+            match r {
+                Ok(table) => {
+                    println!("{table}");
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => match e.downcast_ref::<tankbench::campaign::CampaignInterrupted>() {
+                    Some(i) => {
+                        eprintln!("{i}");
+                        Ok(ExitCode::from(i.exit_code))
+                    }
+                    None => Err(e),
+                },
+            }
+        }
+        Cmd::Report {
+            input,
+            out,
+            summary,
+        } => {
+            if let Some(o) = &out {
+                // A directory's report reads the files in it.
+                let in_dir = |f: &str| input.is_dir().then(|| input.join(f));
+                let (mcap, sum, runs, csv) = (
+                    in_dir("session.mcap"),
+                    in_dir("summary.json"),
+                    in_dir("runs.jsonl"),
+                    in_dir("campaign.csv"),
+                );
+                refuse_overwrite(
+                    o,
+                    "--out",
+                    &[
+                        ("input", Some(&input)),
+                        ("input", mcap.as_deref()),
+                        ("input", sum.as_deref()),
+                        ("input", runs.as_deref()),
+                        ("input", csv.as_deref()),
+                        ("--summary", summary.as_deref()),
+                    ],
+                )?;
+            }
+            let w = tankbench::report::write_report(&tankbench::report::ReportOptions {
+                input,
+                out,
+                summary,
             })?;
-            println!("{table}");
+            if let Some(t) = &w.truncated {
+                eprintln!("warning: {t}; the report shows the frames before the cut");
+            }
+            println!(
+                "{}: {} report, {} {}, {} bytes",
+                w.path.display(),
+                w.kind,
+                w.items,
+                if w.kind == "campaign" {
+                    "runs"
+                } else {
+                    "frames"
+                },
+                w.bytes
+            );
             Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Dbc { cmd } => {
+            let stdout = std::io::stdout();
+            let mut lock = stdout.lock();
+            match tankbench::dbc_tool::run(&cmd, &mut lock) {
+                Ok(()) => Ok(ExitCode::SUCCESS),
+                // `bench dbc decode ... | head`: the reader went away, not an error of ours.
+                Err(tankbench::dbc_tool::DbcToolError::Output(e))
+                    if e.kind() == std::io::ErrorKind::BrokenPipe =>
+                {
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => Err(e.into()),
+            }
         }
         Cmd::Perf {
             hours,
             repeat,
             case,
             json,
+            peer,
+            python,
+            pairs,
+            peer_scenario,
         } => {
             let tmp = std::env::temp_dir().join(format!("tankbench-perf-{}", std::process::id()));
             std::fs::create_dir_all(&tmp)?;
+            if let Some(peer) = peer {
+                let rows = tankbench::perf::vs_peer(
+                    &tankbench::perf::PeerOptions {
+                        peer,
+                        python,
+                        pairs,
+                        hours,
+                        extra_scenario: peer_scenario,
+                    },
+                    &tmp,
+                );
+                let _ = std::fs::remove_dir_all(&tmp);
+                let rows = rows?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&rows)?);
+                } else {
+                    println!(
+                        "| scenario | tankbench wall / CPU (median) | peer wall / CPU (median) | wall ratio | CPU ratio | B/frame |"
+                    );
+                    println!("|---|---|---|---|---|---|");
+                    for r in &rows {
+                        let med = |v: &[tankbench::perf::ProcessRun], f: fn(&tankbench::perf::ProcessRun) -> f64| {
+                            let mut x: Vec<f64> = v.iter().map(f).collect();
+                            x.sort_by(|a, b| a.total_cmp(b));
+                            x[x.len() / 2]
+                        };
+                        println!(
+                            "| {} | {:.3} s / {:.3} s | {:.2} s / {:.2} s | {:.0}x | {:.0}x | {:.1} |",
+                            r.scenario,
+                            med(&r.tankbench, |p| p.wall_s),
+                            med(&r.tankbench, |p| p.cpu_s),
+                            med(&r.peer, |p| p.wall_s),
+                            med(&r.peer, |p| p.cpu_s),
+                            r.wall_ratio_median,
+                            r.cpu_ratio_median,
+                            r.bytes_per_frame
+                        );
+                    }
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
             let results = match case {
                 Some(c) => vec![tankbench::perf::run_case(&c, hours, repeat, &tmp)?],
                 None => {

@@ -3,7 +3,7 @@
 //! Each rig is drawn from the documented ranges ([`RIG_RANGES`]), then treated as a user would
 //! treat a new rig:
 //! 1. a leak-free on/off run of the rig with its own seed is calibrated by the same code as
-//!    `bench calibrate` ([`crate::calibrate::calibrate_scenario`]); nothing the campaign knows
+//!    `bench calibrate` ([`crate::calibrate::calibrate_setup`]); nothing the campaign knows
 //!    about the rig reaches the diagnosis except through that calibration (the declared
 //!    geometry of the scenario's `[plant]` table, the period and setpoint, as for a real rig);
 //!    a refusal is recorded with its reason and the rig gets no further runs;
@@ -45,10 +45,12 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::campaign::{csv_field, fmt_rate, median, mix64, pct_of, percentile, write_atomic};
-use crate::lockstep::Lockstep;
-use crate::scenario::{DiagnosisSettings, NodeSettings, Scenario};
 use crate::score::Summary;
-use crate::session::{self, InputError, RecordAndScore};
+use crate::session::{self, InputError};
+use tankbench_rig::RigProfile;
+use tankbench_rig::scenario::{NodeSettings, Scenario};
+use tankbench_rig::setup::Setup;
+use tankbench_rig::source::SourceFile;
 
 /// The documented ranges rigs are drawn from (uniform unless noted).
 pub struct RigRanges {
@@ -354,45 +356,42 @@ fn scenario_for(
     duration_s: f64,
     controller: ControllerConfig,
     faults: Vec<FaultSpec>,
-) -> Result<Scenario, InputError> {
-    let s = Scenario {
-        name: name.into(),
-        duration_s,
-        seed,
-        plant: spec.plant.clone(),
-        sensors: spec.sensors.clone(),
-        controller,
-        emulator: EmulatorConfig::default(),
-        node: NodeSettings {
-            interlock_cm: 0.95 * spec.plant.height1_cm,
-            ..NodeSettings::default()
-        },
-        diagnosis: DiagnosisSettings::default(),
-        faults,
+) -> Result<(Scenario, SourceFile), InputError> {
+    let rig = RigProfile::bundled();
+    let mut s = Scenario::on_rig(name, duration_s, controller, &rig);
+    s.seed = seed;
+    s.plant = spec.plant.clone();
+    s.sensors = spec.sensors.clone();
+    s.emulator = EmulatorConfig::default();
+    s.node = NodeSettings {
+        interlock_cm: 0.95 * spec.plant.height1_cm,
+        ..NodeSettings::default()
     };
+    s.faults = faults;
     // Through TOML and back: exactly what `bench run` would do with that file.
-    let text = toml::to_string(&s)
-        .map_err(|e| InputError::Other(format!("{name}: serialising the scenario: {e}")))?;
-    Ok(Scenario::parse(&text, Path::new(&format!("{name}.toml")))?)
+    let text = s.to_toml(None).map_err(InputError::Other)?;
+    let source = SourceFile {
+        path: PathBuf::from(format!("{name}.toml")),
+        text,
+    };
+    let (s, _) = Scenario::on_loaded_rig(&source, rig)?;
+    Ok((s, source))
 }
 
 fn run_scored(s: &Scenario, cal: &Calibration) -> anyhow::Result<Summary> {
-    let mut ls =
-        Lockstep::new(s, cal.clone()).with_context(|| format!("building run {}", s.name))?;
-    let mut scorer = session::scorer_for(s, "lockstep");
-    ls.run(&mut RecordAndScore {
-        recorder: None,
-        scorer: &mut scorer,
-    })
-    .with_context(|| format!("running {}", s.name))?;
-    Ok(scorer.finish(s.duration_s))
+    let setup = Setup::from_parts(s.clone(), RigProfile::bundled(), cal.clone())
+        .map_err(InputError::from)
+        .with_context(|| format!("building run {}", s.name))?;
+    let out = session::run_session(&setup, &session::SessionOptions::default())
+        .with_context(|| format!("running {}", s.name))?;
+    Ok(out.summary)
 }
 
 /// Write a scenario file (TOML) into `dir` as `NAME.toml`, with the rig's calibration.
 fn write_scenario(dir: &Path, s: &Scenario, calibration: Option<&str>) -> anyhow::Result<()> {
     let mut s = s.clone();
     s.diagnosis.calibration = calibration.map(PathBuf::from);
-    let text = toml::to_string(&s).context("serialising a rig scenario")?;
+    let text = s.to_toml(None).map_err(anyhow::Error::msg)?;
     write_atomic(&dir.join(format!("{}.toml", s.name)), text.as_bytes())
 }
 
@@ -401,7 +400,7 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
     let leak_free_hours = rig_plan.leak_free_hours;
     let base = format!("rig{:03}", spec.index);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let cal_scenario = scenario_for(
+    let (cal_scenario, cal_source) = scenario_for(
         spec,
         &format!("{base}-calibration"),
         mix64(spec.seed ^ 0xca1),
@@ -410,7 +409,10 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
         vec![],
     )?;
     write_scenario(dir, &cal_scenario, None)?;
-    let cal = match crate::calibrate::calibrate_scenario(&cal_scenario, &cal_scenario.name) {
+    let calibrated = Setup::control_only(cal_scenario.clone(), cal_source, RigProfile::bundled())
+        .map_err(|e| anyhow::Error::from(InputError::from(e)))
+        .and_then(|setup| crate::calibrate::calibrate_setup(&setup, &cal_scenario.name));
+    let cal = match calibrated {
         Ok(r) => {
             write_atomic(
                 &dir.join("calibration.toml"),
@@ -493,7 +495,7 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
             }
         };
         let name = format!("{base}-{}-s{key}", kind.name());
-        let s = scenario_for(spec, &name, seed, duration, ctrl.clone(), faults)?;
+        let (s, _) = scenario_for(spec, &name, seed, duration, ctrl.clone(), faults)?;
         write_scenario(dir, &s, Some("calibration.toml"))?;
         let summary = run_scored(&s, &cal)?;
         Ok(RigRun {

@@ -14,6 +14,7 @@
 //!   the steady-state error at the nominal operating point; PI and PID integrate it away anyway.
 
 use serde::{Deserialize, Serialize};
+use tankbench_dbc::msg::CtrlMode;
 
 /// Which control law closes the loop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -30,14 +31,20 @@ pub enum ControllerKind {
 }
 
 impl ControllerKind {
-    /// The value of the DBC signal `PumpCmd.CtrlMode` (value table: 1 onoff, 2 p, 3 pi, 4 pid).
-    pub fn dbc_code(self) -> u8 {
+    /// This kind in the DBC value table `PumpCmd.CtrlMode` (generated from tank.dbc; its
+    /// "manual" is not a control law).
+    pub fn ctrl_mode(self) -> CtrlMode {
         match self {
-            ControllerKind::Onoff => 1,
-            ControllerKind::P => 2,
-            ControllerKind::Pi => 3,
-            ControllerKind::Pid => 4,
+            ControllerKind::Onoff => CtrlMode::Onoff,
+            ControllerKind::P => CtrlMode::P,
+            ControllerKind::Pi => CtrlMode::Pi,
+            ControllerKind::Pid => CtrlMode::Pid,
         }
+    }
+
+    /// The value of the DBC signal `PumpCmd.CtrlMode`.
+    pub fn dbc_code(self) -> u8 {
+        self.ctrl_mode().raw()
     }
 
     /// All four kinds, in the order of the paper (Figs. 6-9).
@@ -48,29 +55,19 @@ impl ControllerKind {
         ControllerKind::Pid,
     ];
 
-    /// Lower-case name as used in scenario files and on the command line.
+    /// Lower-case name as used in scenario files and on the command line: the DBC label.
     pub fn as_str(self) -> &'static str {
-        match self {
-            ControllerKind::Onoff => "onoff",
-            ControllerKind::P => "p",
-            ControllerKind::Pi => "pi",
-            ControllerKind::Pid => "pid",
-        }
+        self.ctrl_mode().label()
     }
 }
 
 impl std::str::FromStr for ControllerKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "onoff" => Ok(ControllerKind::Onoff),
-            "p" => Ok(ControllerKind::P),
-            "pi" => Ok(ControllerKind::Pi),
-            "pid" => Ok(ControllerKind::Pid),
-            other => Err(format!(
-                "unknown controller kind {other:?}: expected onoff, p, pi or pid"
-            )),
-        }
+        ControllerKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown controller kind {s:?}: expected onoff, p, pi or pid"))
     }
 }
 
@@ -218,17 +215,26 @@ impl ControllerConfig {
             p.setpoint_cm > 0.0,
             "must be > 0",
         )?;
-        check("kp", p.kp, p.kp >= 0.0, "must be >= 0")?;
-        check("ki", p.ki, p.ki >= 0.0, "must be >= 0")?;
-        check("kd", p.kd, p.kd >= 0.0, "must be >= 0")?;
-        check("tf_s", p.tf_s, p.tf_s > 0.0, "must be > 0")?;
-        check("tt_s", p.tt_s, p.tt_s > 0.0, "must be > 0")?;
-        check("bias_pct", p.bias_pct, true, "must be finite")?;
+        // Gains beyond MAX_GAIN turn a 0.01 cm quantisation step into a full-scale command:
+        // no loop on a real rig runs there, and the integrator would overflow to inf.
+        let gain = |v: f64| (0.0..=MAX_GAIN).contains(&v);
+        check("kp", p.kp, gain(p.kp), "must be in [0, 1e4]")?;
+        check("ki", p.ki, gain(p.ki), "must be in [0, 1e4]")?;
+        check("kd", p.kd, gain(p.kd), "must be in [0, 1e4]")?;
+        let time = |v: f64| v > 0.0 && v <= MAX_TIME_S;
+        check("tf_s", p.tf_s, time(p.tf_s), "must be in (0, 1e5] s")?;
+        check("tt_s", p.tt_s, time(p.tt_s), "must be in (0, 1e5] s")?;
+        check(
+            "bias_pct",
+            p.bias_pct,
+            (-100.0..=100.0).contains(&p.bias_pct),
+            "must be in [-100, 100] %",
+        )?;
         check(
             "hysteresis_cm",
             p.hysteresis_cm,
-            p.hysteresis_cm >= 0.0,
-            "must be >= 0",
+            (0.0..=1e4).contains(&p.hysteresis_cm),
+            "must be in [0, 1e4] cm",
         )?;
         check(
             "out_min_pct",
@@ -257,6 +263,11 @@ impl ControllerConfig {
         Ok(p)
     }
 }
+
+/// Largest controller gain accepted (kp %/cm, ki %/(cm s), kd % s/cm).
+pub const MAX_GAIN: f64 = 1e4;
+/// Largest controller time constant accepted (tf_s, tt_s), s.
+pub const MAX_TIME_S: f64 = 1e5;
 
 /// A level controller with its internal state.
 #[derive(Clone, Debug)]

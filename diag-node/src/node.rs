@@ -12,20 +12,34 @@
 //! A sensor that stops arriving raises the sensor-timeout fault: the node commands the pump
 //! off (safe state) and says so on the bus; a stale value is never reused for control or
 //! diagnosis.
+//!
+//! End-to-end protection ([`tankbench_dbc::e2e`]): a sensor message the roles protect is
+//! checked on intake, before any of its values is read; a corrupted or repeated frame is
+//! dropped whole (its sample is missing, as if the frame were lost: the sensor-timeout and
+//! stale-sample paths take it from there), and the counts go out in DiagE2E. The pump command
+//! gets its CRC after every other signal.
 
 use std::collections::BTreeMap;
 
+use tankbench_dbc::e2e::{E2eCounts, E2eReceiver};
 use tankbench_dbc::generic::Database;
-use tankbench_dbc::msg::{DiagCounters, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust};
+use tankbench_dbc::msg::{
+    DiagCounters, DiagE2E, DiagEstimate, DiagHeartbeat, DiagStatus, DiagTrust, NodeState,
+    TruthLeak, TruthState,
+};
+use tankbench_dbc::roles::ResolvedRoles;
 use tankbench_dbc::{CanFrame, Node};
 
-use crate::config::{ConfigError, DiagNodeConfig, ResolvedBindings};
+use crate::config::{ConfigError, DiagNodeConfig};
 use crate::control::{Controller, ControllerParams, Interlock};
 use crate::diagnosis::{Calibration, DiagReport, Diagnosis, NodeContext, Sample};
 
-/// IDs 0x780-0x7FF of the bundled DBC are emulator-only ground truth: the diag node
-/// refuses to bind to them.
-pub const TRUTH_ID_RANGE: std::ops::RangeInclusive<u32> = 0x780..=0x7FF;
+/// The emulator-only ground truth of tank.dbc (IDs 0x780-0x7FF): the diag node refuses to
+/// bind a role to these messages.
+pub const GROUND_TRUTH: [(&str, u32); 2] = [
+    (TruthLeak::NAME, TruthLeak::ID),
+    (TruthState::NAME, TruthState::ID),
+];
 
 /// Counters the node keeps (also published in DiagCounters).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
@@ -40,6 +54,8 @@ pub struct NodeCounters {
     pub stale_samples: u64,
     /// Control steps run.
     pub control_steps: u64,
+    /// E2E checks of the sensor messages, summed (all zero when none is protected).
+    pub sensor_e2e: E2eCounts,
     /// Frames received and sent per CAN ID.
     pub rx_by_id: BTreeMap<u32, u64>,
     pub tx_by_id: BTreeMap<u32, u64>,
@@ -49,10 +65,12 @@ pub struct NodeCounters {
 pub struct DiagNode {
     cfg: DiagNodeConfig,
     db: Database,
-    b: ResolvedBindings,
+    b: ResolvedRoles,
     ctrl: Controller,
     interlock: Interlock,
-    diag: Diagnosis,
+    /// None: control only, no diagnosis ([`DiagNode::control_only`]).
+    diag: Option<Diagnosis>,
+    idle_report: DiagReport,
     period_ns: u64,
     timeout_ns: u64,
     // Sample assembly.
@@ -77,10 +95,12 @@ pub struct DiagNode {
     pump_flags: Option<(bool, bool)>,
     /// (RigCheck, Rig* flags, Fault* flags) of the last DiagTrust sent.
     trust_sent: Option<(u8, u8, u8)>,
+    /// E2E checks of the protected sensor messages.
+    e2e_rx: Vec<E2eReceiver>,
 }
 
 impl DiagNode {
-    /// Build a node from its config, the DBC its bindings refer to, and a calibration.
+    /// Build a node from its config, the bus's DBC its roles refer to, and a calibration.
     /// `start_ns` is the time the node starts (its timers count from there).
     pub fn new(
         cfg: DiagNodeConfig,
@@ -88,25 +108,47 @@ impl DiagNode {
         cal: Calibration,
         start_ns: u64,
     ) -> Result<Self, ConfigError> {
+        DiagNode::build(cfg, db, Some(cal), start_ns)
+    }
+
+    /// A node that closes the loop but runs no diagnosis (a calibration run on a rig that has
+    /// no calibration yet): its status stays `normal`, its estimates zero. A P controller
+    /// without `bias_pct` gets no bias (there is no calibrated operating point).
+    pub fn control_only(
+        cfg: DiagNodeConfig,
+        db: Database,
+        start_ns: u64,
+    ) -> Result<Self, ConfigError> {
+        DiagNode::build(cfg, db, None, start_ns)
+    }
+
+    fn build(
+        cfg: DiagNodeConfig,
+        db: Database,
+        cal: Option<Calibration>,
+        start_ns: u64,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
-        let b = ResolvedBindings::resolve(&db, &cfg.bindings)?;
-        for (role, bound) in [
-            ("h1_cm", Some(&b.h1_cm)),
-            ("h2_cm", b.h2_cm.as_ref()),
-            ("qi_cm3s", b.qi_cm3s.as_ref()),
-        ] {
-            if let Some(bound) = bound
-                && !bound.binding.extended()
-                && TRUTH_ID_RANGE.contains(&bound.binding.id())
-                && cfg.dbc.is_none()
-            {
-                return Err(ConfigError::BindingShape {
+        let b = ResolvedRoles::resolve(&db, &cfg.roles)?;
+        for (role, bound) in b.sensor_roles() {
+            let truth = GROUND_TRUTH.iter().any(|&(name, id)| {
+                bound.binding.message() == name
+                    && bound.binding.id() == id
+                    && !bound.binding.extended()
+            });
+            if truth {
+                return Err(ConfigError::Roles(tankbench_dbc::roles::RoleError::Shape {
                     role,
-                    reason: "IDs 0x780-0x7FF are emulator-only ground truth; the diag node never reads them".into(),
-                });
+                    reason: format!(
+                        "{} is the emulator-only ground truth (IDs 0x780-0x7FF); the diag node never reads it",
+                        bound.binding.message()
+                    ),
+                }));
             }
         }
-        let nominal_u = cal.nominal_u_pct(cfg.controller.setpoint_cm);
+        let nominal_u = cal
+            .as_ref()
+            .map_or(0.0, |c| c.nominal_u_pct(cfg.controller.setpoint_cm));
         let params: ControllerParams = cfg.controller.resolve(nominal_u)?;
         let period_s = cfg.period_ms as f64 / 1000.0;
         let ctx = NodeContext {
@@ -118,16 +160,24 @@ impl DiagNode {
             has_qi: b.qi_cm3s.is_some(),
             setpoint_cm: cfg.controller.setpoint_cm,
         };
-        let diag = Diagnosis::new(&cal, &params, &ctx)
-            .map_err(|e| ConfigError::Calibration(e.to_string()))?;
-        let pump_id = b.pump_cmd_pct.binding.id();
-        let mut pump_template =
-            CanFrame::new(pump_id, &[0u8; 8][..b.pump_cmd_pct.binding.dlc() as usize]);
-        pump_template.extended = b.pump_cmd_pct.binding.extended();
+        let diag = cal
+            .map(|cal| {
+                Diagnosis::new(&cal, &params, &ctx)
+                    .map_err(|e| ConfigError::Calibration(e.to_string()))
+            })
+            .transpose()?;
+        let mut pump_template = b.command_template();
         if let Some(m) = &b.ctrl_mode {
             m.write(params.kind.dbc_code() as f64, &mut pump_template.data);
         }
+        let e2e_rx = [&b.level_e2e, &b.flow_e2e]
+            .into_iter()
+            .flatten()
+            .cloned()
+            .map(E2eReceiver::new)
+            .collect();
         Ok(DiagNode {
+            e2e_rx,
             period_ns: cfg.period_ms as u64 * 1_000_000,
             timeout_ns: cfg.sensor_timeout_ms as u64 * 1_000_000,
             next_status_ns: start_ns,
@@ -137,6 +187,7 @@ impl DiagNode {
             interlock: Interlock::new(cfg.interlock_cm, cfg.interlock_hysteresis_cm),
             ctrl: Controller::new(params),
             diag,
+            idle_report: DiagReport::default(),
             db,
             b,
             cfg,
@@ -163,14 +214,16 @@ impl DiagNode {
         &self.counters
     }
 
-    /// The latest diagnosis report.
+    /// The latest diagnosis report (the idle report of a control-only node).
     pub fn report(&self) -> &DiagReport {
-        self.diag.report()
+        self.diag
+            .as_ref()
+            .map_or(&self.idle_report, Diagnosis::report)
     }
 
-    /// The diagnosis (for offline inspection).
-    pub fn diagnosis(&self) -> &Diagnosis {
-        &self.diag
+    /// The diagnosis (for offline inspection); `None` for a control-only node.
+    pub fn diagnosis(&self) -> Option<&Diagnosis> {
+        self.diag.as_ref()
     }
 
     /// True while the sensor-timeout fault is active.
@@ -206,6 +259,9 @@ impl DiagNode {
         b.pump_cmd_pct.write(u_pct, &mut f.data);
         if let Some(s) = &b.cmd_seq {
             s.write(self.cmd_seq as f64, &mut f.data);
+        }
+        if let Some(p) = &b.cmd_e2e {
+            p.protect(&mut f.data);
         }
         self.cmd_seq = self.cmd_seq.wrapping_add(1);
         f
@@ -268,7 +324,9 @@ impl DiagNode {
             if !complete {
                 self.counters.stale_samples += 1;
             }
-            self.diag.update(&s);
+            if let Some(d) = self.diag.as_mut() {
+                d.update(&s);
+            }
         }
     }
 
@@ -295,7 +353,7 @@ impl DiagNode {
     }
 
     fn status_frame(&mut self) -> CanFrame {
-        let r = self.diag.report();
+        let r = *self.report();
         let s = DiagStatus {
             diag_state: r.state as u8,
             limit_flag: r.flags.limit as u8,
@@ -319,14 +377,14 @@ impl DiagNode {
     }
 
     fn trust_key(&self) -> (u8, u8, u8) {
-        let r = self.diag.report();
+        let r = self.report();
         (r.rig_check as u8, r.rig_reasons, r.faults)
     }
 
     fn trust_frame(&mut self) -> CanFrame {
         use crate::diagnosis::fusion::fault_set;
         use crate::diagnosis::rig_check::reason;
-        let r = self.diag.report();
+        let r = *self.report();
         let bit = |set: u8, b: u8| (set & b != 0) as u8;
         let first_reason = reason::NAMES
             .iter()
@@ -358,7 +416,8 @@ impl DiagNode {
     }
 
     fn slow_frames(&mut self, tx: &mut Vec<CanFrame>) {
-        let r = self.diag.report();
+        let r = *self.report();
+        let p = self.cfg.publish;
         let est = DiagEstimate {
             leak_area_cm2: r.leak_area_cm2,
             leak_flow_cm3s: r.leak_flow_cm3s,
@@ -375,7 +434,12 @@ impl DiagNode {
             stale_samples: sat(c.stale_samples),
         }
         .encode();
-        let state = if self.timed_out { 2 } else { 1 };
+        let state = if self.timed_out {
+            NodeState::SafeState
+        } else {
+            NodeState::Running
+        }
+        .raw();
         let hb = DiagHeartbeat {
             diag_alive: self.alive,
             diag_node_state: state,
@@ -383,8 +447,26 @@ impl DiagNode {
         .encode();
         self.alive = (self.alive + 1) & 0x0F;
         let trust = self.trust_frame();
-        for f in [est, counters, hb, trust] {
-            self.send(f, tx);
+        // The E2E counts wrap at the signals' 16 bits (the bench unwraps them).
+        let e = self.counters.sensor_e2e;
+        let w = |x: u64| (x & 0xFFFF) as u16;
+        let e2e = DiagE2E {
+            e2e_ok_frames: w(e.ok),
+            e2e_lost_frames: w(e.lost),
+            e2e_repeated_frames: w(e.repeated),
+            e2e_crc_errors: w(e.crc_errors),
+        }
+        .encode();
+        for (on, f) in [
+            (p.estimate, est),
+            (p.counters, counters),
+            (p.heartbeat, hb),
+            (p.trust, trust),
+            (p.e2e && !self.e2e_rx.is_empty(), e2e),
+        ] {
+            if on {
+                self.send(f, tx);
+            }
         }
     }
 }
@@ -402,6 +484,17 @@ impl Node for DiagNode {
         if def.dlc != frame.dlc {
             self.counters.bad_dlc_frames += 1;
             return;
+        }
+        if let Some(rx) = self.e2e_rx.iter_mut().find(|rx| rx.matches(frame)) {
+            let verdict = rx.check(frame);
+            let mut sum = E2eCounts::default();
+            for rx in &self.e2e_rx {
+                sum += rx.counts();
+            }
+            self.counters.sensor_e2e = sum;
+            if !verdict.accepted() {
+                return;
+            }
         }
         let mut got_h1 = None;
         if let Some(r) = self.b.h1_cm.read(frame) {
@@ -451,12 +544,13 @@ impl Node for DiagNode {
                 self.qi_silent = true;
             }
         }
-        if self.cfg.publish_status {
-            if now_ns >= self.next_status_ns {
+        let publish = self.cfg.publish;
+        {
+            if publish.status && now_ns >= self.next_status_ns {
                 let f = self.status_frame();
                 self.send(f, tx);
                 // DiagTrust at once on a change (besides its 1 s cycle).
-                if self.trust_sent.is_some_and(|k| k != self.trust_key()) {
+                if publish.trust && self.trust_sent.is_some_and(|k| k != self.trust_key()) {
                     let t = self.trust_frame();
                     self.send(t, tx);
                 }
@@ -465,7 +559,7 @@ impl Node for DiagNode {
                     self.next_status_ns = now_ns + self.cfg.status_period_ms as u64 * 1_000_000;
                 }
             }
-            if now_ns >= self.next_slow_ns {
+            if publish.any_slow() && now_ns >= self.next_slow_ns {
                 self.slow_frames(tx);
                 self.next_slow_ns += self.cfg.slow_period_ms as u64 * 1_000_000;
                 if self.next_slow_ns <= now_ns {
@@ -482,8 +576,11 @@ impl Node for DiagNode {
             self.last_h1_ns.unwrap_or(self.start_ns) + self.timeout_ns
         };
         let mut t = timeout;
-        if self.cfg.publish_status {
-            t = t.min(self.next_status_ns).min(self.next_slow_ns);
+        if self.cfg.publish.status {
+            t = t.min(self.next_status_ns);
+        }
+        if self.cfg.publish.any_slow() {
+            t = t.min(self.next_slow_ns);
         }
         t
     }

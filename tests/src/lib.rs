@@ -1,6 +1,9 @@
 //! Helpers shared by the end-to-end tests: the workspace binaries (built once per test
 //! process, never stale), a temporary directory per test, commands with a timeout, MCAP files
-//! read with the `mcap` crate, frames decoded with `tankbench_dbc`, and the vcan gate.
+//! read with the `mcap` crate, frames decoded with `tankbench_dbc`, and the vcan gate;
+//! [`browser`]: headless Chromium over the DevTools protocol, for the report tests.
+
+pub mod browser;
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -12,6 +15,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use base64::Engine as _;
 use tankbench_dbc::CanFrame;
+
+pub mod python;
+pub use python::{PythonEnv, python};
 
 /// The workspace root (the parent of this crate's manifest directory).
 pub fn workspace_dir() -> PathBuf {
@@ -29,16 +35,6 @@ pub fn ws_path(rel: &str) -> PathBuf {
 /// True inside the vcan environment (`tests/vcan/run` sets `TANKBENCH_VCAN=1`).
 pub fn vcan_enabled() -> bool {
     std::env::var("TANKBENCH_VCAN").is_ok_and(|v| v == "1")
-}
-
-/// Prints the skip notice and returns true when vcan0 is not available; a vcan test starts
-/// with `if skip_without_vcan("name") { return; }`.
-pub fn skip_without_vcan(test: &str) -> bool {
-    if vcan_enabled() {
-        return false;
-    }
-    println!("{test}: skipped: needs vcan0 (TANKBENCH_VCAN=1)");
-    true
 }
 
 /// Directory of the workspace binaries: `TANKBENCH_BIN_DIR`, else `<target>/debug` with
@@ -62,7 +58,7 @@ pub fn bin_dir() -> PathBuf {
 
 static BUILD: OnceLock<Result<(), String>> = OnceLock::new();
 
-/// Builds `bench`, `plant-emulator` and `diag-node` (debug) once per test process, so a test
+/// Builds `bench`, `plant-emulator` and `diag-node` (debug; the nodes are tankbench-can's) once per test process, so a test
 /// never runs stale binaries. Skipped when `TANKBENCH_BIN_DIR` is set or inside the vcan guest
 /// (`TANKBENCH_VCAN=1`: the host built them), where the binaries must already exist.
 fn ensure_built() -> Result<(), String> {
@@ -74,15 +70,7 @@ fn ensure_built() -> Result<(), String> {
             let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
             let out = Command::new(cargo)
                 .current_dir(workspace_dir())
-                .args([
-                    "build",
-                    "-p",
-                    "bench",
-                    "-p",
-                    "plant-emulator",
-                    "-p",
-                    "diag-node",
-                ])
+                .args(["build", "-p", "bench", "-p", "tankbench-can"])
                 .stdin(Stdio::null())
                 .output()
                 .map_err(|e| format!("cannot run cargo build: {e}"))?;
@@ -90,7 +78,7 @@ fn ensure_built() -> Result<(), String> {
                 Ok(())
             } else {
                 Err(format!(
-                    "cargo build -p bench -p plant-emulator -p diag-node failed ({}):\n{}",
+                    "cargo build -p bench -p tankbench-can failed ({}):\n{}",
                     out.status,
                     String::from_utf8_lossy(&out.stderr)
                 ))
@@ -108,7 +96,7 @@ pub fn bin(name: &str) -> PathBuf {
     let p = bin_dir().join(name);
     assert!(
         p.is_file(),
-        "{} does not exist (TANKBENCH_VCAN={}: build on the host with `cargo build -p bench -p plant-emulator -p diag-node`)",
+        "{} does not exist (TANKBENCH_VCAN={}: build on the host with `cargo build -p bench -p tankbench-can`)",
         p.display(),
         std::env::var("TANKBENCH_VCAN").unwrap_or_default()
     );
@@ -442,7 +430,7 @@ pub fn decode_signals(frame: &CanFrame) -> Option<BTreeMap<String, f64>> {
     Some(
         d.values
             .iter()
-            .map(|(n, v)| ((*n).to_string(), *v))
+            .map(|v| (v.name().to_string(), v.value.as_f64()))
             .collect(),
     )
 }
@@ -451,32 +439,6 @@ pub fn decode_signals(frame: &CanFrame) -> Option<BTreeMap<String, f64>> {
 /// resolution keeps (values compared with a relative+absolute tolerance of 1e-9).
 pub fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()))
-}
-
-/// Checks that python3 can import `modules`; the error names the missing ones and how to
-/// install them.
-pub fn python_has(modules: &[&str]) -> Result<(), String> {
-    let mut missing = Vec::new();
-    for m in modules {
-        let ok = Command::new("python3")
-            .args(["-c", &format!("import {m}")])
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .map(|s| s.success())
-            .unwrap_or(false);
-        if !ok {
-            missing.push(*m);
-        }
-    }
-    if missing.is_empty() {
-        Ok(())
-    } else {
-        Err(format!(
-            "python3 lacks the package(s) {missing:?}: pip install mcap cantools python-can (CI installs them)"
-        ))
-    }
 }
 
 /// Sends signal number `sig` to a process this test started (with the `kill` utility: no
@@ -493,4 +455,121 @@ pub fn write_scenario(dir: &TempDir, file: &str, text: &str) -> PathBuf {
     let p = dir.join(file);
     std::fs::write(&p, text).unwrap_or_else(|e| panic!("cannot write {}: {e}", p.display()));
     p
+}
+
+/// A process serving the live view (`--live=127.0.0.1:0`): the `ws://` address it printed on
+/// stderr, its output read by background threads.
+pub struct LiveChild {
+    /// The child (e.g. to signal it).
+    pub child: Child,
+    /// The first `ws://HOST:PORT` it printed.
+    pub url: String,
+    out: std::thread::JoinHandle<Vec<u8>>,
+    err: std::thread::JoinHandle<String>,
+}
+
+/// Starts `cmd` (which serves the live view) and waits up to `timeout` for the `ws://` address
+/// it prints on stderr; kills it and fails with what it printed when none comes.
+pub fn spawn_live(cmd: &mut Command, timeout: Duration) -> anyhow::Result<LiveChild> {
+    use std::io::BufRead;
+    let what = format!("{cmd:?}");
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot start {what}"))?;
+    let mut so = child.stdout.take().context("no stdout pipe")?;
+    let se = child.stderr.take().context("no stderr pipe")?;
+    let out = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        let _ = so.read_to_end(&mut v);
+        v
+    });
+    let (tx, rx) = std::sync::mpsc::channel();
+    let err = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(se).lines().map_while(Result::ok) {
+            if let Some(i) = line.find("ws://") {
+                let url: String = line[i..]
+                    .chars()
+                    .take_while(|c| !c.is_whitespace())
+                    .collect();
+                let _ = tx.send(url);
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        all
+    });
+    match rx.recv_timeout(timeout) {
+        Ok(url) => Ok(LiveChild {
+            child,
+            url,
+            out,
+            err,
+        }),
+        Err(_) => {
+            let _ = child.kill();
+            let _ = child.wait();
+            bail!(
+                "{what} printed no ws:// address within {timeout:?}:\n{}",
+                err.join().unwrap_or_default()
+            )
+        }
+    }
+}
+
+impl LiveChild {
+    /// Waits up to `timeout` for the child to exit (then kills it and fails).
+    pub fn wait(mut self, timeout: Duration) -> anyhow::Result<Output> {
+        let t0 = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().context("waiting for the child")? {
+                break s;
+            }
+            if t0.elapsed() > timeout {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                bail!(
+                    "did not finish within {timeout:?} (killed):\n{}",
+                    self.err.join().unwrap_or_default()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        Ok(Output {
+            status,
+            stdout: String::from_utf8_lossy(&self.out.join().unwrap_or_default()).into_owned(),
+            stderr: self.err.join().unwrap_or_default(),
+            wall: t0.elapsed(),
+        })
+    }
+}
+
+/// Watches the live view at `url` with tests/py/foxglove_client.py (a Foxglove WebSocket
+/// client on the pinned `websockets`) until every advertised channel delivered 3 messages and
+/// every topic of `expect` is advertised; returns its JSON report, panicking (with it) when the
+/// client found an error or timed out.
+pub fn watch_live(url: &str, expect: &[&str], timeout: Duration) -> serde_json::Value {
+    let mut c = python().command();
+    c.arg("tests/py/foxglove_client.py")
+        .arg(url)
+        .args(["--timeout", &timeout.as_secs().to_string()])
+        .args(["--min", "3", "--settle", "2"]);
+    for t in expect {
+        c.args(["--expect-topic", t]);
+    }
+    let o = run_timeout(&mut c, timeout + Duration::from_secs(30));
+    let report: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the Foxglove client's report: {e}\nstdout:\n{}\nstderr:\n{}",
+            o.stdout, o.stderr
+        )
+    });
+    assert!(
+        o.status.success() && report["errors"] == serde_json::json!([]),
+        "the Foxglove client at {url}: {report}\nstderr:\n{}",
+        o.stderr
+    );
+    report
 }

@@ -91,7 +91,15 @@ fn bad_calibration_file_exits_2_naming_it() {
         T,
     );
     assert_input_error(&o, "garbled calibration", &["garbled.toml"]);
-    let unknown = write_scenario(&tmp, "unknown.toml", "flux_capacitor = 1\n");
+    let old = write_scenario(&tmp, "old.toml", "source = \"x\"\n");
+    let o = bench_run(
+        &scenario,
+        &tmp.join("o0"),
+        &["--calibration", &old.display().to_string()],
+        T,
+    );
+    assert_input_error(&o, "calibration of an old format", &["old.toml", "format"]);
+    let unknown = write_scenario(&tmp, "unknown.toml", "format = 2\nflux_capacitor = 1\n");
     let o = bench_run(
         &scenario,
         &tmp.join("o2"),
@@ -111,7 +119,7 @@ fn bad_calibration_file_exits_2_naming_it() {
         T,
     );
     assert_input_error(&o, "missing calibration", &["none.toml"]);
-    for d in ["o1", "o2", "o3"] {
+    for d in ["o0", "o1", "o2", "o3"] {
         assert!(
             !tmp.join(d).join("session.mcap").exists(),
             "{d} got a recording"

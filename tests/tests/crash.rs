@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use tankbench::recording::{RecordError, read_frames_streaming};
 use tankbench_tests::{
-    TempDir, command, python_has, run_timeout, spawn_captured, write_scenario, ws_path,
+    TempDir, command, python, run_timeout, spawn_captured, write_scenario, ws_path,
 };
 
 #[test]
@@ -18,7 +18,9 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
         "name = \"long\"\nduration_s = 14400\nseed = 11\n\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n\n[[fault]]\nkind = \"leak\"\nat_s = 600\narea_cm2 = 0.01\n",
     );
     let out = tmp.join("out");
-    let mcap = out.join("session.mcap");
+    // A run records under a temporary name, renamed to session.mcap when it ends: a killed
+    // run leaves session.mcap.partial.
+    let mcap = out.join("session.mcap.partial");
     let mut c = command("bench");
     c.arg("run").arg(&sc).arg("--out").arg(&out);
     let mut run = spawn_captured(&mut c).expect("start bench run");
@@ -50,6 +52,10 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
     assert!(
         !out.join("summary.json").exists(),
         "a killed run must not leave a summary.json"
+    );
+    assert!(
+        !out.join("session.mcap").exists(),
+        "a killed run must not leave a session.mcap beside nothing"
     );
 
     let mut n = 0u64;
@@ -83,15 +89,18 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
         n > 10_000,
         "only {n} frames read back from {killed_at} bytes"
     );
+    // Times are on the scenario's UTC time base (the default start_utc).
+    let base = tankbench_rig::timebase::DEFAULT_START_UTC_NS;
+    let rel_t = last_t - base;
     assert!(
-        last_t < 14_400_000_000_000,
-        "the run cannot have finished: last frame at {last_t} ns"
+        rel_t < 14_400_000_000_000,
+        "the run cannot have finished: last frame at {rel_t} ns"
     );
-    assert!(last_t > 60_000_000_000, "last frame at {last_t} ns");
+    assert!(rel_t > 60_000_000_000, "last frame at {rel_t} ns");
 
     // The frames are exactly the first n frames of the same run recorded to its end: run the
     // same scenario cut shortly after the last frame read back.
-    let cut_s = (last_t / 1_000_000_000) + 5;
+    let cut_s = (rel_t / 1_000_000_000) + 5;
     let sc2 = write_scenario(
         &tmp,
         "cut.toml",
@@ -122,10 +131,7 @@ fn crashed_recording_reads_back_up_to_the_last_complete_chunk() {
     }
 
     // Python mcap's non-seeking StreamReader reads the same number of /can/raw frames.
-    if let Err(e) = python_has(&["mcap"]) {
-        panic!("{e}");
-    }
-    let mut py = std::process::Command::new("python3");
+    let mut py = python().command();
     py.arg(ws_path("tests/py/check_recording.py"))
         .arg("stream")
         .arg(&mcap);

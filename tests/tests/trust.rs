@@ -4,53 +4,48 @@
 //! sample spacing than declared), the rig check (another period, another rig, more noise),
 //! two faults at once, and a small random-rig campaign calibrated as a user would.
 
-use std::path::Path;
-
 use diag_node::diagnosis::Calibration;
-use tankbench::calibrate::{RigDeclaration, SampleSource, identify};
-use tankbench::lockstep::{FrameSink, Lockstep, Sender};
-use tankbench::scenario::Scenario;
+use tankbench::calibrate::{RigDeclaration, SampleSource, calibrate_setup, identify};
 use tankbench::score::Summary;
-use tankbench::session::{RecordAndScore, scorer_for};
-use tankbench_dbc::{CanFrame, TimedFrame};
+use tankbench::session::{SessionOptions, run_session, run_session_with};
+use tankbench_dbc::TimedFrame;
+use tankbench_rig::{RigProfile, Scenario, Setup, SourceFile};
 
-fn parse(toml: &str) -> Scenario {
-    Scenario::parse(toml, Path::new("<test>")).expect("valid scenario")
+fn parse(toml: &str) -> (Scenario, SourceFile, RigProfile) {
+    let src = SourceFile {
+        path: "<test>".into(),
+        text: toml.to_string(),
+    };
+    let (s, rig) = Scenario::from_source(&src, None).expect("valid scenario");
+    (s, src, rig)
 }
 
-fn run(s: &Scenario, cal: Calibration) -> Summary {
-    let mut ls = Lockstep::new(s, cal).expect("lockstep");
-    let mut scorer = scorer_for(s, "lockstep");
-    ls.run(&mut RecordAndScore {
-        recorder: None,
-        scorer: &mut scorer,
-    })
-    .expect("run");
-    scorer.finish(s.duration_s)
+fn setup(toml: &str, cal: Calibration) -> Setup {
+    let (s, _, rig) = parse(toml);
+    Setup::from_parts(s, rig, cal).expect("setup")
 }
 
-struct Collect(Vec<TimedFrame>);
-
-impl FrameSink for Collect {
-    type Error = std::convert::Infallible;
-    fn on_frame(&mut self, t_ns: u64, frame: &CanFrame, _: Sender) -> Result<(), Self::Error> {
-        self.0.push(TimedFrame {
-            t_ns,
-            frame: *frame,
-        });
-        Ok(())
-    }
+fn run(toml: &str, cal: Calibration) -> Summary {
+    run_session(&setup(toml, cal), &SessionOptions::default())
+        .expect("run")
+        .summary
 }
 
 /// The frames of a run, as a recording of it would hold them.
-fn frames(s: &Scenario) -> Vec<TimedFrame> {
-    let mut ls = Lockstep::new(s, Calibration::bundled()).expect("lockstep");
-    let mut c = Collect(Vec::new());
-    match ls.run(&mut c) {
-        Ok(()) => {}
-        Err(e) => match e {},
-    }
-    c.0
+fn frames(toml: &str) -> Vec<TimedFrame> {
+    let mut out = Vec::new();
+    run_session_with(
+        &setup(toml, Calibration::bundled()),
+        &SessionOptions::default(),
+        &mut |t_ns, frame| {
+            out.push(TimedFrame {
+                t_ns,
+                frame: *frame,
+            })
+        },
+    )
+    .expect("run");
+    out
 }
 
 /// The default rig's calibration run (on/off, 1800 s) with `extra` appended.
@@ -74,7 +69,8 @@ const LEAK_STATES: [&str; 2] = ["leak_detected", "leak_isolated_sized"];
 fn a_leak_or_a_flow_offset_in_the_calibration_data_is_refused_whatever_the_metadata_say() {
     // The rig is declared leak-free (the scenario without its fault); the data hold a 3 % leak
     // (1.3 cm^3/s), then a +1.5 cm^3/s flow-sensor offset.
-    let declared = RigDeclaration::from_scenario(&parse(&calibration_run("")));
+    let declared = RigDeclaration::from_scenario(&parse(&calibration_run("")).0);
+    let roles = RigProfile::bundled().resolved;
     for (fault, what) in [
         ("kind = \"leak\"\nat_s = 300\narea_cm2 = 0.0055", "leak"),
         (
@@ -82,9 +78,8 @@ fn a_leak_or_a_flow_offset_in_the_calibration_data_is_refused_whatever_the_metad
             "flow offset",
         ),
     ] {
-        let s = parse(&calibration_run(&format!("[[fault]]\n{fault}\n")));
-        let f = frames(&s);
-        let e = identify(&SampleSource::Frames(&f), "cal.mcap", &declared)
+        let f = frames(&calibration_run(&format!("[[fault]]\n{fault}\n")));
+        let e = identify(&SampleSource::Frames(&f, &roles), "cal.mcap", &declared)
             .err()
             .unwrap_or_else(|| panic!("a calibration run with a {what} was accepted"));
         let msg = format!("{e:#}");
@@ -98,8 +93,8 @@ fn a_leak_or_a_flow_offset_in_the_calibration_data_is_refused_whatever_the_metad
         );
     }
     // The same run without the fault is accepted, and says what it ruled out.
-    let f = frames(&parse(&calibration_run("")));
-    let ok = identify(&SampleSource::Frames(&f), "cal.mcap", &declared).expect("leak-free");
+    let f = frames(&calibration_run(""));
+    let ok = identify(&SampleSource::Frames(&f, &roles), "cal.mcap", &declared).expect("leak-free");
     assert!(
         ok.calibration
             .verdict
@@ -114,10 +109,11 @@ fn a_leak_or_a_flow_offset_in_the_calibration_data_is_refused_whatever_the_metad
 #[test]
 fn a_run_that_does_not_excite_the_pump_or_has_another_spacing_is_refused_with_what_to_do() {
     // A PI loop at a steady setpoint: the pump barely moves.
-    let pi = parse(
+    let (pi, src, rig) = parse(
         "name = \"pi\"\nduration_s = 1800\nseed = 5\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n",
     );
-    let e = tankbench::calibrate::calibrate_scenario(&pi, "pi.toml")
+    let pi = Setup::control_only(pi, src, rig).expect("setup");
+    let e = calibrate_setup(&pi, "pi.toml")
         .err()
         .expect("a PI run is refused");
     let msg = format!("{e:#}");
@@ -126,13 +122,13 @@ fn a_run_that_does_not_excite_the_pump_or_has_another_spacing_is_refused_with_wh
         "{msg}"
     );
     // A recording whose samples are 100 ms apart declared at 50 ms.
-    let s = parse(&calibration_run(""));
-    let f = frames(&s);
-    let mut declared = RigDeclaration::from_scenario(&s);
+    let f = frames(&calibration_run(""));
+    let mut declared = RigDeclaration::from_scenario(&parse(&calibration_run("")).0);
     declared.period_s = 0.05;
+    let roles = RigProfile::bundled().resolved;
     let msg = format!(
         "{:#}",
-        identify(&SampleSource::Frames(&f), "x.mcap", &declared)
+        identify(&SampleSource::Frames(&f, &roles), "x.mcap", &declared)
             .err()
             .expect("refused")
     );
@@ -143,33 +139,23 @@ fn a_run_that_does_not_excite_the_pump_or_has_another_spacing_is_refused_with_wh
 }
 
 #[test]
-fn a_calibration_of_another_period_is_refused_by_the_node_and_said_on_the_bus() {
+fn a_calibration_of_another_period_is_refused_before_the_run_naming_both_periods() {
     // The rig samples at 50 ms; the bundled calibration was identified at 100 ms.
-    let s = parse(
+    let (s, _, rig) = parse(
         "name = \"p50\"\nduration_s = 600\nseed = 3\n[sensors]\nperiod_ms = 50\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[[fault]]\nkind = \"leak\"\nat_s = 400\narea_cm2 = 0.02\n",
     );
-    let sum = run(&s, Calibration::bundled());
-    assert_eq!(sum.rig_check.state, "refused", "{:?}", sum.rig_check);
-    assert!(
-        sum.rig_check
-            .reasons
-            .contains(&"period_mismatch".to_string())
-    );
-    assert_eq!(sum.estimate.state, "rig_mismatch");
-    // The model stages do not run on a calibration of another period: no leak state at all.
-    assert!(
-        !sum.detections
-            .iter()
-            .any(|d| LEAK_STATES.contains(&d.stage.as_str())),
-        "{:?}",
-        sum.detections
-    );
+    let e = Setup::from_parts(s, rig, Calibration::bundled())
+        .err()
+        .expect("a calibration of another period is refused");
+    let msg = e.to_string();
+    assert!(msg.contains("period"), "{msg}");
+    assert!(msg.contains("50") && msg.contains("100"), "{msg}");
 }
 
 #[test]
 fn another_rig_with_the_bundled_calibration_is_a_model_mismatch_not_a_leak_alarm() {
     // Larger tanks and other valves than the bundled calibration knows.
-    let s = parse(
+    let s = String::from(
         "name = \"other\"\nduration_s = 1800\nseed = 9\n[plant]\narea1_cm2 = 180\narea2_cm2 = 140\nc_db_cm2 = 0.35\nc_do_cm2 = 0.2\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n",
     );
     let sum = run(&s, Calibration::bundled());
@@ -193,9 +179,9 @@ fn another_rig_with_the_bundled_calibration_is_a_model_mismatch_not_a_leak_alarm
 #[test]
 fn three_times_the_calibrated_level_noise_is_flagged_and_raises_no_alarm() {
     for kind in ["onoff", "pi"] {
-        let s = parse(&format!(
+        let s = format!(
             "name = \"noisy\"\nduration_s = 1800\nseed = 12\n[sensors]\nlevel_noise_cm = 0.15\n[controller]\nkind = \"{kind}\"\nsetpoint_cm = 30\n"
-        ));
+        );
         let sum = run(&s, Calibration::bundled());
         assert!(
             sum.rig_check.reasons.contains(&"level_noise".to_string()),
@@ -217,9 +203,9 @@ fn three_times_the_calibrated_level_noise_is_flagged_and_raises_no_alarm() {
 
 /// A two-fault run of the default rig under PI: the first fault at 400 s, the second at 700 s.
 fn two_faults(first: &str, second: &str) -> Summary {
-    let s = parse(&format!(
+    let s = format!(
         "name = \"two\"\nduration_s = 1300\nseed = 41\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[[fault]]\n{first}\nat_s = 400\n[[fault]]\n{second}\nat_s = 700\n"
-    ));
+    );
     run(&s, Calibration::bundled())
 }
 

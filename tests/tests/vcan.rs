@@ -1,6 +1,7 @@
 //! End-to-end tests on a real SocketCAN bus (vcan0), with the nodes as separate processes and
-//! the can-utils / python-can tools beside them. Each test returns early with "skipped: needs
-//! vcan0 (TANKBENCH_VCAN=1)" unless `TANKBENCH_VCAN=1` (set by `tests/vcan/run` in the guest).
+//! the can-utils / python-can tools beside them. Without the `vcan` feature every test is
+//! ignored (`cargo test` lists it as ignored, never as passed); `tests/vcan/run-tests` builds them
+//! with `--features vcan` and runs them where vcan0 exists (a qemu guest on these machines).
 //!
 //! The tests share vcan0, so they run one at a time (a process-wide lock). The pace is
 //! `TANKBENCH_VCAN_SPEED` times real time (default 5; the guest is TCG-emulated and at 10 the
@@ -15,8 +16,8 @@ use tankbench::recording::read_session;
 use tankbench_dbc::CanFrame;
 use tankbench_dbc::msg::{DiagStatus, PlantHeartbeat, PumpCmd, TruthState};
 use tankbench_tests::{
-    Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap, read_summary,
-    signal, skip_without_vcan, spawn_captured, write_scenario, ws_path,
+    LiveChild, Running, TempDir, bench_run, command, decode_signals, raw_frames, read_mcap,
+    read_summary, signal, spawn_captured, spawn_live, watch_live, write_scenario, ws_path,
 };
 
 const IFACE: &str = "vcan0";
@@ -143,10 +144,11 @@ fn run_on_vcan(scenario: &Path, out: &Path, duration_s: f64) -> tankbench_tests:
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_each_controller_holds_the_setpoint() {
-    if skip_without_vcan("vcan_each_controller_holds_the_setpoint") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-ctrl");
     let mut failures = Vec::new();
@@ -194,10 +196,11 @@ fn vcan_each_controller_holds_the_setpoint() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_leak_injected_mid_run_is_detected_and_sized() {
-    if skip_without_vcan("vcan_leak_injected_mid_run_is_detected_and_sized") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-leak");
     let sc = write_scenario(
@@ -251,10 +254,11 @@ fn raw_id_data(frames: &[(u64, CanFrame)]) -> Vec<(u32, Vec<u8>)> {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_candump_sees_the_same_frames_as_the_recording() {
-    if skip_without_vcan("vcan_candump_sees_the_same_frames_as_the_recording") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-candump");
     let dump_path = tmp.join("candump.log");
@@ -349,10 +353,11 @@ fn vcan_candump_sees_the_same_frames_as_the_recording() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_garbage_frames_are_counted_and_the_loop_holds() {
-    if skip_without_vcan("vcan_garbage_frames_are_counted_and_the_loop_holds") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-garbage");
     let sc = write_scenario(&tmp, "pi.toml", &scenario_text("garbage", "pi", 150, ""));
@@ -429,13 +434,11 @@ fn vcan_garbage_frames_are_counted_and_the_loop_holds() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench() {
-    if skip_without_vcan("vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench") {
-        return;
-    }
-    if let Err(e) = tankbench_tests::python_has(&["can", "cantools"]) {
-        panic!("{e}");
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-python");
     let rec_path = tmp.join("rec.mcap");
@@ -444,7 +447,7 @@ fn vcan_python_can_drives_the_plant_and_cantools_decodes_like_tankbench() {
     let ready = tmp.join("ready");
     let log = tmp.join("python-log.json");
     let py_speed = 2.0;
-    let mut py = Command::new("python3");
+    let mut py = tankbench_tests::python().command();
     py.arg(ws_path("tests/py/vcan_plant.py"))
         .arg(IFACE)
         .arg(py_speed.to_string())
@@ -545,10 +548,11 @@ fn recording_frames(path: &Path) -> Vec<(u64, CanFrame)> {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_killed_emulator_makes_the_diag_node_report_silence_and_stop_the_pump() {
-    if skip_without_vcan("vcan_killed_emulator_makes_the_diag_node_report_silence") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-kill-plant");
     let rec_path = tmp.join("rec.mcap");
@@ -602,10 +606,11 @@ fn vcan_killed_emulator_makes_the_diag_node_report_silence_and_stop_the_pump() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_killed_diag_node_trips_the_emulator_watchdog_into_safe_state() {
-    if skip_without_vcan("vcan_killed_diag_node_trips_the_emulator_watchdog") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-kill-diag");
     let rec_path = tmp.join("rec.mcap");
@@ -672,10 +677,11 @@ fn vcan_killed_diag_node_trips_the_emulator_watchdog_into_safe_state() {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
 fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
-    if skip_without_vcan("vcan_sigint_bench_record_leaves_a_complete_mcap") {
-        return;
-    }
     let _bus = bus_lock();
     let tmp = TempDir::new("vcan-record");
     let rec_path = tmp.join("rec.mcap");
@@ -703,4 +709,256 @@ fn vcan_sigint_bench_record_leaves_a_complete_mcap() {
     );
     let meta = s.metadata_record("tankbench").expect("tankbench metadata");
     assert_eq!(meta.get("interface").map(String::as_str), Some(IFACE));
+}
+
+/// The lab rig's scenario, shortened, with its paths made absolute (it is copied to a temp dir).
+fn lab_rig_scenario(tmp: &TempDir, duration_s: u32, leak_at_s: u32) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(ws_path("rigs/lab-rig/pi-leak.toml"))
+        .expect("rigs/lab-rig/pi-leak.toml")
+        .replace("duration_s = 1800", &format!("duration_s = {duration_s}"))
+        .replace("at_s = 900", &format!("at_s = {leak_at_s}"))
+        .replace(
+            "rig = \"lab-rig.toml\"",
+            &format!("rig = {:?}", ws_path("rigs/lab-rig/lab-rig.toml")),
+        )
+        .replace(
+            "calibration = \"lab-rig.cal.toml\"",
+            &format!(
+                "calibration = {:?}",
+                ws_path("rigs/lab-rig/lab-rig.cal.toml")
+            ),
+        );
+    write_scenario(tmp, "lab-rig.toml", &text)
+}
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_a_rig_with_its_own_dbc_runs_as_processes_on_its_own_bus() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-lab-rig");
+    let sc = lab_rig_scenario(&tmp, 300, 200);
+    let out = tmp.join("out");
+    run_on_vcan(&sc, &out, 300.0);
+    let s = read_summary(&out);
+    assert_eq!(s["rig"], "lab-rig");
+    let frames = &s["frames"];
+    for name in ["TankLevels", "PumpFlow", "PumpDrive", "DiagStatus"] {
+        assert!(
+            frames[name]["recorded"].as_u64().is_some_and(|n| n > 100),
+            "{name}: {}",
+            frames[name]
+        );
+    }
+    assert!(
+        frames.get("PlantLevels").is_none() && frames.get("PumpCmd").is_none(),
+        "tank.dbc sensor/command frames on the lab rig's bus: {frames}"
+    );
+    assert_eq!(s["control"]["setpoint_reached"], true, "{}", s["control"]);
+    // The recording decodes the rig's own messages.
+    let mcap = read_mcap(&out.join("session.mcap")).expect("recording");
+    assert!(
+        mcap.stats_per_topic.contains_key("/can/TankLevels"),
+        "{:?}",
+        mcap.stats_per_topic
+    );
+}
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_python_can_peer_in_place_of_the_emulator_is_controlled_on_the_rigs_bus() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-rig-peer");
+    let rec_path = tmp.join("rec.mcap");
+    // The recorder speaks the rig's bus too: decoded channels for the rig's messages.
+    let before = receivers(IFACE);
+    let mut c = command("bench");
+    c.args(["record", "--iface", IFACE, "--rig"])
+        .arg(ws_path("rigs/lab-rig/lab-rig.toml"))
+        .arg("--out")
+        .arg(&rec_path);
+    let rec = spawn_captured(&mut c).expect("start bench record --rig");
+    wait_for_receiver(IFACE, before, "bench record");
+    let ready = tmp.join("ready");
+    let log = tmp.join("rig-peer.json");
+    let py_speed = 2.0;
+    let mut py = tankbench_tests::python().command();
+    py.arg(ws_path("tests/py/vcan_rig_plant.py"))
+        .arg(IFACE)
+        .arg(py_speed.to_string())
+        .arg(ws_path("rigs/lab-rig/lab-rig.dbc"))
+        .arg(&ready)
+        .arg(&log);
+    let py = spawn_captured(&mut py).expect("tests/py/vcan_rig_plant.py");
+    let t0 = Instant::now();
+    while !ready.exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "vcan_rig_plant.py not ready after 120 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = receivers(IFACE);
+    let mut c = command("diag-node");
+    c.args(["--iface", IFACE, "--speed", &py_speed.to_string()])
+        .arg("--rig")
+        .arg(ws_path("rigs/lab-rig/lab-rig.toml"))
+        .arg("--calibration")
+        .arg(ws_path("rigs/lab-rig/lab-rig.cal.toml"))
+        .args(["--controller", "pi", "--setpoint-cm", "35"]);
+    let diag = spawn_captured(&mut c).expect("start diag-node --rig");
+    wait_for_receiver(IFACE, before, "diag-node");
+    let o = py
+        .wait(wall(150.0) * 2 + Duration::from_secs(120))
+        .expect("vcan_rig_plant.py ends");
+    stop(diag);
+    stop_record(rec);
+    o.assert_success("vcan_rig_plant.py (the diag node's PI loop on the rig's bus)");
+    let mcap = read_mcap(&rec_path).expect("recording");
+    for topic in ["/can/TankLevels", "/can/PumpFlow", "/can/PumpDrive"] {
+        assert!(
+            mcap.stats_per_topic.get(topic).is_some_and(|n| *n > 100),
+            "{topic}: {:?}",
+            mcap.stats_per_topic
+        );
+    }
+    let names: Vec<&str> = mcap.attachments.iter().map(|a| a.0.as_str()).collect();
+    assert!(names.contains(&"lab-rig.dbc"), "{names:?}");
+}
+
+/// Starts `cmd`, which opens vcan0 and serves the live view (`--live=127.0.0.1:0`), and waits
+/// until it listens on the bus.
+fn start_live(cmd: &mut Command, what: &str) -> LiveChild {
+    let before = receivers(IFACE);
+    let c = spawn_live(cmd, Duration::from_secs(60)).unwrap_or_else(|e| panic!("{what}: {e:#}"));
+    wait_for_receiver(IFACE, before, what);
+    c
+}
+
+/// Every message a plant emulator and a diag node put on the bundled bus, and `/can/raw`.
+const BUS_TOPICS: [&str; 12] = [
+    "/can/raw",
+    "/can/PlantLevels",
+    "/can/PlantInflow",
+    "/can/PumpCmd",
+    "/can/DiagStatus",
+    "/can/DiagEstimate",
+    "/can/DiagCounters",
+    "/can/DiagTrust",
+    "/can/PlantHeartbeat",
+    "/can/DiagHeartbeat",
+    "/can/TruthLeak",
+    "/can/TruthState",
+];
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0: run tests/vcan/run-tests"
+)]
+fn vcan_live_view_of_bench_run_bench_record_and_both_nodes_and_the_verdicts_of_an_iface_run() {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-live");
+    let speed_s = speed().to_string();
+    // bench run --iface, served live, with expectations a PI loop meets (the limits of
+    // vcan_each_controller_holds_the_setpoint) checked at the end and written as JUnit.
+    let text = format!(
+        "{}\n[expect]\nno_false_alarm = true\nsetpoint_reached_within_s = 120\nmax_error_after_settling_cm = 1.0\n",
+        scenario_text("live", "pi", 150, "")
+    );
+    let sc = write_scenario(&tmp, "live.toml", &text);
+    let out = tmp.join("run");
+    let junit = tmp.join("run.xml");
+    let mut c = command("bench");
+    c.arg("run")
+        .arg(&sc)
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--iface",
+            IFACE,
+            "--speed",
+            &speed_s,
+            "--live=127.0.0.1:0",
+            "--junit",
+        ])
+        .arg(&junit);
+    let run = spawn_live(&mut c, Duration::from_secs(60)).expect("bench run --iface --live");
+    let report = watch_live(&run.url, &BUS_TOPICS, Duration::from_secs(120));
+    println!(
+        "bench run --live: {} channels",
+        report["channels"].as_object().map_or(0, |m| m.len())
+    );
+    let o = run
+        .wait(wall(150.0) * 3 + Duration::from_secs(60))
+        .expect("bench run --iface ends");
+    o.assert_success("bench run --iface --live, every expectation met");
+    let s = read_summary(&out);
+    let verdicts = s["verdicts"].as_array().expect("verdicts");
+    assert_eq!(verdicts.len(), 3, "{}", s["verdicts"]);
+    assert!(
+        verdicts.iter().all(|v| v["passed"] == true),
+        "{}",
+        s["verdicts"]
+    );
+    let xml = std::fs::read_to_string(&junit).expect("the JUnit file");
+    assert!(
+        xml.contains("tests=\"3\"") && xml.contains("failures=\"0\""),
+        "{xml}"
+    );
+
+    // The two nodes and bench record, each serving its own view of the bus.
+    let mut plant = command("plant-emulator");
+    plant.args(["--iface", IFACE, "--speed", &speed_s, "--live=127.0.0.1:0"]);
+    let plant = start_live(&mut plant, "plant-emulator --live");
+    let mut diag = command("diag-node");
+    diag.args(["--iface", IFACE, "--speed", &speed_s, "--live=127.0.0.1:0"])
+        .args(["--controller", "pi", "--setpoint-cm", "30"]);
+    let diag = start_live(&mut diag, "diag-node --live");
+    let mcap = tmp.join("record.mcap");
+    let mut rec = command("bench");
+    rec.args(["record", "--iface", IFACE, "--live=127.0.0.1:0", "--out"])
+        .arg(&mcap);
+    let rec = start_live(&mut rec, "bench record --live");
+    // What each sends and what it receives from the others.
+    watch_live(
+        &plant.url,
+        &[
+            "/can/raw",
+            "/can/PlantLevels",
+            "/can/TruthState",
+            "/can/PumpCmd",
+            "/can/DiagStatus",
+        ],
+        Duration::from_secs(60),
+    );
+    watch_live(
+        &diag.url,
+        &[
+            "/can/raw",
+            "/can/DiagStatus",
+            "/can/PumpCmd",
+            "/can/PlantLevels",
+            "/can/PlantInflow",
+        ],
+        Duration::from_secs(60),
+    );
+    watch_live(&rec.url, &BUS_TOPICS, Duration::from_secs(60));
+    signal(&rec.child, SIGINT);
+    rec.wait(Duration::from_secs(60))
+        .expect("bench record exits after SIGINT")
+        .assert_success("bench record --live (SIGINT)");
+    for n in [diag, plant] {
+        signal(&n.child, SIGTERM);
+        let _ = n.wait(Duration::from_secs(10));
+    }
+    assert!(
+        read_mcap(&mcap).is_ok(),
+        "bench record --live left a complete MCAP"
+    );
 }

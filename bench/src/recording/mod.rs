@@ -3,13 +3,14 @@
 //! Every frame that crosses the bus is recorded in order, `log_time = publish_time = t_ns`:
 //! - `/can/raw` (schema `tankbench.CanFrame`, `jsonschema`; messages `json`): id, extended,
 //!   rtr, error, dlc, data (base64), interface. Every frame, decodable or not.
-//! - `/can/<MessageName>` (schema `tankbench.<MessageName>` from
-//!   [`tankbench_dbc::msg::json_schema`]; messages `json`): the decoded physical values.
-//!   Registered lazily, the first time the message decodes; a frame with an unknown ID, a
-//!   wrong DLC, an RTR or an error frame goes to `/can/raw` only and is counted.
-//! - attachment `tank.dbc` (`text/x-dbc`), metadata `tankbench` (version, mode, interface)
-//!   then the caller's metadata records (e.g. `scenario` with name, toml, ...), all written
-//!   at the start of the data section, so even a crashed file carries them.
+//! - `/can/<MessageName>` (schema `tankbench.<MessageName>`, JSON Schema from the DBC;
+//!   messages `json`): the decoded physical values of every message of the bus's DBC (the
+//!   bundled tank.dbc, or a rig's own through the generic decoder), value-table labels beside
+//!   the numbers. Registered lazily, the first time the message decodes; a frame with an
+//!   unknown ID, a wrong DLC, an RTR or an error frame goes to `/can/raw` only and is counted.
+//! - the bus's DBC files as attachments (`text/x-dbc`), metadata `tankbench` (version, mode,
+//!   interface) then the caller's metadata records (e.g. `scenario` with name, toml, ...), all
+//!   written at the start of the data section, so even a crashed file carries them.
 //!
 //! Chunks are zstd-compressed and written (with their message indexes) as soon as they reach
 //! [`RecorderOptions::chunk_size`] uncompressed bytes, then the file is flushed to the OS:
@@ -21,7 +22,6 @@
 //! the figures, are in that module and in `bench/examples/mcap_recording_cost.rs`.
 
 pub mod mcap_writer;
-pub mod raw_json;
 pub mod reader;
 
 use std::collections::BTreeMap;
@@ -30,7 +30,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use tankbench_dbc::CanFrame;
-use tankbench_dbc::msg::{self, DecodeError};
+use tankbench_dbc::channels::{self, write_decoded_json};
+use tankbench_dbc::generic::{Database, DecodeError};
 
 use mcap_writer::{McapWriteError, McapWriter};
 
@@ -38,8 +39,8 @@ pub use reader::{
     Attachment, FrameStream, SessionReader, SessionStatistics, read_frames_streaming, read_session,
 };
 
-/// Topic of the channel that carries every frame.
-pub const RAW_TOPIC: &str = "/can/raw";
+/// The channels' encoding, shared with the live server ([`tankbench_dbc::channels`]).
+pub use tankbench_dbc::channels::{RAW_TOPIC, raw_json};
 /// Media type of the DBC attachment.
 pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 /// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
@@ -79,6 +80,12 @@ pub enum RecordError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// A directory, FIFO or device given as a recording.
+    #[error("{path} is not a regular file (a directory, FIFO or device cannot be a recording)")]
+    NotAFile {
+        /// The path at fault.
+        path: PathBuf,
+    },
     /// Not an MCAP file (bad magic).
     #[error("{path} is not an MCAP file (bad magic)")]
     NotMcap {
@@ -110,6 +117,29 @@ pub enum RecordError {
     },
 }
 
+impl RecordError {
+    /// True when the recording given is at fault (exit code 2): not a regular file, not
+    /// MCAP, cut, corrupt, or a path that does not exist or cannot be read; false for a
+    /// failure of this machine (writing, or an I/O error while reading).
+    pub fn is_input(&self) -> bool {
+        match self {
+            RecordError::NotAFile { .. }
+            | RecordError::NotMcap { .. }
+            | RecordError::Truncated { .. }
+            | RecordError::Corrupt { .. } => true,
+            RecordError::Read { source, .. } => matches!(
+                source.kind(),
+                std::io::ErrorKind::NotFound
+                    | std::io::ErrorKind::PermissionDenied
+                    | std::io::ErrorKind::IsADirectory
+                    | std::io::ErrorKind::InvalidInput
+                    | std::io::ErrorKind::InvalidData
+            ),
+            RecordError::Create { .. } | RecordError::Write { .. } => false,
+        }
+    }
+}
+
 /// How the session was run (metadata record `tankbench`, key `mode`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RecordingMode {
@@ -136,10 +166,10 @@ pub struct RecorderOptions {
     pub mode: RecordingMode,
     /// CAN interface name (`vcan0`, or e.g. `lockstep`), in every raw message and metadata.
     pub interface: String,
-    /// Attachment name of the DBC, e.g. `tank.dbc`.
-    pub dbc_name: String,
-    /// The DBC text, attached verbatim.
-    pub dbc_text: String,
+    /// The bus's messages: every frame of one of them is decoded on its own channel.
+    pub bus: Database,
+    /// DBC files attached verbatim: (file name, text).
+    pub attachments: Vec<(String, String)>,
     /// Extra metadata records, written in this order after `tankbench` (e.g. `scenario`
     /// with keys name, toml, ...).
     pub metadata: Vec<(String, BTreeMap<String, String>)>,
@@ -153,14 +183,27 @@ pub struct RecorderOptions {
 }
 
 impl RecorderOptions {
-    /// Options for `tank.dbc` (the bundled text), default chunk size and zstd level, no extra
-    /// metadata.
-    pub fn new(mode: RecordingMode, interface: &str) -> Self {
+    /// Options for a rig's bus: decoded channels for every message of the bus (the rig's DBC
+    /// and the tank.dbc messages on it), the rig's DBC attached (and tank.dbc when some of its
+    /// messages are on a rig's own bus).
+    pub fn for_rig(rig: &tankbench_rig::RigProfile, mode: RecordingMode, interface: &str) -> Self {
+        let mut o = RecorderOptions::new(mode, interface, rig.bus.clone());
+        o.attachments = vec![(rig.dbc_name.clone(), rig.dbc_text.clone())];
+        if !rig.is_bundled_bus() && rig.bus.messages().len() > rig.rig_dbc.messages().len() {
+            o.attachments
+                .push(("tank.dbc".to_string(), tankbench_dbc::TANK_DBC.to_string()));
+        }
+        o
+    }
+
+    /// Options for the bus `bus` (nothing attached), default chunk size and zstd level, no
+    /// extra metadata. [`crate::session::recorder_options`] fills in a rig's attachments.
+    pub fn new(mode: RecordingMode, interface: &str, bus: Database) -> Self {
         RecorderOptions {
             mode,
             interface: interface.to_owned(),
-            dbc_name: "tank.dbc".to_owned(),
-            dbc_text: tankbench_dbc::TANK_DBC.to_owned(),
+            bus,
+            attachments: Vec::new(),
             metadata: Vec::new(),
             chunk_size: DEFAULT_CHUNK_SIZE,
             zstd_level: DEFAULT_ZSTD_LEVEL,
@@ -173,7 +216,7 @@ impl RecorderOptions {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct MessageCount {
     /// DBC message name (the channel is `/can/<name>`).
-    pub name: &'static str,
+    pub name: String,
     /// Frames decoded and recorded on that channel.
     pub count: u64,
 }
@@ -222,6 +265,7 @@ impl RecordStats {
 /// Records a session to an MCAP file, frame by frame.
 pub struct SessionRecorder {
     path: PathBuf,
+    bus: Database,
     writer: McapWriter<BufWriter<File>>,
     raw_channel: u16,
     /// `,"interface":"..."}` of every raw message.
@@ -267,15 +311,11 @@ impl SessionRecorder {
         let raw_channel = writer
             .add_channel(schema, RAW_TOPIC, "json", &BTreeMap::new())
             .map_err(werr)?;
-        writer
-            .attach(
-                &opts.dbc_name,
-                DBC_MEDIA_TYPE,
-                0,
-                0,
-                opts.dbc_text.as_bytes(),
-            )
-            .map_err(werr)?;
+        for (name, text) in &opts.attachments {
+            writer
+                .attach(name, DBC_MEDIA_TYPE, 0, 0, text.as_bytes())
+                .map_err(werr)?;
+        }
         let mut tb = BTreeMap::new();
         tb.insert("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned());
         tb.insert("mode".to_owned(), opts.mode.as_str().to_owned());
@@ -286,6 +326,7 @@ impl SessionRecorder {
         }
         Ok(SessionRecorder {
             path: path.to_owned(),
+            bus: opts.bus,
             writer,
             raw_channel,
             raw_suffix: raw_json::interface_suffix(&opts.interface),
@@ -303,7 +344,7 @@ impl SessionRecorder {
     }
 
     /// Record one frame that crossed the bus at `t_ns`: always on `/can/raw`, and decoded on
-    /// `/can/<MessageName>` when it is a valid tank.dbc data frame.
+    /// `/can/<MessageName>` when it is a valid data frame of the bus's DBC.
     #[inline]
     pub fn record(&mut self, t_ns: u64, frame: &CanFrame) -> Result<(), RecordError> {
         let suffix = &self.raw_suffix;
@@ -325,10 +366,10 @@ impl SessionRecorder {
         let outcome = match slot {
             Some(slot) => {
                 let channel = self.slot_channels[usize::from(slot)];
-                match self
-                    .writer
-                    .write_message_with(channel, t_ns, t_ns, |buf| msg::write_json(frame, buf))
-                {
+                let bus = &self.bus;
+                match self.writer.write_message_with(channel, t_ns, t_ns, |buf| {
+                    write_decoded_json(bus, frame, buf)
+                }) {
                     Ok(Ok(_)) => Ok(slot),
                     Ok(Err(e)) => Err(e),
                     Err(source) => {
@@ -344,9 +385,9 @@ impl SessionRecorder {
         match outcome {
             Ok(slot) => self.stats.per_message[usize::from(slot)].count += 1,
             Err(DecodeError::UnknownId { .. }) => self.stats.unknown_id += 1,
-            Err(DecodeError::WrongDlc { .. }) => self.stats.bad_dlc += 1,
             Err(DecodeError::Rtr { .. }) => self.stats.rtr += 1,
             Err(DecodeError::ErrorFrame { .. }) => self.stats.error_frames += 1,
+            Err(_) => self.stats.bad_dlc += 1,
         }
         Ok(())
     }
@@ -376,27 +417,20 @@ impl SessionRecorder {
         frame: &CanFrame,
     ) -> Result<Result<u16, DecodeError>, RecordError> {
         self.scratch.clear();
-        let name = match msg::write_json(frame, &mut self.scratch) {
-            Ok(name) => name,
+        let (name, schema_json) = match write_decoded_json(&self.bus, frame, &mut self.scratch) {
+            Ok(m) => (m.name.clone(), channels::decoded_schema(m)),
             Err(e) => return Ok(Err(e)),
         };
-        let Some(meta) = msg::meta_by_id(frame.id, frame.extended) else {
-            return Ok(Err(DecodeError::UnknownId {
-                id: frame.id,
-                extended: frame.extended,
-            }));
-        };
         let registered = (|| -> Result<u16, McapWriteError> {
-            let schema_json = msg::json_schema(meta);
             let schema = self.writer.add_schema(
-                &format!("tankbench.{name}"),
-                "jsonschema",
+                &channels::decoded_schema_name(&name),
+                channels::SCHEMA_ENCODING,
                 schema_json.as_bytes(),
             )?;
             let channel = self.writer.add_channel(
                 schema,
-                &format!("/can/{name}"),
-                "json",
+                &channels::decoded_topic(&name),
+                channels::MESSAGE_ENCODING,
                 &BTreeMap::new(),
             )?;
             self.writer

@@ -1,11 +1,11 @@
-//! The `/can/raw` JSON message: written by hand (itoa + a table base64) into a reused buffer,
-//! parsed back with serde_json.
+//! The `/can/raw` JSON message: written by hand (itoa, the base64 crate into a stack buffer)
+//! into a reused buffer, parsed back with serde_json.
 //!
 //! Shape (keys in this order, no whitespace):
 //! `{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}`
 
+use crate::CanFrame;
 use base64::Engine as _;
-use tankbench_dbc::CanFrame;
 
 /// Schema name of the `/can/raw` channel.
 pub const RAW_SCHEMA_NAME: &str = "tankbench.CanFrame";
@@ -13,41 +13,15 @@ pub const RAW_SCHEMA_NAME: &str = "tankbench.CanFrame";
 /// JSON Schema (draft 2020-12) of the `/can/raw` message.
 pub const RAW_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tankbench.CanFrame","description":"One classic CAN frame as it crossed the bus.","type":"object","properties":{"id":{"type":"integer","minimum":0,"maximum":536870911,"description":"Identifier without flag bits (11-bit, or 29-bit when extended); for an error frame, the error class bits."},"extended":{"type":"boolean","description":"29-bit identifier."},"rtr":{"type":"boolean","description":"Remote transmission request."},"error":{"type":"boolean","description":"Error frame (CAN_ERR_FLAG)."},"dlc":{"type":"integer","minimum":0,"maximum":8,"description":"Data length code."},"data":{"type":"string","contentEncoding":"base64","description":"The dlc payload bytes, base64 (standard alphabet, padded)."},"interface":{"type":"string","description":"CAN interface the frame was seen on."}},"required":["id","extended","rtr","error","dlc","data","interface"]}"#;
 
-const B64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-
-/// Append the standard, padded base64 of `bytes` (at most 8 bytes: one CAN payload).
+/// Append the standard, padded base64 of `bytes` (at most 8 bytes: one CAN payload) through
+/// the base64 crate, into a stack buffer (no allocation per frame).
 #[inline]
 pub fn push_base64(out: &mut Vec<u8>, bytes: &[u8]) {
     let mut tmp = [0u8; 12];
-    let mut n = 0;
-    let mut chunks = bytes.chunks_exact(3);
-    for c in &mut chunks {
-        let v = (u32::from(c[0]) << 16) | (u32::from(c[1]) << 8) | u32::from(c[2]);
-        tmp[n] = B64[(v >> 18) as usize & 63];
-        tmp[n + 1] = B64[(v >> 12) as usize & 63];
-        tmp[n + 2] = B64[(v >> 6) as usize & 63];
-        tmp[n + 3] = B64[v as usize & 63];
-        n += 4;
-    }
-    match *chunks.remainder() {
-        [a] => {
-            let v = u32::from(a) << 16;
-            tmp[n] = B64[(v >> 18) as usize & 63];
-            tmp[n + 1] = B64[(v >> 12) as usize & 63];
-            tmp[n + 2] = b'=';
-            tmp[n + 3] = b'=';
-            n += 4;
-        }
-        [a, b] => {
-            let v = (u32::from(a) << 16) | (u32::from(b) << 8);
-            tmp[n] = B64[(v >> 18) as usize & 63];
-            tmp[n + 1] = B64[(v >> 12) as usize & 63];
-            tmp[n + 2] = B64[(v >> 6) as usize & 63];
-            tmp[n + 3] = b'=';
-            n += 4;
-        }
-        _ => {}
-    }
+    // 8 bytes encode to 12 characters: the buffer always suffices.
+    let n = base64::engine::general_purpose::STANDARD
+        .encode_slice(&bytes[..bytes.len().min(8)], &mut tmp)
+        .unwrap_or(0);
     out.extend_from_slice(&tmp[..n]);
 }
 
@@ -110,6 +84,20 @@ pub enum RawJsonError {
     /// `data` is not base64.
     #[error("field `data` is not standard base64: {0}")]
     Base64(#[from] base64::DecodeSliceError),
+    /// The identifier does not fit its format: over 0x7FF for a standard frame, over
+    /// 0x1FFFFFFF for an extended or error frame. Refused, never masked into another ID.
+    #[error(
+        "field `id` = {id} (0x{id:X}) does not fit a{} identifier (at most 0x{max:X})",
+        if *extended { "n extended" } else { " standard" }
+    )]
+    Id {
+        /// The id field.
+        id: u32,
+        /// The extended field.
+        extended: bool,
+        /// The largest identifier of that format.
+        max: u32,
+    },
     /// `dlc` over 8, or `data` not `dlc` bytes long.
     #[error("field `dlc` = {dlc} but field `data` holds {len} bytes (classic CAN, 8 at most)")]
     Dlc {
@@ -123,6 +111,18 @@ pub enum RawJsonError {
 /// Parse one `/can/raw` message back into a frame.
 pub fn parse_raw_json(bytes: &[u8]) -> Result<CanFrame, RawJsonError> {
     let raw: RawFrameJson<'_> = serde_json::from_slice(bytes)?;
+    let max = if raw.extended || raw.error {
+        0x1FFF_FFFF
+    } else {
+        0x7FF
+    };
+    if raw.id > max {
+        return Err(RawJsonError::Id {
+            id: raw.id,
+            extended: raw.extended,
+            max,
+        });
+    }
     let mut data = [0u8; 8];
     if raw.data.len() > 12 {
         return Err(RawJsonError::Dlc {
@@ -180,16 +180,6 @@ mod tests {
 
     proptest! {
         #[test]
-        fn push_base64_equals_base64_crate_standard(bytes in proptest::collection::vec(any::<u8>(), 0..=8)) {
-            let mut out = Vec::new();
-            push_base64(&mut out, &bytes);
-            prop_assert_eq!(
-                String::from_utf8(out).unwrap(),
-                base64::engine::general_purpose::STANDARD.encode(&bytes)
-            );
-        }
-
-        #[test]
         fn raw_json_round_trips_every_frame(frame in arb_frame(), iface in "[a-z0-9\"\\\\]{0,12}") {
             let mut out = Vec::new();
             write_raw_json(&mut out, &frame, &interface_suffix(&iface));
@@ -228,5 +218,32 @@ mod tests {
         ));
         let long = br#"{"id":1,"extended":false,"rtr":false,"error":false,"dlc":9,"data":"AAAAAAAAAAAA","interface":"x"}"#;
         assert!(parse_raw_json(long).is_err());
+    }
+
+    /// Issue 9: a foreign MCAP's `/can/raw` ID out of its range was exported as another ID
+    /// (masked to 11 bits); it is refused instead.
+    #[test]
+    fn an_identifier_out_of_its_range_is_refused_never_masked() {
+        let std_over = br#"{"id":2048,"extended":false,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        let e = parse_raw_json(std_over).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                RawJsonError::Id {
+                    id: 2048,
+                    extended: false,
+                    max: 0x7FF
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("0x800"), "{e}");
+        let ext_over = br#"{"id":536870912,"extended":true,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        assert!(matches!(
+            parse_raw_json(ext_over),
+            Err(RawJsonError::Id { .. })
+        ));
+        let ext_ok = br#"{"id":536870911,"extended":true,"rtr":false,"error":false,"dlc":0,"data":"","interface":"x"}"#;
+        assert_eq!(parse_raw_json(ext_ok).unwrap().id, 0x1FFF_FFFF);
     }
 }
