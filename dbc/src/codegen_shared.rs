@@ -401,12 +401,16 @@ impl SignalDef {
     pub fn byte_span(&self) -> (u32, u32) {
         let first = self.start_bit / 8;
         let size = self.size.max(1);
+        // Saturating: a DBC may declare any start bit and size (refused later as out of the
+        // payload, never an overflow).
         let last = if self.little_endian {
-            (self.start_bit + size - 1) / 8
+            self.start_bit.saturating_add(size - 1) / 8
         } else {
             // Position counted from the payload's first (most significant) bit.
-            let msb = first * 8 + (7 - self.start_bit % 8);
-            (msb + size - 1) / 8
+            let msb = first
+                .saturating_mul(8)
+                .saturating_add(7 - self.start_bit % 8);
+            msb.saturating_add(size - 1) / 8
         };
         (first, last)
     }

@@ -900,6 +900,20 @@ mod tests {
     /// with cantools 45.1 (`db.get_message_by_name(..).encode(..)`, strict=True).
     const MOTO_DBC: &str = include_str!("testdata/moto.dbc");
 
+    /// Found by the fuzz target (tankbench-fuzz, dbc): a start bit near u32::MAX overflowed
+    /// the byte-span arithmetic (a panic in debug builds); now the file is refused naming the
+    /// signal.
+    #[test]
+    fn a_start_bit_near_u32_max_is_refused_not_an_overflow() {
+        for order in ["1", "0"] {
+            let text = format!(
+                "VERSION \"\"\nBU_: A\nBO_ 256 M: 8 A\n SG_ S : 4294967295|8@{order}+ (1,0) [0|255] \"\" A\n"
+            );
+            let e = Database::parse(&text, "huge.dbc").expect_err("refused");
+            assert!(e.to_string().contains("huge.dbc"), "{e}");
+        }
+    }
+
     fn approx(a: f64, b: f64) -> bool {
         (a - b).abs() <= 1e-9 * (1.0 + b.abs())
     }
