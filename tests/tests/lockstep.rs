@@ -135,8 +135,10 @@ fn session_mcap_holds_exactly_the_frames_that_crossed_the_bus() {
             .unwrap_or_else(|| panic!("{}: its raw frame {frame:?} does not decode", m.topic));
         let v: serde_json::Value = serde_json::from_slice(&m.data).expect("decoded json");
         let obj = v.as_object().expect("decoded message is a JSON object");
+        // Value-table labels ride beside their numbers (`LevelStatus_label`): the numbers are
+        // the signals.
         assert_eq!(
-            obj.keys().cloned().collect::<Vec<_>>().len(),
+            obj.keys().filter(|k| !k.ends_with("_label")).count(),
             ours.len(),
             "{}: signals {obj:?} vs {ours:?}",
             m.topic
