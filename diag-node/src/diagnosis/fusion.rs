@@ -67,8 +67,6 @@
 //! tank, which has no leak-free outflow, uses the calibration's nominal inflow): none < 1 <=
 //! small < 5 <= medium < 15 <= large < 30 <= very large.
 
-use serde::Serialize;
-
 use super::StageFlags;
 use super::calibration::Calibration;
 use super::ekf_stage::EkfOutput;
@@ -80,46 +78,10 @@ use super::slope::SlopeOutput;
 /// so every detected leak is seen as detected on the bus).
 pub const DETECTED_DWELL_S: f64 = 1.0;
 
-/// The diagnosis state (DBC `DiagStatus.DiagState`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
-#[serde(rename_all = "snake_case")]
-#[repr(u8)]
-pub enum DiagState {
-    Normal = 0,
-    PossibleLeak = 1,
-    LeakDetected = 2,
-    LeakIsolatedSized = 3,
-    OtherFault = 4,
-    /// The rig does not match its calibration (see `DiagTrust`); no fault latched.
-    RigMismatch = 5,
-}
-
-/// The isolated fault (DBC `DiagStatus.IsolatedFault`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-#[repr(u8)]
-pub enum IsolatedFault {
-    None = 0,
-    TankLeak = 1,
-    Pump = 2,
-    LevelSensor = 3,
-    FlowSensor = 4,
-    Unknown = 5,
-}
-
-impl IsolatedFault {
-    /// Snake-case name, as in the DBC value table.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            IsolatedFault::None => "none",
-            IsolatedFault::TankLeak => "tank_leak",
-            IsolatedFault::Pump => "pump",
-            IsolatedFault::LevelSensor => "level_sensor",
-            IsolatedFault::FlowSensor => "flow_sensor",
-            IsolatedFault::Unknown => "unknown",
-        }
-    }
-}
+// The diagnosis state, the isolated fault and the leak degree are the value tables of
+// `DiagStatus` (DiagState, IsolatedFault, LeakDegree): the enums generated from tank.dbc, so the
+// node publishes exactly the codes the DBC names.
+pub use tankbench_dbc::msg::{DiagState, IsolatedFault, LeakDegree};
 
 /// A set of isolated faults (DBC `DiagTrust.FaultTankLeak` ... `FaultFlowSensor`).
 pub mod fault_set {
@@ -136,45 +98,20 @@ pub mod fault_set {
     ];
 }
 
-/// The degree of leakage (Section VI, Fig. 4) (DBC `DiagStatus.LeakDegree`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
-#[serde(rename_all = "snake_case")]
-#[repr(u8)]
-pub enum LeakDegree {
-    None = 0,
-    Small = 1,
-    Medium = 2,
-    Large = 3,
-    VeryLarge = 4,
-}
-
-impl LeakDegree {
-    /// The degree of a leak flow in percent of the reference inflow, with the calibration's
-    /// bounds: below the first bound "none", and so on.
-    pub fn from_pct(pct: f64, cal: &Calibration) -> LeakDegree {
-        let b = &cal.degrees.lower_pct;
-        if pct.is_nan() || pct < b[0] {
-            LeakDegree::None
-        } else if pct < b[1] {
-            LeakDegree::Small
-        } else if pct < b[2] {
-            LeakDegree::Medium
-        } else if pct < b[3] {
-            LeakDegree::Large
-        } else {
-            LeakDegree::VeryLarge
-        }
-    }
-
-    /// Snake-case name, as in the DBC value table.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            LeakDegree::None => "none",
-            LeakDegree::Small => "small",
-            LeakDegree::Medium => "medium",
-            LeakDegree::Large => "large",
-            LeakDegree::VeryLarge => "very_large",
-        }
+/// The degree of leakage (Section VI, Fig. 4) of a leak flow in percent of the reference
+/// inflow, with the calibration's bounds: below the first bound "none", and so on.
+pub fn degree_from_pct(pct: f64, cal: &Calibration) -> LeakDegree {
+    let b = &cal.degrees.lower_pct;
+    if pct.is_nan() || pct < b[0] {
+        LeakDegree::None
+    } else if pct < b[1] {
+        LeakDegree::Small
+    } else if pct < b[2] {
+        LeakDegree::Medium
+    } else if pct < b[3] {
+        LeakDegree::Large
+    } else {
+        LeakDegree::VeryLarge
     }
 }
 
@@ -452,7 +389,7 @@ impl Fusion {
             (ekf.flow_cm3s, ekf.flow_ci95_cm3s, ekf.area_cm2)
         };
         if self.leak_level >= 3 {
-            self.degree = LeakDegree::from_pct(100.0 * flow / reference, &self.cal);
+            self.degree = degree_from_pct(100.0 * flow / reference, &self.cal);
         }
         // A flow-sensor offset, once isolated, is removed from stage 5's input.
         self.inflow_offset = if self.faults & fault_set::FLOW_SENSOR != 0 {
@@ -907,11 +844,11 @@ mod tests {
     #[test]
     fn degree_bounds_follow_the_calibration() {
         let cal = Calibration::nominal();
-        assert_eq!(LeakDegree::from_pct(0.5, &cal), LeakDegree::None);
-        assert_eq!(LeakDegree::from_pct(2.0, &cal), LeakDegree::Small);
-        assert_eq!(LeakDegree::from_pct(10.0, &cal), LeakDegree::Medium);
-        assert_eq!(LeakDegree::from_pct(20.0, &cal), LeakDegree::Large);
-        assert_eq!(LeakDegree::from_pct(50.0, &cal), LeakDegree::VeryLarge);
-        assert_eq!(LeakDegree::from_pct(f64::NAN, &cal), LeakDegree::None);
+        assert_eq!(degree_from_pct(0.5, &cal), LeakDegree::None);
+        assert_eq!(degree_from_pct(2.0, &cal), LeakDegree::Small);
+        assert_eq!(degree_from_pct(10.0, &cal), LeakDegree::Medium);
+        assert_eq!(degree_from_pct(20.0, &cal), LeakDegree::Large);
+        assert_eq!(degree_from_pct(50.0, &cal), LeakDegree::VeryLarge);
+        assert_eq!(degree_from_pct(f64::NAN, &cal), LeakDegree::None);
     }
 }
