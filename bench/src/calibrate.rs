@@ -1339,9 +1339,13 @@ fn model_of(m: &arx::ArxModel, output: &str) -> ArxModel {
     }
 }
 
-/// The Kalman Q grid of the likelihood search.
+/// The Kalman Q grid of the likelihood search: 1 to 1000, four points a decade. The floor is
+/// deliberate: with a flow model close to the truth (the bias-compensated fit) the likelihood
+/// on a calibration run prefers Q near 0.03, and a filter that slow cannot absorb the
+/// linearisation error of an on/off loop's swing around the setpoint: the CUSUM then drifted
+/// into false alarms in leak-free on/off hours of the default rig (tests/tests/diagnosis.rs).
 fn q_grid() -> Vec<f64> {
-    diag_node::estimation::kalman::log_grid(1e-2, 1e3, 21)
+    diag_node::estimation::kalman::log_grid(1.0, 1e3, 13)
 }
 
 fn ctrl_for(cal: &Calibration) -> anyhow::Result<diag_node::control::ControllerParams> {
