@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use tankbench::recording::raw_json::{interface_suffix, write_raw_json};
+use tankbench::recording::raw_json::write_raw_json;
 use tankbench::recording::{RecorderOptions, RecordingMode, SessionRecorder};
 use tankbench_dbc::msg::{self, MESSAGES};
 use tankbench_dbc::{CanFrame, TimedFrame};
@@ -195,13 +195,12 @@ fn ours(
 
 /// The JSON encoding alone (raw + decoded into a reused buffer): the floor of any writer.
 fn json_only(frames: &[TimedFrame]) -> (f64, u64, u64) {
-    let suffix = interface_suffix("lockstep");
     let mut buf = Vec::with_capacity(1024);
     let mut total = 0u64;
     let t0 = thread_cpu_s();
     for tf in frames {
         buf.clear();
-        write_raw_json(&mut buf, &tf.frame, &suffix);
+        write_raw_json(&mut buf, &tf.frame);
         let _ = msg::write_json(&tf.frame, &mut buf);
         total += buf.len() as u64;
     }
@@ -244,12 +243,11 @@ fn mcap_crate(frames: &[TimedFrame], path: &Path, level: u32, chunk: u64) -> (f6
             .expect("channel");
         chans.insert(m.id, c);
     }
-    let suffix = interface_suffix("lockstep");
     let mut buf = Vec::with_capacity(1024);
     let mut seq = 0u32;
     for tf in frames {
         buf.clear();
-        write_raw_json(&mut buf, &tf.frame, &suffix);
+        write_raw_json(&mut buf, &tf.frame);
         let header = mcap::records::MessageHeader {
             channel_id: raw,
             sequence: seq,

@@ -15,7 +15,7 @@
 //! caller's loop is never blocked by a slow client: a client's queue that fills drops its
 //! oldest messages. Start it outside any async context ([`LiveServer::start`]).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::sync::Arc;
 
@@ -83,8 +83,6 @@ pub struct LiveServer {
     addr: SocketAddr,
     bus: Database,
     raw: Arc<RawChannel>,
-    /// `,"interface":"..."}` of every raw message.
-    raw_suffix: Vec<u8>,
     /// The decoded channel of each message seen; `None` when its creation failed (warned once).
     decoded: HashMap<(u32, bool), Option<Arc<RawChannel>>>,
     buf: Vec<u8>,
@@ -105,9 +103,11 @@ fn raw_channel(
     topic: &str,
     schema_name: &str,
     schema: String,
+    metadata: BTreeMap<String, String>,
 ) -> Result<Arc<RawChannel>, LiveError> {
     ctx.channel_builder(topic)
         .message_encoding(channels::MESSAGE_ENCODING)
+        .metadata(metadata)
         .schema(Schema::new(
             schema_name,
             channels::SCHEMA_ENCODING,
@@ -122,7 +122,7 @@ fn raw_channel(
 
 impl LiveServer {
     /// Serves `bus` on `addr` (port 0: a free port, see [`LiveServer::addr`]); `interface`
-    /// goes into every raw message, `name` is the server name Foxglove shows. Must not be
+    /// is the raw channel's metadata, `name` is the server name Foxglove shows. Must not be
     /// called from inside a tokio runtime (the server starts its own).
     pub fn start(
         addr: SocketAddr,
@@ -136,6 +136,7 @@ impl LiveServer {
             channels::RAW_TOPIC,
             raw_json::RAW_SCHEMA_NAME,
             raw_json::RAW_SCHEMA.to_string(),
+            BTreeMap::from([("interface".to_owned(), interface.to_owned())]),
         )?;
         let handle = WebSocketServer::new()
             .name(name)
@@ -150,7 +151,6 @@ impl LiveServer {
             addr,
             bus,
             raw,
-            raw_suffix: raw_json::interface_suffix(interface),
             decoded: HashMap::new(),
             buf: Vec::with_capacity(256),
             stats: LiveStats::default(),
@@ -179,7 +179,7 @@ impl LiveServer {
         let meta = || PartialMetadata::with_log_time(t_ns);
         if self.raw.has_sinks() {
             self.buf.clear();
-            raw_json::write_raw_json(&mut self.buf, frame, &self.raw_suffix);
+            raw_json::write_raw_json(&mut self.buf, frame);
             self.raw.log_with_meta(&self.buf, meta());
         }
         if frame.error {
@@ -214,6 +214,7 @@ impl LiveServer {
             &channels::decoded_topic(&name),
             &channels::decoded_schema_name(&name),
             channels::decoded_schema(m),
+            BTreeMap::new(),
         );
         match made {
             Ok(ch) => {

@@ -61,9 +61,9 @@ def full(path, dbc_paths):
                 data = base64.b64decode(r["data"])
                 if len(data) != r["dlc"]:
                     fail(f"{path}: /can/raw at {message.log_time}: dlc {r['dlc']} but {len(data)} bytes")
-                if r["rtr"] or r["error"]:
+                if r.get("rtr", False) or r.get("error", False):
                     continue
-                m = by_id.get((r["id"], r["extended"]))
+                m = by_id.get((r["id"], r.get("extended", False)))
                 if m is None or m.length != len(data):
                     continue
                 values = m.decode(data, decode_choices=False, scaling=True)

@@ -34,10 +34,11 @@ def check_message(topic, schema, payload, errors):
         errors.append(f"{topic}: message is not a JSON object")
         return None
     props = schema.get("properties", {})
+    required = set(schema.get("required", props))
     keys = set(msg)
-    if keys != set(props):
+    if not required <= keys or not keys <= set(props):
         errors.append(
-            f"{topic}: keys {sorted(keys)} differ from the schema's {sorted(props)}"
+            f"{topic}: keys {sorted(keys)} do not fit the schema (required {sorted(required)}, allowed {sorted(props)})"
         )
     for k, v in msg.items():
         ty = props.get(k, {}).get("type")

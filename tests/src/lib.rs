@@ -375,13 +375,14 @@ pub fn read_mcap(path: &Path) -> anyhow::Result<McapFile> {
     })
 }
 
-/// A `/can/raw` JSON payload back to a frame (`{id, extended, rtr, error, dlc, data: base64,
-/// interface}`), with the interface name.
-pub fn raw_json_to_frame(data: &[u8]) -> anyhow::Result<(CanFrame, String)> {
+/// A `/can/raw` JSON payload back to a frame (`{id, dlc, data: base64}` with `extended`, `rtr`
+/// and `error` when set), read independently of tankbench's own parser.
+pub fn raw_json_to_frame(data: &[u8]) -> anyhow::Result<CanFrame> {
     let v: serde_json::Value = serde_json::from_slice(data).context("/can/raw is not JSON")?;
     let id = v["id"].as_u64().context("/can/raw: no numeric id")? as u32;
     let flag = |k: &str| -> anyhow::Result<bool> {
         match &v[k] {
+            serde_json::Value::Null => Ok(false),
             serde_json::Value::Bool(b) => Ok(*b),
             serde_json::Value::Number(n) => Ok(n.as_u64() == Some(1)),
             other => bail!("/can/raw: field {k} is {other}"),
@@ -404,8 +405,7 @@ pub fn raw_json_to_frame(data: &[u8]) -> anyhow::Result<(CanFrame, String)> {
         dlc,
         data: buf,
     };
-    let iface = v["interface"].as_str().unwrap_or_default().to_string();
-    Ok((frame, iface))
+    Ok(frame)
 }
 
 /// The `/can/raw` frames of an MCAP message list, with their log times.
@@ -414,7 +414,7 @@ pub fn raw_frames(messages: &[McapMessage]) -> Vec<(u64, CanFrame)> {
         .iter()
         .filter(|m| m.topic == "/can/raw")
         .map(|m| {
-            let (f, _) = raw_json_to_frame(&m.data)
+            let f = raw_json_to_frame(&m.data)
                 .unwrap_or_else(|e| panic!("bad /can/raw message at {} ns: {e:#}", m.log_time));
             (m.log_time, f)
         })

@@ -129,8 +129,7 @@ fn session_mcap_holds_exactly_the_frames_that_crossed_the_bus() {
         if i % 5 != 0 && checked > 0 {
             continue;
         }
-        let (frame, iface) = tankbench_tests::raw_json_to_frame(&raw.data).expect("raw json");
-        assert_eq!(iface, "lockstep");
+        let frame = tankbench_tests::raw_json_to_frame(&raw.data).expect("raw json");
         let ours = decode_signals(&frame)
             .unwrap_or_else(|| panic!("{}: its raw frame {frame:?} does not decode", m.topic));
         let v: serde_json::Value = serde_json::from_slice(&m.data).expect("decoded json");

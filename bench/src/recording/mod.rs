@@ -268,8 +268,6 @@ pub struct SessionRecorder {
     bus: Database,
     writer: McapWriter<BufWriter<File>>,
     raw_channel: u16,
-    /// `,"interface":"..."}` of every raw message.
-    raw_suffix: Vec<u8>,
     /// Standard IDs: slot + 1 of the message's decoded channel (0 = not registered yet).
     std_slots: Box<[u16; 2048]>,
     /// Extended IDs: (id, slot).
@@ -308,8 +306,11 @@ impl SessionRecorder {
                 raw_json::RAW_SCHEMA.as_bytes(),
             )
             .map_err(werr)?;
+        // The interface the frames were seen on: the raw channel's metadata (and the
+        // recording's `tankbench` metadata below), not repeated in every message.
+        let raw_meta = BTreeMap::from([("interface".to_owned(), opts.interface.clone())]);
         let raw_channel = writer
-            .add_channel(schema, RAW_TOPIC, "json", &BTreeMap::new())
+            .add_channel(schema, RAW_TOPIC, "json", &raw_meta)
             .map_err(werr)?;
         for (name, text) in &opts.attachments {
             writer
@@ -329,7 +330,6 @@ impl SessionRecorder {
             bus: opts.bus,
             writer,
             raw_channel,
-            raw_suffix: raw_json::interface_suffix(&opts.interface),
             std_slots: Box::new([0; 2048]),
             ext_slots: Vec::new(),
             slot_channels: Vec::new(),
@@ -347,11 +347,10 @@ impl SessionRecorder {
     /// `/can/<MessageName>` when it is a valid data frame of the bus's DBC.
     #[inline]
     pub fn record(&mut self, t_ns: u64, frame: &CanFrame) -> Result<(), RecordError> {
-        let suffix = &self.raw_suffix;
         let r = self
             .writer
             .write_message_with(self.raw_channel, t_ns, t_ns, |buf| {
-                raw_json::write_raw_json(buf, frame, suffix);
+                raw_json::write_raw_json(buf, frame);
                 Ok::<(), std::convert::Infallible>(())
             });
         if let Err(source) = r {

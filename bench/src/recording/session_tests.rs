@@ -102,11 +102,16 @@ fn recording_reads_back_through_mcap_crate_with_same_frames_values_and_counts() 
             let want = input[raw_seen];
             assert_eq!(m.log_time, want.t_ns);
             assert_eq!(v["id"].as_u64().unwrap(), u64::from(want.frame.id));
-            assert_eq!(v["extended"].as_bool().unwrap(), want.frame.extended);
-            assert_eq!(v["rtr"].as_bool().unwrap(), want.frame.rtr);
-            assert_eq!(v["error"].as_bool().unwrap(), want.frame.error);
+            // A flag is there (true) only when set.
+            let flag = |k: &str| v[k].as_bool().unwrap_or(false);
+            assert_eq!(flag("extended"), want.frame.extended);
+            assert_eq!(flag("rtr"), want.frame.rtr);
+            assert_eq!(flag("error"), want.frame.error);
+            for k in ["extended", "rtr", "error"] {
+                assert_ne!(v[k], serde_json::json!(false), "{k} written as false");
+            }
             assert_eq!(v["dlc"].as_u64().unwrap(), u64::from(want.frame.dlc));
-            assert_eq!(v["interface"].as_str().unwrap(), "lockstep");
+            assert!(v.get("interface").is_none(), "the interface is the channel's");
             let data = base64::engine::general_purpose::STANDARD
                 .decode(v["data"].as_str().unwrap())
                 .unwrap();

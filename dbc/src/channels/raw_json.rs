@@ -1,8 +1,12 @@
 //! The `/can/raw` JSON message: written by hand (itoa, the base64 crate into a stack buffer)
 //! into a reused buffer, parsed back with serde_json.
 //!
-//! Shape (keys in this order, no whitespace):
-//! `{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}`
+//! Shape (keys in this order, no whitespace): `{"id":256,"dlc":2,"data":"AQI="}`, with
+//! `"extended":true`, `"rtr":true` and `"error":true` after the id when set (absent means
+//! false). The interface a recording or a live view saw the frames on is the channel's and the
+//! recording's metadata (`interface`), not repeated in every message: most of the bytes the
+//! recorder compresses are these messages. A reader also accepts the earlier shape with every
+//! flag and an `interface` key.
 
 use crate::CanFrame;
 use base64::Engine as _;
@@ -11,7 +15,7 @@ use base64::Engine as _;
 pub const RAW_SCHEMA_NAME: &str = "tankbench.CanFrame";
 
 /// JSON Schema (draft 2020-12) of the `/can/raw` message.
-pub const RAW_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tankbench.CanFrame","description":"One classic CAN frame as it crossed the bus.","type":"object","properties":{"id":{"type":"integer","minimum":0,"maximum":536870911,"description":"Identifier without flag bits (11-bit, or 29-bit when extended); for an error frame, the error class bits."},"extended":{"type":"boolean","description":"29-bit identifier."},"rtr":{"type":"boolean","description":"Remote transmission request."},"error":{"type":"boolean","description":"Error frame (CAN_ERR_FLAG)."},"dlc":{"type":"integer","minimum":0,"maximum":8,"description":"Data length code."},"data":{"type":"string","contentEncoding":"base64","description":"The dlc payload bytes, base64 (standard alphabet, padded)."},"interface":{"type":"string","description":"CAN interface the frame was seen on."}},"required":["id","extended","rtr","error","dlc","data","interface"]}"#;
+pub const RAW_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"tankbench.CanFrame","description":"One classic CAN frame as it crossed the bus.","type":"object","properties":{"id":{"type":"integer","minimum":0,"maximum":536870911,"description":"Identifier without flag bits (11-bit, or 29-bit when extended); for an error frame, the error class bits."},"extended":{"type":"boolean","default":false,"description":"29-bit identifier (absent: false)."},"rtr":{"type":"boolean","default":false,"description":"Remote transmission request (absent: false)."},"error":{"type":"boolean","default":false,"description":"Error frame, CAN_ERR_FLAG (absent: false)."},"dlc":{"type":"integer","minimum":0,"maximum":8,"description":"Data length code."},"data":{"type":"string","contentEncoding":"base64","description":"The dlc payload bytes, base64 (standard alphabet, padded)."}},"required":["id","dlc","data"]}"#;
 
 /// Append the standard, padded base64 of `bytes` (at most 8 bytes: one CAN payload) through
 /// the base64 crate, into a stack buffer (no allocation per frame).
@@ -25,50 +29,36 @@ pub fn push_base64(out: &mut Vec<u8>, bytes: &[u8]) {
     out.extend_from_slice(&tmp[..n]);
 }
 
-/// The constant tail of every raw message of one recording: `,"interface":"<name>"}` with
-/// the interface name JSON-escaped.
-pub fn interface_suffix(interface: &str) -> Vec<u8> {
-    let mut s = b",\"interface\":".to_vec();
-    // Serialising a &str cannot fail.
-    s.extend_from_slice(
-        serde_json::to_string(interface)
-            .unwrap_or_default()
-            .as_bytes(),
-    );
-    s.push(b'}');
-    s
-}
-
-#[inline(always)]
-fn push_bool(out: &mut Vec<u8>, b: bool) {
-    out.extend_from_slice(if b { b"true" } else { b"false" });
-}
-
-/// Append the raw JSON of `frame`; `suffix` comes from [`interface_suffix`].
+/// Append the raw JSON of `frame`.
 #[inline]
-pub fn write_raw_json(out: &mut Vec<u8>, frame: &CanFrame, suffix: &[u8]) {
+pub fn write_raw_json(out: &mut Vec<u8>, frame: &CanFrame) {
     let mut itoa_buf = itoa::Buffer::new();
     out.extend_from_slice(b"{\"id\":");
     out.extend_from_slice(itoa_buf.format(frame.id).as_bytes());
-    out.extend_from_slice(b",\"extended\":");
-    push_bool(out, frame.extended);
-    out.extend_from_slice(b",\"rtr\":");
-    push_bool(out, frame.rtr);
-    out.extend_from_slice(b",\"error\":");
-    push_bool(out, frame.error);
+    if frame.extended {
+        out.extend_from_slice(b",\"extended\":true");
+    }
+    if frame.rtr {
+        out.extend_from_slice(b",\"rtr\":true");
+    }
+    if frame.error {
+        out.extend_from_slice(b",\"error\":true");
+    }
     out.extend_from_slice(b",\"dlc\":");
     out.extend_from_slice(itoa_buf.format(frame.dlc).as_bytes());
     out.extend_from_slice(b",\"data\":\"");
     push_base64(out, frame.payload());
-    out.push(b'"');
-    out.extend_from_slice(suffix);
+    out.extend_from_slice(b"\"}");
 }
 
 #[derive(serde::Deserialize)]
 struct RawFrameJson<'a> {
     id: u32,
+    #[serde(default)]
     extended: bool,
+    #[serde(default)]
     rtr: bool,
+    #[serde(default)]
     error: bool,
     dlc: u8,
     #[serde(borrow)]
@@ -180,12 +170,15 @@ mod tests {
 
     proptest! {
         #[test]
-        fn raw_json_round_trips_every_frame(frame in arb_frame(), iface in "[a-z0-9\"\\\\]{0,12}") {
+        fn raw_json_round_trips_every_frame(frame in arb_frame()) {
             let mut out = Vec::new();
-            write_raw_json(&mut out, &frame, &interface_suffix(&iface));
+            write_raw_json(&mut out, &frame);
             let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
-            prop_assert_eq!(v["interface"].as_str().unwrap(), iface.as_str());
             prop_assert_eq!(v["id"].as_u64().unwrap(), u64::from(frame.id));
+            // A flag is written only when it is set.
+            prop_assert_eq!(v.get("extended").is_some(), frame.extended);
+            prop_assert_eq!(v.get("rtr").is_some(), frame.rtr);
+            prop_assert_eq!(v.get("error").is_some(), frame.error);
             prop_assert_eq!(parse_raw_json(&out).unwrap(), frame);
         }
     }
@@ -194,19 +187,33 @@ mod tests {
     fn raw_json_has_the_documented_shape() {
         let f = CanFrame::new(0x100, &[1, 2]);
         let mut out = Vec::new();
-        write_raw_json(&mut out, &f, &interface_suffix("vcan0"));
+        write_raw_json(&mut out, &f);
+        assert_eq!(std::str::from_utf8(&out).unwrap(), r#"{"id":256,"dlc":2,"data":"AQI="}"#);
+        let mut out = Vec::new();
+        let mut x = CanFrame::new(0x1CF0_0400, &[]);
+        x.extended = true;
+        x.rtr = true;
+        write_raw_json(&mut out, &x);
         assert_eq!(
             std::str::from_utf8(&out).unwrap(),
-            r#"{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}"#
+            r#"{"id":485491712,"extended":true,"rtr":true,"dlc":0,"data":""}"#
         );
+    }
+
+    /// Recordings made before the compact shape (every flag, an `interface` key) still read.
+    #[test]
+    fn the_earlier_shape_with_every_flag_and_the_interface_still_parses() {
+        let old = br#"{"id":256,"extended":false,"rtr":false,"error":false,"dlc":2,"data":"AQI=","interface":"vcan0"}"#;
+        assert_eq!(parse_raw_json(old).unwrap(), CanFrame::new(0x100, &[1, 2]));
     }
 
     #[test]
     fn raw_schema_is_valid_json_naming_every_field() {
         let v: serde_json::Value = serde_json::from_str(RAW_SCHEMA).unwrap();
-        for k in ["id", "extended", "rtr", "error", "dlc", "data", "interface"] {
+        for k in ["id", "extended", "rtr", "error", "dlc", "data"] {
             assert!(v["properties"][k].is_object(), "{k} missing");
         }
+        assert_eq!(v["required"], serde_json::json!(["id", "dlc", "data"]));
     }
 
     #[test]
