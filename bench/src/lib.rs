@@ -3,7 +3,8 @@
 //! Scenarios, rig profiles and the nodes' setup come from `tankbench-rig`; the SocketCAN
 //! transport from `tankbench-can`.
 //!
-//! - [`lockstep`]: plant emulator and diag node in one process over an in-memory bus.
+//! - [`lockstep`]: plant emulator and diag node in one process over an in-memory bus;
+//!   [`bus_fault`]: the scenario's bus faults injected on it.
 //! - [`session`]: the session harness: a scored, optionally recorded lockstep run.
 //! - [`recording`]: the MCAP writer and reader.
 //! - [`score`]: `summary.json` from the frames that crossed the bus.
@@ -14,6 +15,7 @@
 //! - [`report`]: the HTML reports of a session and of a campaign.
 //! - [`calibrate`], [`replay`], [`candump`], [`campaign`], [`perf`]: the other commands.
 
+pub mod bus_fault;
 pub mod calibrate;
 pub mod campaign;
 pub mod candump;

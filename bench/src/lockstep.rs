@@ -7,17 +7,27 @@
 //! delivered in the same instant, in order. Every frame is handed to the [`FrameSink`] (the
 //! recorder and the scorer) in the order it crossed the bus. Deterministic: same scenario, same
 //! frames, same bytes.
+//!
+//! With bus faults in the scenario, every frame a node sends goes through the
+//! [`BusFaultInjector`] first, and only what crosses is delivered and handed to the sink (lost
+//! frames not at all, corrupted ones corrupted, delayed ones later, a babbling node's frames
+//! from [`Sender::Babbler`] to both nodes): the recording is what a candump of the bus would
+//! show. Without bus faults there is no injector and no work for one.
 
 use diag_node::DiagNode;
 use plant_emulator::node::EmulatorNode;
 use tankbench_dbc::{CanFrame, Node};
 use tankbench_rig::Setup;
 
+use crate::bus_fault::{BusFaultCounts, BusFaultError, BusFaultInjector};
+
 /// Who sent a frame on the in-memory bus.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Sender {
     Emulator,
     DiagNode,
+    /// A babbling node of a bus fault: its frames reach both nodes.
+    Babbler,
 }
 
 /// Receives every frame that crosses the bus, in order.
@@ -33,6 +43,10 @@ pub struct Lockstep {
     /// The in-memory bus: frames in flight at the current instant, in order.
     bus: std::collections::VecDeque<(Sender, CanFrame)>,
     tx: Vec<CanFrame>,
+    /// The scenario's bus faults between the nodes (`None`: none, the fast path).
+    injector: Option<BusFaultInjector>,
+    /// Frames through the injector, crossing the bus at the current instant.
+    crossed: Vec<(Sender, CanFrame)>,
     end_ns: u64,
     now_ns: u64,
 }
@@ -44,6 +58,8 @@ pub enum LockstepError {
     Plant(#[from] plant_emulator::model::ParamError),
     #[error("diag node: {0}")]
     Node(#[from] diag_node::config::ConfigError),
+    #[error("bus faults: {0}")]
+    BusFault(#[from] BusFaultError),
 }
 
 impl Lockstep {
@@ -55,6 +71,13 @@ impl Lockstep {
             diag: setup.diag_node()?,
             bus: std::collections::VecDeque::with_capacity(16),
             tx: Vec::with_capacity(16),
+            injector: BusFaultInjector::new(
+                &setup.scenario.bus_faults,
+                &setup.rig().bus,
+                setup.scenario.seed,
+                setup.scenario.start_utc_ns,
+            )?,
+            crossed: Vec::with_capacity(16),
             end_ns: setup.end_ns(),
             now_ns: setup.scenario.start_utc_ns,
         })
@@ -70,6 +93,11 @@ impl Lockstep {
         self.end_ns
     }
 
+    /// What the bus fault injector did so far (`None` without bus faults).
+    pub fn bus_fault_counts(&self) -> Option<BusFaultCounts> {
+        self.injector.as_ref().map(BusFaultInjector::counts)
+    }
+
     /// Run until `until_ns` on the bus's clock (capped at the scenario's end). Returns false
     /// once the end is reached.
     pub fn run_until<S: FrameSink>(
@@ -79,15 +107,26 @@ impl Lockstep {
     ) -> Result<bool, S::Error> {
         let until = until_ns.min(self.end_ns);
         loop {
-            let t = self
+            let mut t = self
                 .emulator
                 .next_wakeup_ns()
                 .min(self.diag.next_wakeup_ns());
+            if let Some(inj) = &self.injector {
+                t = t.min(inj.next_wakeup_ns());
+            }
             if t > until {
                 self.now_ns = until;
                 return Ok(until < self.end_ns);
             }
             self.now_ns = t;
+            if let Some(inj) = self.injector.as_mut()
+                && inj.next_wakeup_ns() <= t
+            {
+                inj.poll(t, &mut self.crossed);
+                for (sender, f) in std::mem::take(&mut self.crossed) {
+                    self.deliver(t, sender, &f, sink)?;
+                }
+            }
             if self.emulator.next_wakeup_ns() <= t {
                 self.emulator.poll(t, &mut self.tx);
                 for f in self.tx.drain(..) {
@@ -101,23 +140,45 @@ impl Lockstep {
                 }
             }
             while let Some((sender, f)) = self.bus.pop_front() {
-                sink.on_frame(t, &f, sender)?;
-                match sender {
-                    Sender::Emulator => {
-                        self.diag.on_frame(t, &f, &mut self.tx);
-                        for g in self.tx.drain(..) {
-                            self.bus.push_back((Sender::DiagNode, g));
+                match self.injector.as_mut() {
+                    None => self.deliver(t, sender, &f, sink)?,
+                    Some(inj) => {
+                        let mut crossed = std::mem::take(&mut self.crossed);
+                        inj.transmit(t, sender, f, &mut crossed);
+                        for (s, g) in crossed.drain(..) {
+                            self.deliver(t, s, &g, sink)?;
                         }
-                    }
-                    Sender::DiagNode => {
-                        self.emulator.on_frame(t, &f, &mut self.tx);
-                        for g in self.tx.drain(..) {
-                            self.bus.push_back((Sender::Emulator, g));
-                        }
+                        self.crossed = crossed;
                     }
                 }
             }
         }
+    }
+
+    /// `f` crosses the bus at `t`: the sink sees it, the other node (both, for a babbler's)
+    /// receives it, and what they send in reaction joins the bus's queue.
+    #[inline]
+    fn deliver<S: FrameSink>(
+        &mut self,
+        t: u64,
+        sender: Sender,
+        f: &CanFrame,
+        sink: &mut S,
+    ) -> Result<(), S::Error> {
+        sink.on_frame(t, f, sender)?;
+        if sender != Sender::DiagNode {
+            self.diag.on_frame(t, f, &mut self.tx);
+            for g in self.tx.drain(..) {
+                self.bus.push_back((Sender::DiagNode, g));
+            }
+        }
+        if sender != Sender::Emulator {
+            self.emulator.on_frame(t, f, &mut self.tx);
+            for g in self.tx.drain(..) {
+                self.bus.push_back((Sender::Emulator, g));
+            }
+        }
+        Ok(())
     }
 
     /// Run to the end of the scenario.

@@ -397,6 +397,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     summary
                 }
                 Some(iface) => {
+                    if let Some(b) = setup.scenario.bus_faults.first() {
+                        // Refused rather than run without them: its expectations assume them.
+                        return Err(InputError::Input(setup.source.invalid(
+                            &format!("fault[{}]", b.table_index),
+                            "bus faults are injected by the lockstep bus only, not yet on SocketCAN: run without --iface",
+                        ))
+                        .into());
+                    }
                     let _dir = OutputDir::claim(&out, "--out")?;
                     tankbench::live::run_socketcan(&setup, &iface, speed, &out, live)
                         .with_context(|| format!("running {} on {iface}", scenario.display()))?

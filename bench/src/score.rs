@@ -2,11 +2,13 @@
 //! SocketCAN run and a replayed recording. Writes `summary.json`.
 //!
 //! - `frames`: per message, frames sent (by the nodes), received (by a node) and recorded;
-//! - `faults`: the ground truth (from the scenario); the emulator-only `TruthLeak` frames give
-//!   the true leak beside the estimate;
+//! - `faults`: the ground truth (from the scenario, bus faults with `kind = "bus"` and their
+//!   spec); the emulator-only `TruthLeak` frames give the true leak beside the estimate;
 //! - `detections`: per stage flag and diagnosis state, the first rising edge at or after the
-//!   first fault's onset, with its delay;
-//! - `false_alarms`: every rising edge before the first onset (or in a fault-free run);
+//!   first plant fault's onset, with its delay;
+//! - `false_alarms`: every rising edge before the first plant fault's onset (or in a run
+//!   without one: a bus fault alone is no onset);
+//! - `e2e`: the E2E checks of both nodes, from their DiagE2E and PlantE2E frames;
 //! - `estimate`: the last `DiagEstimate`/`DiagStatus` beside the true leak;
 //! - `control`: IAE and max |e| of the measured H1 after settling;
 //! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps).
@@ -39,10 +41,80 @@ pub struct FrameCounts {
 /// One fault of the ground truth.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TruthFault {
+    /// A plant fault's kind, or `"bus"` ([`TruthFault::BUS`]).
     pub kind: String,
     pub onset_s: f64,
+    /// The plant fault's magnitude (0 for a bus fault: its effects are in `bus`).
     pub magnitude: f64,
     pub ramp_s: f64,
+    /// The end, s (`None`: to the end of the run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub until_s: Option<f64>,
+    /// A bus fault's spec, as the scenario gives it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bus: Option<tankbench_rig::bus_fault::BusFaultSpec>,
+}
+
+impl TruthFault {
+    /// The kind of a bus fault.
+    pub const BUS: &str = "bus";
+
+    /// True for a bus fault (not an onset for detections).
+    pub fn is_bus(&self) -> bool {
+        self.kind == Self::BUS
+    }
+}
+
+/// A node's E2E checks of the protected messages it receives (DiagE2E, PlantE2E), counted
+/// over the run: the frames' 16-bit counters unwrapped.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct E2eFigures {
+    pub ok_frames: u64,
+    pub lost_frames: u64,
+    pub repeated_frames: u64,
+    pub crc_errors: u64,
+}
+
+/// The E2E checks of both nodes (`None`: the node's E2E frame never crossed the bus).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct E2eReport {
+    /// The diag node's checks of the sensor frames (DiagE2E).
+    pub diag_node: Option<E2eFigures>,
+    /// The emulator's checks of the pump command (PlantE2E).
+    pub emulator: Option<E2eFigures>,
+}
+
+/// Unwraps a node's 16-bit E2E counters frame by frame: each step adds the signed 16-bit
+/// difference to the last frame (counts only grow; a frame lost in between costs nothing, a
+/// corrupted one is undone by the next), never below 0.
+#[derive(Clone, Copy, Debug, Default)]
+struct E2eUnwrap {
+    last: Option<[u16; 4]>,
+    total: [u64; 4],
+}
+
+impl E2eUnwrap {
+    fn add(&mut self, now: [u16; 4]) {
+        for i in 0..4 {
+            self.total[i] = match self.last {
+                None => u64::from(now[i]),
+                Some(last) => {
+                    let d = i64::from(now[i].wrapping_sub(last[i]) as i16);
+                    self.total[i].saturating_add_signed(d)
+                }
+            };
+        }
+        self.last = Some(now);
+    }
+
+    fn figures(&self) -> Option<E2eFigures> {
+        self.last.map(|_| E2eFigures {
+            ok_frames: self.total[0],
+            lost_frames: self.total[1],
+            repeated_frames: self.total[2],
+            crc_errors: self.total[3],
+        })
+    }
 }
 
 /// A detection: a stage flag or state that rose at or after the onset.
@@ -132,6 +204,12 @@ pub struct Summary {
     pub latency: LatencyReport,
     /// The diag node's own counters (from its last DiagCounters frame).
     pub diag_counters: BTreeMap<String, u64>,
+    /// Both nodes' E2E checks (from their DiagE2E and PlantE2E frames).
+    #[serde(default)]
+    pub e2e: E2eReport,
+    /// What the bus fault injector did (lockstep runs with bus faults; absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bus_faults: Option<crate::bus_fault::BusFaultCounts>,
     /// What made this run say less than it could (e.g. a pump too weak for the setpoint).
     pub warnings: Vec<String>,
     /// The scenario's `[expect]` table checked against this summary, one per key (empty when
@@ -254,6 +332,10 @@ pub struct Scorer {
     has_estimate: bool,
     has_counters: bool,
     has_truth: bool,
+    has_diag_e2e: bool,
+    has_plant_e2e: bool,
+    diag_e2e: E2eUnwrap,
+    plant_e2e: E2eUnwrap,
     /// The session's time 0 on the bus's clock, ns.
     start_ns: u64,
     faults: Vec<TruthFault>,
@@ -305,6 +387,7 @@ impl Scorer {
     ) -> Self {
         let onset_ns = faults
             .iter()
+            .filter(|f| !f.is_bus())
             .map(|f| start_ns.saturating_add((f.onset_s * 1e9) as u64))
             .min();
         Scorer {
@@ -312,6 +395,10 @@ impl Scorer {
             has_estimate: bus.has(DiagEstimate::NAME, DiagEstimate::ID),
             has_counters: bus.has(msg::DiagCounters::NAME, msg::DiagCounters::ID),
             has_truth: bus.has(TruthLeak::NAME, TruthLeak::ID),
+            has_diag_e2e: bus.has(msg::DiagE2E::NAME, msg::DiagE2E::ID),
+            has_plant_e2e: bus.has(msg::PlantE2E::NAME, msg::PlantE2E::ID),
+            diag_e2e: E2eUnwrap::default(),
+            plant_e2e: E2eUnwrap::default(),
             bus,
             start_ns,
             faults,
@@ -427,6 +514,26 @@ impl Scorer {
             }
             msg::DiagCounters::ID if self.has_counters => {
                 self.diag_counters = msg::DiagCounters::decode(f).ok().or(self.diag_counters);
+            }
+            msg::DiagE2E::ID if self.has_diag_e2e => {
+                if let Ok(c) = msg::DiagE2E::decode(f) {
+                    self.diag_e2e.add([
+                        c.e2e_ok_frames,
+                        c.e2e_lost_frames,
+                        c.e2e_repeated_frames,
+                        c.e2e_crc_errors,
+                    ]);
+                }
+            }
+            msg::PlantE2E::ID if self.has_plant_e2e => {
+                if let Ok(c) = msg::PlantE2E::decode(f) {
+                    self.plant_e2e.add([
+                        c.e2e_ok_frames,
+                        c.e2e_lost_frames,
+                        c.e2e_repeated_frames,
+                        c.e2e_crc_errors,
+                    ]);
+                }
             }
             TruthLeak::ID if self.has_truth => {
                 self.last_truth = TruthLeak::decode(f).ok().or(self.last_truth);
@@ -560,6 +667,11 @@ impl Scorer {
                 max_ms: lat.max_ns as f64 * 1e-6 / self.speed,
             },
             diag_counters,
+            e2e: E2eReport {
+                diag_node: self.diag_e2e.figures(),
+                emulator: self.plant_e2e.figures(),
+            },
+            bus_faults: None,
             warnings: Vec::new(),
             verdicts: Vec::new(),
         }
@@ -602,6 +714,19 @@ impl FrameSink for Scorer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn e2e_counters_unwrap_past_16_bits_and_a_corrupted_frame_is_undone_by_the_next() {
+        let mut u = E2eUnwrap::default();
+        assert_eq!(u.figures(), None);
+        u.add([65_000, 0, 0, 3]);
+        u.add([64, 1, 0, 3]); // wrapped: 600 more
+        assert_eq!(u.figures().unwrap().ok_frames, 65_600);
+        u.add([64 ^ 0x400, 1, 0, 3]); // a flipped bit
+        u.add([100, 1, 0, 4]);
+        let f = u.figures().unwrap();
+        assert_eq!((f.ok_frames, f.lost_frames, f.crc_errors), (65_636, 1, 4));
+    }
 
     #[test]
     fn latency_histogram_quantiles_are_within_one_percent_and_memory_is_bounded() {

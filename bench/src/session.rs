@@ -24,19 +24,26 @@ pub enum InputError {
     Other(String),
 }
 
-/// The ground truth of a scenario.
+/// The ground truth of a scenario: its plant faults, then its bus faults.
 pub fn truth_faults(setup: &Setup) -> Vec<TruthFault> {
-    setup
-        .scenario
-        .faults
-        .iter()
-        .map(|f| TruthFault {
-            kind: f.kind.name().to_string(),
-            onset_s: f.at_s,
-            magnitude: f.magnitude(),
-            ramp_s: f.ramp_s,
-        })
-        .collect()
+    let s = &setup.scenario;
+    let plant = s.faults.iter().map(|f| TruthFault {
+        kind: f.kind.name().to_string(),
+        onset_s: f.at_s,
+        magnitude: f.magnitude(),
+        ramp_s: f.ramp_s,
+        until_s: f.until_s,
+        bus: None,
+    });
+    let bus = s.bus_faults.iter().map(|b| TruthFault {
+        kind: TruthFault::BUS.to_string(),
+        onset_s: b.at_s,
+        magnitude: 0.0,
+        ramp_s: 0.0,
+        until_s: b.until_s,
+        bus: Some(b.clone()),
+    });
+    plant.chain(bus).collect()
 }
 
 /// A scorer for a setup's run, on its bus from its time base.
@@ -216,6 +223,7 @@ pub fn run_session_with(
     result.with_context(|| format!("recording {}", path.clone().unwrap_or_default()))?;
     let stats = stats.with_context(|| format!("finalizing {}", path.unwrap_or_default()))?;
     let mut summary = scorer.finish(s.duration_s);
+    summary.bus_faults = lockstep.bus_fault_counts();
     if let Some(st) = &stats {
         summary.undecodable_frames = summary.undecodable_frames.max(st.undecodable());
     }

@@ -177,9 +177,14 @@ impl Checker<'_> {
     }
 }
 
-/// The first fault's onset, s since the start.
+/// The first plant fault's onset, s since the start (a bus fault is no onset: what the
+/// diagnosis raises under one alone is a false alarm).
 fn onset_s(s: &Summary) -> Option<f64> {
-    s.faults.iter().map(|f| f.onset_s).min_by(f64::total_cmp)
+    s.faults
+        .iter()
+        .filter(|f| !f.is_bus())
+        .map(|f| f.onset_s)
+        .min_by(f64::total_cmp)
 }
 
 /// Checks `expect` against a run's summary: one verdict per key present, in the order of
@@ -424,6 +429,8 @@ mod tests {
                 onset_s: 900.0,
                 magnitude: 0.01,
                 ramp_s: 0.0,
+                until_s: None,
+                bus: None,
             }],
             detections: vec![
                 Detection {

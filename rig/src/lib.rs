@@ -2,7 +2,8 @@
 //!
 //! - [`profile`]: rig profiles (a rig's DBC, the roles of its signals, what may go on its bus,
 //!   its plant and timers); the bundled one is the default rig on `dbc/tank.dbc`.
-//! - [`scenario`]: scenario files (an experiment on a rig), merged over the rig's profile.
+//! - [`scenario`]: scenario files (an experiment on a rig), merged over the rig's profile;
+//!   [`bus_fault`]: their bus faults (`[[fault]] kind = "bus"`).
 //! - [`setup`]: the validated whole (scenario, rig, calibration) that builds the plant
 //!   emulator and the diag node, for every mode: lockstep, SocketCAN processes, replay,
 //!   campaigns.
@@ -11,6 +12,7 @@
 //!
 //! Reading the input files is the only I/O here; everything else is checks and construction.
 
+pub mod bus_fault;
 pub mod profile;
 pub mod scenario;
 pub mod setup;

@@ -25,6 +25,11 @@
 //! at_s = 900
 //! area_cm2 = 0.02
 //!
+//! [[fault]]               # a bus fault: crate::bus_fault::BusFaultSpec
+//! kind = "bus"
+//! at_s = 0
+//! loss_rate = 0.2
+//!
 //! [expect]                # what the run must achieve ([`Expectations`]), checked by the bench
 //! leak_detected_within_s = 60
 //! isolated = "tank_leak"
@@ -48,6 +53,7 @@ use serde::{Deserialize, Serialize};
 use tankbench_dbc::msg::{DiagState, IsolatedFault, LeakDegree};
 use toml::value::Datetime;
 
+use crate::bus_fault::BusFaultSpec;
 use crate::profile::RigProfile;
 use crate::source::{InputError, SourceFile};
 use crate::timebase;
@@ -177,9 +183,67 @@ struct ScenarioFile {
     #[serde(default)]
     diagnosis: DiagnosisSettings,
     #[serde(default, rename = "fault")]
-    faults: Vec<FaultSpec>,
+    faults: Vec<toml::Table>,
     #[serde(default)]
     expect: Expectations,
+}
+
+/// One `[[fault]]` table: a plant fault, or a bus fault (`kind = "bus"`), told apart by `kind`.
+#[derive(Clone, Debug)]
+enum FaultTable {
+    Plant(FaultSpec),
+    Bus(BusFaultSpec),
+}
+
+impl FaultTable {
+    /// The `i`-th `[[fault]]` table of `source`, read as its kind says; a refusal names the
+    /// key (`fault[1].loss_rat`), else the table.
+    fn read(source: &SourceFile, i: usize, mut t: toml::Table) -> Result<FaultTable, InputError> {
+        let at = format!("fault[{i}]");
+        let refuse = |e: toml::de::Error| {
+            let msg = e.message().trim_end().to_string();
+            // serde's own words name an unknown key: point at its line.
+            let key = msg
+                .strip_prefix("unknown field `")
+                .and_then(|r| r.split('`').next())
+                .map_or_else(|| at.clone(), |k| format!("{at}.{k}"));
+            source.invalid(&key, msg)
+        };
+        match t.get("kind").and_then(toml::Value::as_str) {
+            Some("bus") => {
+                t.remove("kind");
+                toml::Value::Table(t)
+                    .try_into()
+                    .map(|mut b: BusFaultSpec| {
+                        b.table_index = i;
+                        FaultTable::Bus(b)
+                    })
+                    .map_err(refuse)
+            }
+            Some(k)
+                if !plant_emulator::faults::FaultKind::ALL
+                    .iter()
+                    .any(|p| p.name() == k) =>
+            {
+                let kinds: Vec<&str> = plant_emulator::faults::FaultKind::ALL
+                    .iter()
+                    .map(|p| p.name())
+                    .chain(["bus"])
+                    .collect();
+                Err(source.invalid(
+                    &format!("{at}.kind"),
+                    format!(
+                        "unknown fault kind `{k}`, expected one of {}",
+                        kinds.join(", ")
+                    ),
+                ))
+            }
+            _ => toml::Value::Table(t)
+                .try_into()
+                .map(FaultTable::Plant)
+                .map_err(refuse),
+        }
+    }
 }
 
 /// A scenario with every value in effect (the rig profile's where the file sets none).
@@ -198,7 +262,11 @@ pub struct Scenario {
     pub node: NodeSettings,
     pub controller: ControllerConfig,
     pub diagnosis: DiagnosisSettings,
+    /// The plant faults (the `[[fault]]` tables of a plant kind).
     pub faults: Vec<FaultSpec>,
+    /// The bus faults (the `[[fault]]` tables with `kind = "bus"`), applied by the bench
+    /// between the nodes.
+    pub bus_faults: Vec<BusFaultSpec>,
     /// What the run must achieve (the `[expect]` table; empty: nothing is checked).
     pub expect: Expectations,
 }
@@ -356,6 +424,7 @@ impl Scenario {
             controller,
             diagnosis: DiagnosisSettings::default(),
             faults: Vec::new(),
+            bus_faults: Vec::new(),
             expect: Expectations::default(),
         }
     }
@@ -412,6 +481,14 @@ impl Scenario {
             }
             None => timebase::DEFAULT_START_UTC_NS,
         };
+        let mut faults = Vec::new();
+        let mut bus_faults = Vec::new();
+        for (i, table) in f.faults.into_iter().enumerate() {
+            match FaultTable::read(source, i, table)? {
+                FaultTable::Plant(p) => faults.push(p),
+                FaultTable::Bus(b) => bus_faults.push(b),
+            }
+        }
         let s = Scenario {
             plant: overlay(&rig.plant, &f.plant, &source.table_keys("plant")),
             sensors: overlay(&rig.sensors, &f.sensors, &source.table_keys("sensors")),
@@ -423,7 +500,8 @@ impl Scenario {
             start_utc_ns,
             controller: f.controller,
             diagnosis: f.diagnosis,
-            faults: f.faults,
+            faults,
+            bus_faults,
             expect: f.expect,
         };
         s.validate(|key| {
@@ -435,6 +513,8 @@ impl Scenario {
                     .any(|k| key.split('.').nth(1) == Some(k.as_str()));
             if from_scenario { source } else { &rig.source }
         })?;
+        s.validate_bus_faults(Some(&rig.bus))
+            .map_err(|(key, reason)| source.invalid(&key, reason))?;
         Ok((s, rig))
     }
 
@@ -482,8 +562,11 @@ impl Scenario {
                 ),
             );
         }
-        for (i, f) in self.faults.iter().enumerate() {
-            let at = format!("fault[{i}]");
+        // A plant fault's position among all `[[fault]]` tables (bus faults take places too).
+        let mut plant_tables =
+            (0..).filter(|i| !self.bus_faults.iter().any(|b| b.table_index == *i));
+        for f in self.faults.iter() {
+            let at = format!("fault[{}]", plant_tables.next().unwrap_or_default());
             if let Err(e) = f.validate_at(&at) {
                 return bad(&format!("{at}.{}", e.field()), e.to_string());
             }
@@ -500,7 +583,23 @@ impl Scenario {
         if let Err(e) = FaultSchedule::new(self.faults.clone()) {
             return bad("fault", e.to_string());
         }
+        if let Err((key, reason)) = self.validate_bus_faults(None) {
+            return bad(&key, reason);
+        }
         self.validate_expect(|key, reason| origin(key).invalid(key, reason))
+    }
+
+    /// Checks the bus faults (against the bus's DBC when given: message names). `Err((key,
+    /// reason))` names the key as written (`fault[1].loss_rate`).
+    pub fn validate_bus_faults(
+        &self,
+        bus: Option<&tankbench_dbc::generic::Database>,
+    ) -> Result<(), (String, String)> {
+        for b in &self.bus_faults {
+            b.validate(self.duration_s, bus)
+                .map_err(|(key, reason)| (format!("fault[{}].{key}", b.table_index), reason))?;
+        }
+        Ok(())
     }
 
     /// Checks the `[expect]` table against the scenario: limits finite and positive, an onset
@@ -744,6 +843,53 @@ area_cm2 = 0.02
             e.contains("expect.leak_area_within_pct") && e.contains("no leak"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_bus_fault_parses_beside_plant_faults_and_its_errors_name_line_and_key() {
+        // GOOD ends on line 11: the bus fault's [[fault]] is line 12, its keys 13-16.
+        let text = format!(
+            "{GOOD}[[fault]]\nkind = \"bus\"\nat_s = 0\nmessages = [\"PlantLevels\"]\nloss_rate = 0.2\n"
+        );
+        let s = parse(&text).unwrap();
+        assert_eq!(s.faults.len(), 1);
+        assert_eq!(s.bus_faults.len(), 1);
+        assert_eq!(s.bus_faults[0].table_index, 1);
+        assert_eq!(s.bus_faults[0].loss_rate, 0.2);
+        let at = |text: &str| {
+            let e = parse(text).unwrap_err();
+            (e.key.clone(), e.location.map(|l| l.0), e.to_string())
+        };
+        let (key, line, _) = at(&text.replace("loss_rate = 0.2", "loss_rate = 2"));
+        assert_eq!(
+            (key.as_deref(), line),
+            (Some("fault[1].loss_rate"), Some(16))
+        );
+        let (key, line, msg) = at(&text.replace("\"PlantLevels\"", "\"PlantLevel\""));
+        assert_eq!(
+            (key.as_deref(), line),
+            (Some("fault[1].messages[0]"), Some(15)),
+            "{msg}"
+        );
+        assert!(msg.contains("PlantLevel") && msg.contains("DBC"), "{msg}");
+        let (_, line, msg) = at(&text.replace("loss_rate", "loss_rat"));
+        assert!(
+            line == Some(16) && msg.contains("fault[1].loss_rat"),
+            "{msg}"
+        );
+        let (_, _, msg) = at(&text.replace("\"bus\"", "\"buss\""));
+        assert!(
+            msg.contains("buss") && msg.contains("bus") && msg.contains("leak"),
+            "{msg}"
+        );
+        // A plant fault after a bus fault keeps its own table index in messages.
+        let bus_first = GOOD.replace(
+            "[[fault]]",
+            "[[fault]]\nkind = \"bus\"\nat_s = 0\nsilent = true\n[[fault]]",
+        );
+        assert_eq!(parse(&bus_first).unwrap().bus_faults[0].table_index, 0);
+        let (key, _, msg) = at(&bus_first.replace("at_s = 30", "at_s = 300"));
+        assert_eq!(key.as_deref(), Some("fault[1].at_s"), "{msg}");
     }
 
     #[test]
