@@ -10,7 +10,8 @@
 //!   without one: a bus fault alone is no onset);
 //! - `e2e`: the E2E checks of both nodes, from their DiagE2E and PlantE2E frames;
 //! - `estimate`: the last `DiagEstimate`/`DiagStatus` beside the true leak;
-//! - `control`: IAE and max |e| of the measured H1 after settling;
+//! - `control`: IAE and max |e| of the measured H1 after settling (a protected frame that fails
+//!   its E2E CRC is not read, as its receiver drops it);
 //! - `latency`: sensor frame to pump command, p50/p99/max (from the frames' timestamps).
 //!
 //! The bus is the rig's ([`tankbench_rig::RigProfile::bus`]): H1 and the pump command are read
@@ -371,6 +372,8 @@ pub struct Scorer {
     /// Bench time runs this many times faster than the kernel clock (live runs at --speed):
     /// latencies are reported in real time.
     speed: f64,
+    /// Check the E2E CRC of protected frames before reading them.
+    check_e2e: bool,
 }
 
 impl Scorer {
@@ -429,7 +432,15 @@ impl Scorer {
             scenario: scenario.into(),
             end_ns: 0,
             speed: 1.0,
+            check_e2e: true,
         }
+    }
+
+    /// Whether protected frames are CRC-checked before they are read (default: yes). A
+    /// lockstep run without bus faults corrupts no frame: it skips the work.
+    pub fn with_e2e_checks(mut self, on: bool) -> Self {
+        self.check_e2e = on;
+        self
     }
 
     /// Frames are observed in bench time that runs `speed` times faster than real time:
@@ -489,6 +500,17 @@ impl Scorer {
         };
         if f.rtr || f.dlc != def.dlc {
             self.undecodable += 1;
+            return;
+        }
+        // A protected frame that fails its CRC is dropped by its receiver: not read here
+        // either (a corrupted H1 is no level of the plant).
+        let r = &self.bus.roles;
+        if self.check_e2e
+            && [&r.level_e2e, &r.flow_e2e, &r.cmd_e2e]
+                .into_iter()
+                .flatten()
+                .any(|p| p.matches(f) && p.check(f).is_none())
+        {
             return;
         }
         if let Some(Ok(h1_cm)) = self.bus.roles.h1_cm.read(f) {

@@ -182,7 +182,9 @@ pub fn run_session_with(
         None => None,
     };
     let start_ns = s.start_utc_ns;
-    let mut scorer = scorer_for(setup, "lockstep", start_ns);
+    // Without bus faults no frame of this bus is corrupted: no CRC work in the scorer.
+    let mut scorer = scorer_for(setup, "lockstep", start_ns)
+        .with_e2e_checks(!setup.scenario.bus_faults.is_empty());
     let end_ns = lockstep.end_ns();
     let mut bar = crate::progress::Progress::new(
         Some(s.duration_s as u64),

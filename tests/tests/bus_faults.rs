@@ -432,3 +432,29 @@ fn a_bus_fault_run_records_the_same_bytes_on_every_rerun() {
         "two runs of one scenario recorded different bytes"
     );
 }
+
+#[test]
+fn the_bundled_bus_loss_scenario_meets_its_expectations() {
+    let path = tankbench_tests::ws_path("scenarios/bus-loss.toml");
+    let setup = Setup::load(&path, &tankbench_rig::Overrides::default()).expect("bus-loss.toml");
+    let s = run_session(&setup, &SessionOptions::default())
+        .expect("run")
+        .summary;
+    let bus = s.bus_faults.expect("bus fault counts");
+    assert!(
+        bus.dropped > 5_000 && bus.corrupted > 100 && bus.delayed > 20_000,
+        "{bus:?}"
+    );
+    let diag = s.e2e.diag_node.expect("DiagE2E");
+    let emu = s.e2e.emulator.expect("PlantE2E");
+    assert_eq!(
+        diag.crc_errors + emu.crc_errors,
+        bus.corrupted,
+        "{diag:?} {emu:?}"
+    );
+    assert_eq!(s.faults.iter().filter(|f| f.is_bus()).count(), 2);
+    assert!(!s.verdicts.is_empty());
+    for v in &s.verdicts {
+        assert!(v.passed, "{}: {}", v.name, v.detail);
+    }
+}
