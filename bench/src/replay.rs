@@ -130,6 +130,10 @@ pub struct MessageComparison {
     /// The two sequences drifted more than [`MAX_LAG_FRAMES`] apart: from there on only the
     /// counts were followed (never exact).
     pub lag_exceeded: bool,
+    /// The session's bus faults act on this message's frames: the recording holds what
+    /// crossed the bus (lost, corrupted, late frames), not what the node sent, so it is
+    /// compared without being required to match.
+    pub bus_faulted: bool,
 }
 
 impl MessageComparison {
@@ -170,9 +174,10 @@ pub struct ReplayReport {
 }
 
 impl ReplayReport {
-    /// Every diag-node message replayed exactly (counts, and sequences of [`COMPARED`]).
+    /// Every diag-node message replayed exactly (counts, and sequences of [`COMPARED`]), but
+    /// those the session's bus faults act on.
     pub fn is_exact(&self) -> bool {
-        self.messages.iter().all(MessageComparison::is_exact)
+        self.messages.iter().all(|m| m.bus_faulted || m.is_exact())
     }
 
     /// The comparison of message `name`.
@@ -369,6 +374,13 @@ impl Replayer {
     /// recording's clock), and a scorer for the scenario's ground truth.
     pub fn new(setup: &Setup, start_ns: u64) -> Result<Self, diag_node::config::ConfigError> {
         let node = setup.diag.node(start_ns)?;
+        let bus_faulted = |name: &str| {
+            setup.scenario.bus_faults.iter().any(|b| {
+                b.acts_on_frames()
+                    && b.sender != Some(tankbench_rig::bus_fault::BusSender::Emulator)
+                    && (b.messages.is_empty() || b.messages.iter().any(|m| m == name))
+            })
+        };
         let tracked = diag_outputs(setup)
             .into_iter()
             .map(|(name, id, extended, sequence_checked)| TrackedMsg {
@@ -379,7 +391,6 @@ impl Replayer {
                 pairs: 0,
                 tail: (0, 0),
                 cmp: MessageComparison {
-                    name,
                     recorded: 0,
                     replayed: 0,
                     sequence_checked,
@@ -387,6 +398,8 @@ impl Replayer {
                     same_payload: 0,
                     first_mismatch: None,
                     lag_exceeded: false,
+                    bus_faulted: bus_faulted(&name),
+                    name,
                 },
             })
             .collect();
@@ -831,6 +844,12 @@ pub fn report_lines(r: &ReplayReport, input: &Path) -> Vec<String> {
                 m.same_payload,
                 pct(m.same_payload)
             ));
+            if m.bus_faulted {
+                out.push(format!(
+                    "  the scenario's bus faults act on {}: the recording holds what crossed the bus, not what the node sent (not required to match)",
+                    m.name
+                ));
+            }
             if let Some(mm) = &m.first_mismatch {
                 out.push(format!(
                     "  first mismatch, {} frame #{}: recorded {} / replayed {}",
@@ -1356,6 +1375,7 @@ area_cm2 = 0.02
                 same_payload: 0,
                 first_mismatch: None,
                 lag_exceeded: false,
+                bus_faulted: false,
             },
         };
         for i in 0..(3 * MAX_LAG_FRAMES as u64) {

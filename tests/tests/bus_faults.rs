@@ -458,3 +458,60 @@ fn the_bundled_bus_loss_scenario_meets_its_expectations() {
         assert!(v.passed, "{}: {}", v.name, v.detail);
     }
 }
+
+#[test]
+fn a_bus_loss_session_through_the_binary_keeps_its_summary_keys_and_replays_exactly_where_the_bus_spared_the_diag_node()
+ {
+    use std::time::Duration;
+    let dir = tankbench_tests::TempDir::new("bus-loss-replay");
+    let scenario = tankbench_tests::ws_path("scenarios/bus-loss.toml");
+    let out = dir.join("out");
+    tankbench_tests::bench_run(&scenario, &out, &[], Duration::from_secs(300))
+        .assert_success("bench run scenarios/bus-loss.toml");
+    let s = tankbench_tests::read_summary(&out);
+    assert!(
+        s["bus_faults"]["dropped"].as_u64() > Some(5_000),
+        "{}",
+        s["bus_faults"]
+    );
+    assert!(
+        s["e2e"]["diag_node"]["crc_errors"].as_u64() > Some(100),
+        "{}",
+        s["e2e"]
+    );
+    assert_eq!(s["faults"][0]["kind"], "bus");
+    assert_eq!(s["faults"][0]["bus"]["loss_rate"], 0.2);
+    let mut c = tankbench_tests::command("bench");
+    c.arg("replay").arg(out.join("session.mcap"));
+    let o = tankbench_tests::run_timeout(&mut c, Duration::from_secs(300));
+    o.assert_success("bench replay of a bus-loss session");
+    // The sensor frames' faults reach the replayed node as they reached the running one; the
+    // corrupted pump commands are what crossed the bus, not what the node sent.
+    assert!(
+        o.stdout
+            .contains("exact match: 18001/18001 DiagStatus frames"),
+        "{}",
+        o.stdout
+    );
+    assert!(o.stdout.contains("not required to match"), "{}", o.stdout);
+}
+
+#[test]
+fn bench_run_iface_refuses_a_scenario_with_bus_faults_naming_the_fault() {
+    let dir = tankbench_tests::TempDir::new("bus-loss-iface");
+    let scenario = tankbench_tests::ws_path("scenarios/bus-loss.toml");
+    let o = tankbench_tests::bench_run(
+        &scenario,
+        &dir.join("out"),
+        &["--iface", "vcan0"],
+        std::time::Duration::from_secs(60),
+    );
+    assert_eq!(o.code(), Some(2), "{}", o.stderr);
+    assert!(
+        o.stderr.contains("bus-loss.toml: line 13")
+            && o.stderr.contains("fault[0]")
+            && o.stderr.contains("lockstep"),
+        "{}",
+        o.stderr
+    );
+}
