@@ -105,6 +105,13 @@ fn run(args: Args) -> anyhow::Result<()> {
                 calibration: None,
             };
             let mut setup = Setup::load(p, &o)?;
+            if !setup.scenario.bus_faults.is_empty() {
+                tracing::warn!(
+                    "{}: its {} bus fault(s) are injected by the bench's lockstep bus only; this node sends its frames unfaulted",
+                    p.display(),
+                    setup.scenario.bus_faults.len()
+                );
+            }
             if let Some(w) = args.watchdog_ms {
                 check_watchdog(w, setup.scenario.sensors.period_ms)?;
                 setup.scenario.emulator.watchdog_ms = w;
