@@ -21,7 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tankbench_dbc::CanFrame;
 use tankbench_dbc::generic::Database;
-use tankbench_rig::bus_fault::{BusFaultSpec, BusSender};
+use tankbench_rig::bus_fault::{BusFaultSpec, BusSender, MAX_BUS_FAULTS};
 
 use crate::lockstep::Sender;
 
@@ -49,6 +49,8 @@ pub struct BusFaultCounts {
 pub enum BusFaultError {
     #[error("fault[{index}].messages: no message {name:?} in the bus's DBC")]
     UnknownMessage { index: usize, name: String },
+    #[error("{0} bus faults: at most {MAX_BUS_FAULTS} (one bit each in a frame's selection)")]
+    TooMany(usize),
 }
 
 /// One fault, resolved against the bus and the time base.
@@ -132,9 +134,6 @@ impl Ord for Delayed {
     }
 }
 
-/// The most bus faults one scenario may hold (a bit each in a frame's selection mask).
-pub const MAX_BUS_FAULTS: usize = 64;
-
 /// The injector of a scenario's bus faults.
 #[derive(Clone, Debug)]
 pub struct BusFaultInjector {
@@ -166,9 +165,12 @@ impl BusFaultInjector {
         if specs.is_empty() {
             return Ok(None);
         }
+        if specs.len() > MAX_BUS_FAULTS {
+            return Err(BusFaultError::TooMany(specs.len()));
+        }
         let ns = |s: f64| start_ns.saturating_add((s * 1e9).round() as u64);
         let mut faults = Vec::with_capacity(specs.len());
-        for s in specs.iter().take(MAX_BUS_FAULTS) {
+        for s in specs {
             let mut ids = Vec::with_capacity(s.messages.len());
             for name in &s.messages {
                 let m = bus

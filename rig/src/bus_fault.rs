@@ -31,6 +31,8 @@
 use serde::{Deserialize, Serialize};
 use tankbench_dbc::generic::Database;
 
+/// The most bus faults one scenario may hold.
+pub const MAX_BUS_FAULTS: usize = 64;
 /// Longest delay or jitter of a bus fault, ms.
 pub const MAX_DELAY_MS: f64 = 10_000.0;
 /// Shortest babble period, ms (a classic frame of 8 bytes takes about 0.11 ms at 1 Mbit/s).

@@ -595,6 +595,15 @@ impl Scenario {
         &self,
         bus: Option<&tankbench_dbc::generic::Database>,
     ) -> Result<(), (String, String)> {
+        if let Some(b) = self.bus_faults.get(crate::bus_fault::MAX_BUS_FAULTS) {
+            return Err((
+                format!("fault[{}]", b.table_index),
+                format!(
+                    "at most {} bus faults in a scenario",
+                    crate::bus_fault::MAX_BUS_FAULTS
+                ),
+            ));
+        }
         for b in &self.bus_faults {
             b.validate(self.duration_s, bus)
                 .map_err(|(key, reason)| (format!("fault[{}].{key}", b.table_index), reason))?;
@@ -888,6 +897,12 @@ area_cm2 = 0.02
             "[[fault]]\nkind = \"bus\"\nat_s = 0\nsilent = true\n[[fault]]",
         );
         assert_eq!(parse(&bus_first).unwrap().bus_faults[0].table_index, 0);
+        let many = format!(
+            "{GOOD}{}",
+            "[[fault]]\nkind = \"bus\"\nat_s = 0\nsilent = true\n".repeat(65)
+        );
+        let (key, _, msg) = at(&many);
+        assert_eq!(key.as_deref(), Some("fault[65]"), "{msg}");
         let (key, _, msg) = at(&bus_first.replace("at_s = 30", "at_s = 300"));
         assert_eq!(key.as_deref(), Some("fault[1].at_s"), "{msg}");
     }
