@@ -111,7 +111,10 @@ fn recording_reads_back_through_mcap_crate_with_same_frames_values_and_counts() 
                 assert_ne!(v[k], serde_json::json!(false), "{k} written as false");
             }
             assert_eq!(v["dlc"].as_u64().unwrap(), u64::from(want.frame.dlc));
-            assert!(v.get("interface").is_none(), "the interface is the channel's");
+            assert!(
+                v.get("interface").is_none(),
+                "the interface is the channel's"
+            );
             let data = base64::engine::general_purpose::STANDARD
                 .decode(v["data"].as_str().unwrap())
                 .unwrap();

@@ -188,7 +188,10 @@ mod tests {
         let f = CanFrame::new(0x100, &[1, 2]);
         let mut out = Vec::new();
         write_raw_json(&mut out, &f);
-        assert_eq!(std::str::from_utf8(&out).unwrap(), r#"{"id":256,"dlc":2,"data":"AQI="}"#);
+        assert_eq!(
+            std::str::from_utf8(&out).unwrap(),
+            r#"{"id":256,"dlc":2,"data":"AQI="}"#
+        );
         let mut out = Vec::new();
         let mut x = CanFrame::new(0x1CF0_0400, &[]);
         x.extended = true;
