@@ -196,9 +196,11 @@ enum Cmd {
     /// session.mcap, or a .mcap file) the levels, pump and inflow, Kalman residual with its
     /// LRT, CUSUM, RLS and EKF estimates and a timeline of the stage flags on one time axis,
     /// beside the detection table, control figures and verdicts of summary.json (computed
-    /// from the frames when there is none); for a campaign directory, campaign.html.
+    /// from the frames when there is none); for a campaign directory, campaign.html; for a
+    /// random-rig campaign directory (`bench campaign --rigs N`), rig-campaign.html with one
+    /// row per rig.
     Report {
-        /// Session directory, recording (.mcap) or campaign directory.
+        /// Session directory, recording (.mcap), campaign or random-rig campaign directory.
         input: PathBuf,
         /// Output file (default: DIR/report.html, FILE.html beside a recording, or
         /// DIR/campaign.html).

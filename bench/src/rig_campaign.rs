@@ -21,7 +21,8 @@
 //! them; without leak-free runs, twice the calibration run's time to reach the setpoint plus
 //! 400 s), at least 600 s, plus a jitter of [0, 200) s.
 //!
-//! Outputs (written atomically): `OUT/rig-campaign.md` (targets, per-size, per-controller,
+//! Outputs (written atomically): `OUT/rig-campaign.html` (one row per rig with its outcome,
+//! and the targets: `bench report OUT` remakes it), `OUT/rig-campaign.md` (targets, per-size, per-controller,
 //! per-period tables, the calibration's own coverage, refused and flagged rigs),
 //! `OUT/rig-runs.csv` (one row per run), `OUT/rigs.csv` (one row per rig: its parameters and
 //! calibration), `OUT/rig-runs.jsonl` (every run's summary), and per rig `OUT/rigNNN/`: the
@@ -610,6 +611,8 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
     write_atomic(&opts.out_dir.join("rigs.csv"), rigs_csv(&rigs).as_bytes())?;
     write_atomic(&opts.out_dir.join("rig-runs.jsonl"), jsonl.as_bytes())?;
     write_atomic(&opts.out_dir.join("rig-campaign.md"), markdown.as_bytes())?;
+    let (page, _) = crate::report::rig_campaign::rig_campaign_page(&opts.out_dir)?;
+    write_atomic(&opts.out_dir.join("rig-campaign.html"), page.as_bytes())?;
     Ok(RigCampaignReport {
         rigs,
         markdown,

@@ -307,9 +307,13 @@ fn a_small_random_rig_campaign_calibrates_each_rig_as_a_user_would_and_holds_its
         "rig-runs.csv",
         "rigs.csv",
         "rig-runs.jsonl",
+        "rig-campaign.html",
     ] {
         assert!(dir.join(f).exists(), "{f}");
     }
+    // The HTML report: one row per rig.
+    let page = std::fs::read_to_string(dir.join("rig-campaign.html")).expect("rig-campaign.html");
+    assert_eq!(page.matches("<tr><td>rig0").count(), 3, "one row per rig");
     assert!(dir.join("rig000/calibration.toml").exists());
     assert!(report.markdown.contains("## Targets"));
     assert_eq!(report.rigs.len(), 3);

@@ -18,6 +18,7 @@
 pub mod campaign;
 pub mod envelope;
 pub mod html;
+pub mod rig_campaign;
 pub mod roles;
 pub mod session;
 pub mod svg;
@@ -71,6 +72,8 @@ pub enum ReportInput {
     },
     /// A campaign directory.
     Campaign { dir: PathBuf },
+    /// A random-rig campaign directory (`bench campaign --rigs N`).
+    RigCampaign { dir: PathBuf },
 }
 
 impl ReportInput {
@@ -85,13 +88,18 @@ impl ReportInput {
                     dir: path.to_owned(),
                 });
             }
+            if path.join("rigs.csv").is_file() && path.join("rig-runs.csv").is_file() {
+                return Ok(ReportInput::RigCampaign {
+                    dir: path.to_owned(),
+                });
+            }
             let mcap = path.join("session.mcap");
             if mcap.is_file() {
                 let summary = Some(path.join("summary.json")).filter(|p| p.is_file());
                 return Ok(ReportInput::Session { mcap, summary });
             }
             return Err(ReportError::Input(format!(
-                "{}: neither a session directory (no session.mcap) nor a campaign directory (no campaign.csv)",
+                "{}: neither a session directory (no session.mcap) nor a campaign directory (no campaign.csv, no rigs.csv and rig-runs.csv)",
                 path.display()
             )));
         }
@@ -106,6 +114,7 @@ impl ReportInput {
     pub fn default_out(&self, given: &Path) -> PathBuf {
         match self {
             ReportInput::Campaign { dir } => dir.join("campaign.html"),
+            ReportInput::RigCampaign { dir } => dir.join("rig-campaign.html"),
             ReportInput::Session { mcap, .. } if given.is_dir() => {
                 mcap.parent().unwrap_or(Path::new(".")).join("report.html")
             }
@@ -172,6 +181,16 @@ pub fn write_report(opts: &ReportOptions) -> Result<Written, ReportError> {
                 jsonl.as_deref().map(|t| (t, jsonl_origin.as_str())),
             )?;
             (page.html, "campaign", page.runs as u64, None)
+        }
+        ReportInput::RigCampaign { dir } => {
+            if opts.summary.is_some() {
+                return Err(ReportError::Input(format!(
+                    "{}: --summary applies to a session, not to a campaign",
+                    dir.display()
+                )));
+            }
+            let (html, rigs) = rig_campaign::rig_campaign_page(dir)?;
+            (html, "rig campaign", rigs as u64, None)
         }
         ReportInput::Session { mcap, summary } => {
             let src = match opts.summary.clone().or_else(|| summary.clone()) {
