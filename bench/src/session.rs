@@ -241,6 +241,9 @@ pub fn run_session_with(
     })
 }
 
+/// A function handed every frame that crosses the bus, with its time on the bus's clock.
+pub type FrameTap<'a> = &'a mut dyn FnMut(u64, &CanFrame);
+
 /// `bench run` lockstep: `out_dir/session.mcap` and `out_dir/summary.json`.
 pub fn run_lockstep_session(setup: &Setup, out_dir: &Path) -> anyhow::Result<Summary> {
     run_lockstep_session_with(setup, out_dir, None, None)
@@ -262,7 +265,7 @@ pub fn run_lockstep_session_with(
     setup: &Setup,
     out_dir: &Path,
     interrupt: Option<Interrupt>,
-    tap: Option<&mut dyn FnMut(u64, &CanFrame)>,
+    tap: Option<FrameTap<'_>>,
 ) -> anyhow::Result<Summary> {
     let dir = OutputDir::claim(out_dir, "--out")?;
     let mcap = dir.join("session.mcap");

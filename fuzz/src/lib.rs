@@ -27,8 +27,11 @@ use tankbench_rig::{RigProfile, Scenario, Setup, SourceFile};
 /// what the nodes and the parsers need (a few MiB).
 pub const MEMORY_LIMIT: usize = 320 << 20;
 
+/// A fuzz target: one input, any bytes.
+pub type Target = fn(&[u8]);
+
 /// The targets by name (the libFuzzer binaries' names).
-pub const TARGETS: [(&str, fn(&[u8])); 6] = [
+pub const TARGETS: [(&str, Target); 6] = [
     ("scenario", scenario),
     ("rig_profile", rig_profile),
     ("calibration", calibration),

@@ -145,8 +145,7 @@ fn a_calibration_of_another_period_is_refused_before_the_run_naming_both_periods
         "name = \"p50\"\nduration_s = 600\nseed = 3\n[sensors]\nperiod_ms = 50\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n[[fault]]\nkind = \"leak\"\nat_s = 400\narea_cm2 = 0.02\n",
     );
     let e = Setup::from_parts(s, rig, Calibration::bundled())
-        .err()
-        .expect("a calibration of another period is refused");
+        .expect_err("a calibration of another period is refused");
     let msg = e.to_string();
     assert!(msg.contains("period"), "{msg}");
     assert!(msg.contains("50") && msg.contains("100"), "{msg}");
