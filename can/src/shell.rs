@@ -113,6 +113,36 @@ pub fn write_stats<T: Serialize>(path: &Path, stats: &NodeStats<T>) -> std::io::
     std::fs::rename(&tmp, path)
 }
 
+/// The end of a node process, the same for both binaries: its stats to `stats_out` (when
+/// asked), then why it stopped (logged), or the bus error that stopped it, with the interface.
+pub fn finish<T: Serialize>(
+    node: &str,
+    iface: &str,
+    stats_out: Option<&Path>,
+    result: Result<StopReason, crate::transport::TransportError>,
+    drive: DriveStats,
+    node_stats: T,
+) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    if let Some(path) = stats_out {
+        let s = NodeStats {
+            node: node.to_string(),
+            iface: iface.to_string(),
+            stop: result.as_ref().ok().copied(),
+            error: result.as_ref().err().map(ToString::to_string),
+            drive,
+            node_stats,
+        };
+        write_stats(path, &s).with_context(|| format!("writing {}", path.display()))?;
+    }
+    match result {
+        Ok(StopReason::Shutdown) => tracing::info!("stopped by signal"),
+        Ok(StopReason::Duration) => tracing::info!("duration reached"),
+        Err(e) => return Err(e).context(format!("on {iface}")),
+    }
+    Ok(())
+}
+
 /// Reads a stats file written by [`write_stats`].
 pub fn read_stats<T: serde::de::DeserializeOwned>(path: &Path) -> Result<NodeStats<T>, String> {
     let text = std::fs::read_to_string(path)

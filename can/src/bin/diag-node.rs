@@ -11,15 +11,14 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Parser;
 use diag_node::control::{ControllerConfig, ControllerKind};
 use diag_node::diagnosis::DiagReport;
 use diag_node::node::NodeCounters;
 use serde::Serialize;
-use tankbench_can::driver::{DriveOptions, DriveStats, StopReason};
+use tankbench_can::driver::{DriveOptions, DriveStats};
 use tankbench_can::live::{self, LiveServer};
-use tankbench_can::shell::{self, InputError, NodeStats};
+use tankbench_can::shell::{self, InputError};
 use tankbench_rig::{DiagSetup, Overrides, RigProfile, Setup};
 
 /// Level control and leak diagnosis on a SocketCAN interface.
@@ -158,25 +157,16 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         },
     );
-    if let Some(path) = &args.stats_out {
-        let s = NodeStats {
-            node: "diag-node".to_string(),
-            iface: args.iface.clone(),
-            stop: result.as_ref().ok().copied(),
-            error: result.as_ref().err().map(ToString::to_string),
-            drive: stats,
-            node_stats: DiagStats {
-                counters: node.counters(),
-                sensor_timeout: node.sensor_timeout(),
-                report: node.report(),
-            },
-        };
-        shell::write_stats(path, &s).with_context(|| format!("writing {}", path.display()))?;
-    }
-    match result {
-        Ok(StopReason::Shutdown) => tracing::info!("stopped by signal"),
-        Ok(StopReason::Duration) => tracing::info!("duration reached"),
-        Err(e) => return Err(e).context(format!("on {}", args.iface)),
-    }
-    Ok(())
+    shell::finish(
+        "diag-node",
+        &args.iface,
+        args.stats_out.as_deref(),
+        result,
+        stats,
+        DiagStats {
+            counters: node.counters(),
+            sensor_timeout: node.sensor_timeout(),
+            report: node.report(),
+        },
+    )
 }

@@ -10,14 +10,13 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Parser;
 use plant_emulator::faults::FaultSchedule;
 use plant_emulator::node::{EmulatorCounters, EmulatorNode};
 use serde::Serialize;
-use tankbench_can::driver::{DriveOptions, DriveStats, StopReason};
+use tankbench_can::driver::{DriveOptions, DriveStats};
 use tankbench_can::live::{self, LiveServer};
-use tankbench_can::shell::{self, InputError, NodeStats};
+use tankbench_can::shell::{self, InputError};
 use tankbench_rig::{Overrides, RigProfile, Setup};
 
 /// Emulate the two-tank rig on a SocketCAN interface.
@@ -169,24 +168,15 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         },
     );
-    if let Some(path) = &args.stats_out {
-        let s = NodeStats {
-            node: "plant-emulator".to_string(),
-            iface: args.iface.clone(),
-            stop: result.as_ref().ok().copied(),
-            error: result.as_ref().err().map(ToString::to_string),
-            drive: stats,
-            node_stats: EmulatorStats {
-                counters: node.counters(),
-                watchdog_tripped: node.watchdog_tripped(),
-            },
-        };
-        shell::write_stats(path, &s).with_context(|| format!("writing {}", path.display()))?;
-    }
-    match result {
-        Ok(StopReason::Shutdown) => tracing::info!("stopped by signal"),
-        Ok(StopReason::Duration) => tracing::info!("scenario duration reached"),
-        Err(e) => return Err(e).context(format!("on {}", args.iface)),
-    }
-    Ok(())
+    shell::finish(
+        "plant-emulator",
+        &args.iface,
+        args.stats_out.as_deref(),
+        result,
+        stats,
+        EmulatorStats {
+            counters: node.counters(),
+            watchdog_tripped: node.watchdog_tripped(),
+        },
+    )
 }
