@@ -261,9 +261,8 @@ fn stage_delay(s: &Summary, stages: &[&str]) -> Option<f64> {
 fn a_5_percent_leak_under_20_percent_sensor_frame_loss_is_still_flagged_by_the_model_based_stages()
 {
     // The Kalman LRT, the CUSUM and the EKF flag the leak with a fifth of the sensor frames
-    // lost, under the continuous controllers (on/off raises these flags under loss without a
-    // leak too: see the leak-free test); leak_detected itself is not reached under loss (the
-    // ignored test below says why).
+    // lost, under the continuous controllers: they predict through the lost periods instead
+    // of stepping over them.
     for kind in ["p", "pi", "pid"] {
         let (clean, lossy) = leak_5_percent(kind);
         let d0 = leak_delay(&clean)
@@ -284,7 +283,6 @@ fn a_5_percent_leak_under_20_percent_sensor_frame_loss_is_still_flagged_by_the_m
 }
 
 #[test]
-#[ignore = "fails today: stage 2 (slope) resets its 20 s window on every sample without Qi, so with PlantInflow frames lost possible_leak never rises and the fusion never reaches leak_detected (stages 3 and 5 do flag the leak); run with -- --ignored"]
 fn a_5_percent_leak_under_20_percent_sensor_frame_loss_reaches_leak_detected_under_each_controller()
 {
     for kind in ["onoff", "p", "pi", "pid"] {

@@ -126,10 +126,23 @@ impl EkfStage {
         }
     }
 
-    /// One sample (needs Qi, and H2 in the two-tank configuration).
-    pub fn update(&mut self, s: &Sample) -> EkfOutput {
-        let Some(qi) = s.qi_cm3s else { return self.out };
-        let qi = qi - self.inflow_offset_cm3s;
+    /// A sample period that brought no sample (its frames lost): the EKF predicts through it
+    /// with the calibrated pump model's inflow `q_model_cm3s`.
+    pub fn predict_lost(&mut self, q_model_cm3s: f64) {
+        if let Some(e) = &mut self.ekf {
+            e.predict(q_model_cm3s);
+        }
+    }
+
+    /// One sample (needs H2 in the two-tank configuration). Without Qi (its frame lost) the
+    /// prediction takes the calibrated pump model's inflow `q_model_cm3s`; the filter never
+    /// starts on such a sample.
+    pub fn update(&mut self, s: &Sample, q_model_cm3s: f64) -> EkfOutput {
+        let qi = match s.qi_cm3s {
+            Some(qi) => qi - self.inflow_offset_cm3s,
+            None if self.ekf.is_some() && q_model_cm3s.is_finite() => q_model_cm3s,
+            None => return self.out,
+        };
         let h2 = match (s.h2_cm, self.params.single_tank) {
             (Some(h2), _) => h2,
             (None, true) => 0.0,

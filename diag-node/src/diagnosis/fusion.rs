@@ -499,6 +499,8 @@ mod tests {
             bias_se_cm3s: 0.01,
             bias12_se_cm3s: 0.01,
             threshold_cm3s: 0.53,
+            hole_bound_cm3s: 0.0,
+            hole_bound12_cm3s: 0.0,
             h1_mean_cm: 30.0,
             qi_mean_cm3s: 43.0,
         };

@@ -244,14 +244,31 @@ impl KalmanStage {
         &self.filter
     }
 
-    /// One sample (called once the diagnosis is armed).
+    /// A sample period that brought no sample (its H1 frame lost): the filter predicts
+    /// through it with the pump command the actuator held (eq. 12 without the correction),
+    /// so the next sample is compared with the state of its own period. The tests see
+    /// nothing of it.
+    pub fn predict_lost(&mut self, u_pct: f64) {
+        if self.armed {
+            let y = self.filter.predicted_output();
+            // A residual of zero: eq. (12) without the K0 e(k) term.
+            let _ = self.filter.step(u_pct - self.u0, &y);
+        }
+    }
+
+    /// One sample (called once the diagnosis is armed). A sample without Qi (its frame
+    /// lost) corrects the filter with the levels only and leaves the flow channel's test
+    /// alone; the filter never starts on one.
     pub fn update(&mut self, s: &Sample) -> KalmanOutput {
-        let (Some(qi), Some(h2)) = (
-            s.qi_cm3s,
-            s.h2_cm.or(if self.single_tank { Some(0.0) } else { None }),
-        ) else {
+        let Some(h2) = s.h2_cm.or(if self.single_tank { Some(0.0) } else { None }) else {
             return self.out;
         };
+        let qi = match s.qi_cm3s {
+            Some(q) => q,
+            None if self.armed => self.q0 + self.filter.predicted_output()[0],
+            None => return self.out,
+        };
+        let qi_measured = s.qi_cm3s.is_some();
         if !self.armed {
             // First sample after arming: start the filter at the measured state.
             self.armed = true;
@@ -296,7 +313,9 @@ impl KalmanStage {
             let (_, g_minus) = self.cusum.sums();
             out.cusum_stat = g_minus;
             out.cusum_alarm = g_minus > self.cusum_h;
-            out.flow_alarm = self.flow_lrt.update(z_q).alarm;
+            if qi_measured {
+                out.flow_alarm = self.flow_lrt.update(z_q).alarm;
+            }
         }
         self.out = out;
         out

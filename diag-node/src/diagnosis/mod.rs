@@ -178,7 +178,15 @@ pub struct Diagnosis {
     noise_in_use: (f64, f64),
     noise_blocks_seen: u64,
     report: DiagReport,
+    /// The sample period, s, and the last sample's time and pump command (lost periods in
+    /// between are predicted through with that command, which the actuator held).
+    period_s: f64,
+    last_sample: Option<(f64, f64)>,
 }
+
+/// Lost sample periods the model stages predict through; a longer silence is the sensor
+/// timeout's (the node's safe state), not a hole.
+const MAX_LOST_PERIODS: usize = 10;
 
 /// Blocks of the running noise estimate before the thresholds follow it.
 const NOISE_BLOCKS_FOR_THRESHOLDS: u64 = 3;
@@ -237,6 +245,8 @@ impl Diagnosis {
             limits: limits::LimitChecks::new(cal, period_s),
             stages,
             rig,
+            period_s,
+            last_sample: None,
             fusion: fusion::Fusion::new(cal),
             noise_in_use: (cal.noise.level_sigma_cm, cal.noise.flow_sigma_cm3s),
             noise_blocks_seen: 0,
@@ -293,8 +303,23 @@ impl Diagnosis {
                 };
                 return &self.report;
             }
-            Some(st) => st.rls.observe_input(s.u_pct),
+            Some(st) => {
+                // Periods whose samples never came (H1 frames lost on the bus): the stages
+                // that model the rig's dynamics predict through them.
+                if let Some((t0, u0)) = self.last_sample {
+                    let lost = ((s.t_s - t0) / self.period_s).round() - 1.0;
+                    if lost >= 1.0 && lost <= MAX_LOST_PERIODS as f64 {
+                        for _ in 0..lost as usize {
+                            let q = st.rls.lost_period(u0);
+                            st.kalman.predict_lost(u0);
+                            st.ekf.predict_lost(q);
+                        }
+                    }
+                }
+                st.rls.observe_input(s.u_pct)
+            }
         };
+        self.last_sample = Some((s.t_s, s.u_pct));
         self.rig.observe_noise(s.h1_cm, s.h2_cm, s.qi_cm3s, q_model);
         self.follow_noise();
         let armed = self.arm.update(s);
@@ -312,7 +337,7 @@ impl Diagnosis {
         let slope = st.slope.update(s);
         let kf = st.kalman.update(s);
         let rls = st.rls.update(s);
-        let ekf = st.ekf.update(s);
+        let ekf = st.ekf.update(s, q_model);
         let flags = StageFlags {
             limit: limit.alarm,
             slope: slope.alarm,

@@ -147,6 +147,14 @@ impl RlsStage {
         self.q_model
     }
 
+    /// A sample period that brought no sample: the pump model advances with the command the
+    /// actuator held, the window gets a hole for the measurement. Returns the model's inflow.
+    pub fn lost_period(&mut self, u_pct: f64) -> f64 {
+        let q = self.observe_input(u_pct);
+        self.r_window.push(f64::NAN);
+        q
+    }
+
     /// One sample (called once the diagnosis is armed, after [`RlsStage::observe_input`]).
     pub fn update(&mut self, s: &Sample) -> RlsOutput {
         let Some(qi) = s.qi_cm3s else {

@@ -25,6 +25,16 @@
 //! noise than two samples), with the flows integrated over exactly the same intervals, so the
 //! balance is exact for any trajectory. It is evaluated once per second.
 //!
+//! ## Samples that did not arrive
+//! A sensor frame lost on the bus leaves a hole, never a stale value: a sample without Qi has
+//! no flow, a period without H1 has no sample at all (the window keeps its place in time by
+//! the samples' `t_s`). Inside the window a hole is bridged by the straight line between its
+//! valid neighbours, and the threshold of that evaluation grows by what the line can miss: a
+//! flow that steps anywhere inside a hole of L periods between valid values q0 and q1 is off
+//! by at most |q1 - q0| (L + 1) T / 2 in the integral. A window whose first or last sample is
+//! missing, with more than half of its flows missing, or with a hole longer than a quarter
+//! window is not evaluated; a gap longer than that in time restarts the window.
+//!
 //! ## The threshold carries what is not known
 //! The standard deviation of `eps1` follows from the noise levels (the calibrated ones, or the
 //! measured ones once they are higher: [`SlopeCheck::set_noise`]) and the window, and is never
@@ -57,8 +67,12 @@ pub struct SlopeOutput {
     /// Standard error of the calibration's bias on `eps1` (C_db) and `eps12` (C_do), cm^3/s.
     pub bias_se_cm3s: f64,
     pub bias12_se_cm3s: f64,
-    /// The alarm threshold on `eps1`, cm^3/s.
+    /// The alarm threshold on `eps1`, cm^3/s (with the holes' bound of this window).
     pub threshold_cm3s: f64,
+    /// What bridging the window's holes can miss in `eps1` and `eps12`, cm^3/s (0 without
+    /// holes).
+    pub hole_bound_cm3s: f64,
+    pub hole_bound12_cm3s: f64,
     /// Mean H1 and Qi over the window.
     pub h1_mean_cm: f64,
     pub qi_mean_cm3s: f64,
@@ -67,12 +81,14 @@ pub struct SlopeOutput {
 impl SlopeOutput {
     /// `eps1` is significant at `k` noise sigmas plus the allowed calibration error.
     pub fn eps1_significant(&self, k: f64, cal_k: f64) -> bool {
-        self.valid && self.eps1_cm3s.abs() > k * self.sigma_cm3s + cal_k * self.bias_se_cm3s
+        self.valid
+            && self.eps1_cm3s.abs()
+                > k * self.sigma_cm3s + cal_k * self.bias_se_cm3s + self.hole_bound_cm3s
     }
 
     /// The tolerance on `eps12` at `k` sigmas plus the allowed calibration error.
     pub fn tol12(&self, k: f64, cal_k: f64) -> f64 {
-        k * self.sigma12_cm3s + cal_k * self.bias12_se_cm3s
+        k * self.sigma12_cm3s + cal_k * self.bias12_se_cm3s + self.hole_bound12_cm3s
     }
 }
 
@@ -95,6 +111,11 @@ pub struct SlopeCheck {
     f1: Vec<f64>,
     /// Qi - Q_out (both tanks' net inflow without storage) per sample.
     f12: Vec<f64>,
+    /// Per slot: the levels arrived (a sample), and its flows are known (Qi arrived too).
+    valid_h: Vec<bool>,
+    valid_f: Vec<bool>,
+    /// Time of the last sample, s.
+    last_t_s: Option<f64>,
     k: usize,
     filled: usize,
     period_s: f64,
@@ -171,6 +192,9 @@ impl SlopeCheck {
             qi: vec![0.0; n],
             f1: vec![0.0; n],
             f12: vec![0.0; n],
+            valid_h: vec![false; n],
+            valid_f: vec![false; n],
+            last_t_s: None,
             k: 0,
             filled: 0,
             period_s,
@@ -230,6 +254,7 @@ impl SlopeCheck {
     pub fn reset(&mut self) {
         self.filled = 0;
         self.k = 0;
+        self.last_t_s = None;
         self.run = 0;
         self.since_eval = 0;
         self.out.valid = false;
@@ -245,8 +270,10 @@ impl SlopeCheck {
     /// mean over the q pairs (i, i + s) of H(i + s) - H(i) (first and last quarter, s = n - q),
     /// and the flows are integrated over exactly the same intervals (trapezoid rule per sample
     /// interval, weighted by how many pairs span it). Returns (eps1, eps12) in cm^3/s.
+    /// With holes, also the bound of what the bridging lines can miss in eps1 and eps12
+    /// (module docs); `None` when the window cannot be evaluated.
     #[allow(clippy::needless_range_loop)]
-    fn evaluate(&mut self) -> (f64, f64) {
+    fn evaluate(&mut self) -> Option<(f64, f64, f64, f64)> {
         let n = self.n;
         let q = self.quarter;
         let s = n - q;
@@ -259,6 +286,69 @@ impl SlopeCheck {
         for (dst, src) in [(&mut self.lin_f1, &self.f1), (&mut self.lin_f12, &self.f12)] {
             dst[..n - start].copy_from_slice(&src[start..]);
             dst[n - start..].copy_from_slice(&src[..start]);
+        }
+        let (mut bound1, mut bound12) = (0.0, 0.0);
+        if self.valid_f.iter().any(|v| !v) {
+            let at = |i: usize| (start + i) % n;
+            let (vh, vf) = (&self.valid_h, &self.valid_f);
+            if !vf[at(0)] || !vf[at(n - 1)] {
+                return None;
+            }
+            let missing = (0..n).filter(|&i| !vf[at(i)]).count();
+            if 2 * missing > n {
+                return None;
+            }
+            // Bridge each hole in the flows (no Qi, or no sample at all).
+            let mut i = 1;
+            while i < n {
+                if vf[at(i)] {
+                    i += 1;
+                    continue;
+                }
+                let j0 = i - 1;
+                let mut j1 = i;
+                while !vf[at(j1)] {
+                    j1 += 1;
+                }
+                let len = j1 - j0;
+                if len - 1 > q {
+                    return None;
+                }
+                for j in j0 + 1..j1 {
+                    let w = (j - j0) as f64 / len as f64;
+                    self.lin_f1[j] = self.lin_f1[j0] + w * (self.lin_f1[j1] - self.lin_f1[j0]);
+                    self.lin_f12[j] = self.lin_f12[j0] + w * (self.lin_f12[j1] - self.lin_f12[j0]);
+                }
+                bound1 += (self.lin_f1[j1] - self.lin_f1[j0]).abs() * len as f64;
+                bound12 += (self.lin_f12[j1] - self.lin_f12[j0]).abs() * len as f64;
+                i = j1 + 1;
+            }
+            // The levels of the periods that brought no sample, bridged the same way (the
+            // window's ends hold samples: their flows are valid).
+            let mut i = 1;
+            while i < n {
+                if vh[at(i)] {
+                    i += 1;
+                    continue;
+                }
+                let j0 = i - 1;
+                let mut j1 = i;
+                while !vh[at(j1)] {
+                    j1 += 1;
+                }
+                let len = (j1 - j0) as f64;
+                for j in j0 + 1..j1 {
+                    let w = (j - j0) as f64 / len;
+                    self.lin_h1[j] = self.lin_h1[j0] + w * (self.lin_h1[j1] - self.lin_h1[j0]);
+                    self.lin_h2[j] = self.lin_h2[j0] + w * (self.lin_h2[j1] - self.lin_h2[j0]);
+                }
+                i = j1 + 1;
+            }
+            // Each bridged interval counts at most once in the integrals below (q pairs, each
+            // divided by q): T / 2 per interval, over the span.
+            let scale = 0.5 * self.period_s / self.span_s;
+            bound1 *= scale;
+            bound12 *= scale;
         }
         // Interval weights: w(j) = #{i in [0, q): i <= j < i + s}, for interval j..j+1, with
         // the trapezoid rule on each interval.
@@ -288,41 +378,68 @@ impl SlopeCheck {
         } else {
             (in12 - self.area1 * dh1 - self.area2 * dh2) / span_s
         };
-        (eps1, eps12)
+        Some((eps1, eps12, bound1, bound12))
     }
 
+    /// Mean H1 and Qi over the samples that arrived.
     fn means(&self) -> (f64, f64) {
-        let inv = 1.0 / self.n as f64;
-        (
-            self.h1.iter().sum::<f64>() * inv,
-            self.qi.iter().sum::<f64>() * inv,
-        )
+        let mean = |v: &[f64], ok: &[bool]| {
+            let (sum, n) = v
+                .iter()
+                .zip(ok)
+                .filter(|(_, o)| **o)
+                .fold((0.0, 0usize), |(s, n), (x, _)| (s + x, n + 1));
+            sum / n.max(1) as f64
+        };
+        (mean(&self.h1, &self.valid_h), mean(&self.qi, &self.valid_f))
     }
 
-    /// Add one sample. Samples without Qi reset the window (no stale value is reused).
-    pub fn update(&mut self, s: &Sample) -> SlopeOutput {
-        let Some(qi) = s.qi_cm3s else {
-            self.reset();
-            return self.out;
-        };
-        let h2 = s.h2_cm.unwrap_or(0.0);
-        let qlink = if self.single_tank {
-            0.0
-        } else {
-            let dh = s.h1_cm - h2;
-            dh.signum() * self.c_db * (self.two_g * dh.abs()).sqrt()
-        };
-        let qout2 = self.c_do * (self.two_g * h2.max(0.0)).sqrt();
+    /// One slot of the ring: a sample's values, or a hole.
+    fn push_slot(&mut self, h: Option<(f64, f64)>, qi: Option<f64>) {
         let slot = self.k % self.n;
         if self.filled < self.n {
             self.filled += 1;
         }
-        self.h1[slot] = s.h1_cm;
-        self.h2[slot] = h2;
-        self.qi[slot] = qi;
-        self.f1[slot] = qi - qlink;
-        self.f12[slot] = qi - qout2;
+        self.valid_h[slot] = h.is_some();
+        self.valid_f[slot] = h.is_some() && qi.is_some();
+        if let (Some((h1, h2)), Some(qi)) = (h, qi) {
+            let qlink = if self.single_tank {
+                0.0
+            } else {
+                let dh = h1 - h2;
+                dh.signum() * self.c_db * (self.two_g * dh.abs()).sqrt()
+            };
+            let qout2 = self.c_do * (self.two_g * h2.max(0.0)).sqrt();
+            self.qi[slot] = qi;
+            self.f1[slot] = qi - qlink;
+            self.f12[slot] = qi - qout2;
+        }
+        if let Some((h1, h2)) = h {
+            self.h1[slot] = h1;
+            self.h2[slot] = h2;
+        }
         self.k += 1;
+    }
+
+    /// Add one sample. A sample without Qi (or, with two tanks, without H2) is a hole in the
+    /// flows, periods without a sample are holes in everything (module docs): no stale value
+    /// is reused.
+    pub fn update(&mut self, s: &Sample) -> SlopeOutput {
+        // Periods since the last sample: the ones in between never came.
+        if let Some(t0) = self.last_t_s {
+            let periods = ((s.t_s - t0) / self.period_s).round();
+            if !(periods >= 1.0) || periods > (self.quarter + 1) as f64 {
+                self.reset();
+            } else {
+                for _ in 1..periods as usize {
+                    self.push_slot(None, None);
+                }
+            }
+        }
+        self.last_t_s = Some(s.t_s);
+        let h2 = if self.single_tank { Some(0.0) } else { s.h2_cm };
+        let qi = s.qi_cm3s.filter(|_| h2.is_some());
+        self.push_slot(Some((s.h1_cm, h2.unwrap_or(0.0))), qi);
         self.out.fresh = false;
         if self.filled < self.n {
             return self.out;
@@ -333,8 +450,10 @@ impl SlopeCheck {
             return self.out;
         }
         self.since_eval = 0;
-        let (eps1, eps12) = self.evaluate();
-        if eps1 > self.threshold {
+        let Some((eps1, eps12, bound1, bound12)) = self.evaluate() else {
+            return self.out;
+        };
+        if eps1 > self.threshold + bound1 {
             self.run += self.eval_every as u32;
             self.quiet = 0;
             if self.run >= self.persist {
@@ -356,6 +475,9 @@ impl SlopeCheck {
             fresh: true,
             eps1_cm3s: eps1,
             eps12_cm3s: eps12,
+            threshold_cm3s: self.threshold + bound1,
+            hole_bound_cm3s: bound1,
+            hole_bound12_cm3s: bound12,
             h1_mean_cm,
             qi_mean_cm3s,
             ..self.out
@@ -435,16 +557,74 @@ mod tests {
         assert!(last.eps1_cm3s.abs() < 0.01, "{}", last.eps1_cm3s);
     }
 
+    /// A fifth of the sensor frames lost (Qi missing in some samples, whole samples missing
+    /// in others): the holes are bridged, never filled with a stale value, the leak-free
+    /// balance stays inside its threshold and a leak still raises the alarm with its flow.
     #[test]
-    fn a_missing_inflow_resets_the_window_instead_of_reusing_a_stale_value() {
+    fn lost_sensor_frames_are_holes_bridged_within_a_bound_and_a_leak_is_still_seen() {
+        let cal = Calibration::nominal();
+        // A fixed pseudo-random fifth of Qi values and of whole samples dropped.
+        let lossy = |samples: Vec<Sample>| -> Vec<Sample> {
+            let mut x = 0x2545_f491_4f6c_dd1du64;
+            let mut next = move || {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                x % 10
+            };
+            samples
+                .into_iter()
+                .filter_map(|mut s| match next() {
+                    0 | 1 => None,
+                    2 | 3 => {
+                        s.qi_cm3s = None;
+                        Some(s)
+                    }
+                    _ => Some(s),
+                })
+                .collect()
+        };
+        let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
+        let mut evaluated = 0;
+        for x in &lossy(simulate(0.0, 0.0, 120.0)) {
+            let o = s.update(x);
+            assert!(!o.alarm, "leak-free at {} s: {o:?}", x.t_s);
+            evaluated += usize::from(o.fresh);
+        }
+        assert!(
+            evaluated > 30,
+            "only {evaluated} windows evaluated under loss"
+        );
+        let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
+        let area = 0.01;
+        let mut last = SlopeOutput::default();
+        for x in &lossy(simulate(area, 60.0, 160.0)) {
+            last = s.update(x);
+        }
+        let leak_flow = area * (1960.0f64 * 30.0).sqrt();
+        assert!(last.alarm, "{last:?}");
+        assert!(
+            (last.eps1_cm3s - leak_flow).abs() < 0.1 * leak_flow,
+            "eps1 {} vs {leak_flow}",
+            last.eps1_cm3s
+        );
+    }
+
+    /// A gap longer than a quarter window (the sensor silent for seconds) restarts the
+    /// window: nothing is bridged over it.
+    #[test]
+    fn a_gap_longer_than_a_quarter_window_restarts_it() {
         let cal = Calibration::nominal();
         let mut s = SlopeCheck::new(&cal, 0.1, 30.0);
-        let mut samples = simulate(0.0, 0.0, 30.0);
-        for x in &samples {
+        let samples = simulate(0.0, 0.0, 60.0);
+        for x in &samples[..300] {
             s.update(x);
         }
         assert!(s.output().valid);
-        samples[0].qi_cm3s = None;
-        assert!(!s.update(&samples[0]).valid);
+        // 10 s silent, then the sensor comes back: the window starts over.
+        assert!(!s.update(&samples[400]).valid);
+        for x in &samples[401..500] {
+            assert!(!s.update(x).valid);
+        }
     }
 }

@@ -364,17 +364,7 @@ impl LeakEkf {
         if !(qi_cm3s.is_finite() && h1_cm.is_finite() && h2_cm.is_finite()) {
             return self.last;
         }
-        if let Some(q_prev) = self.qi_prev {
-            let (x_next, f) = self.rk4(&self.x, 0.5 * (q_prev + qi_cm3s));
-            self.x = x_next;
-            let cov = f * self.cov * f.transpose() + self.q;
-            self.cov = (cov + cov.transpose()) * 0.5;
-            let mut q_c = self.q;
-            q_c[(2, 2)] = 0.0;
-            let cc = f * self.cov_const * f.transpose() + q_c;
-            self.cov_const = (cc + cc.transpose()) * 0.5;
-        }
-        self.qi_prev = Some(qi_cm3s);
+        self.predict(qi_cm3s);
         // Measurement update, y = [H1, H2] = H x.
         let e = Vector2::new(h1_cm - self.x[0], h2_cm - self.x[1]);
         let s = self.cov.fixed_view::<2, 2>(0, 0) + self.r;
@@ -405,6 +395,26 @@ impl LeakEkf {
         let nis = (e.transpose() * s_inv * e)[(0, 0)];
         self.last = self.estimate(nis.max(0.0).sqrt());
         self.last
+    }
+
+    /// A sample period without a measurement (its frames lost): the prediction over it with
+    /// the inflow `qi_cm3s` (the calibrated pump model's, the sensor's being lost), no update.
+    /// The estimate stays the last one published.
+    pub fn predict(&mut self, qi_cm3s: f64) {
+        if !qi_cm3s.is_finite() {
+            return;
+        }
+        if let Some(q_prev) = self.qi_prev {
+            let (x_next, f) = self.rk4(&self.x, 0.5 * (q_prev + qi_cm3s));
+            self.x = x_next;
+            let cov = f * self.cov * f.transpose() + self.q;
+            self.cov = (cov + cov.transpose()) * 0.5;
+            let mut q_c = self.q;
+            q_c[(2, 2)] = 0.0;
+            let cc = f * self.cov_const * f.transpose() + q_c;
+            self.cov_const = (cc + cc.transpose()) * 0.5;
+        }
+        self.qi_prev = Some(qi_cm3s);
     }
 
     /// State estimate `[H1, H2, C_dl]` (after the latest sample's update).
