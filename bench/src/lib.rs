@@ -20,6 +20,7 @@ pub mod calibrate;
 pub mod campaign;
 pub mod candump;
 pub mod dbc_tool;
+pub mod forward;
 pub mod interrupt;
 pub mod live;
 pub mod lockstep;

@@ -16,6 +16,7 @@ use tankbench_can::transport::{CanBus, TransportError};
 use tankbench_rig::setup::CalibrationSource;
 use tankbench_rig::{RigProfile, Setup};
 
+use crate::forward::{Forwarder, Side};
 use crate::recording::{RecordError, RecordingMode, SessionRecorder};
 use crate::score::{ScoredBus, Scorer, Summary};
 use crate::watch::Watch;
@@ -68,6 +69,11 @@ impl BenchClock {
             t0_epoch_ns: now,
             speed,
         }
+    }
+
+    /// Bench time now.
+    pub fn now_bench_ns(&self) -> u64 {
+        self.bench_ns(BenchClock::start(1.0).t0_epoch_ns)
     }
 
     /// Bench time of a kernel timestamp.
@@ -189,14 +195,73 @@ fn add_node_counts(scorer: &mut Scorer, path: &Path) {
     }
 }
 
+/// The bench between the emulator's and the diag node's interface (`bench run --iface A
+/// --diag-iface B`): a tokio shell around the sans-IO [`Forwarder`], copying every frame
+/// received on one interface to the other through the scenario's bus faults, until `stop`
+/// resolves (or its sender is dropped). Returns the forwarder (its counts) or the first bus
+/// error. Each bus is a socket of its own with our own frames off, so nothing it sends comes
+/// back to it; the nodes and the recorder see its frames (loopback is on).
+async fn forward(
+    emulator: CanBus,
+    diag: CanBus,
+    mut fwd: Forwarder,
+    clock: BenchClock,
+    mut stop: tokio::sync::oneshot::Receiver<()>,
+) -> Result<Forwarder, LiveError> {
+    let mut out: Vec<(Side, tankbench_dbc::CanFrame)> = Vec::with_capacity(16);
+    loop {
+        let wakeup_ns = fwd.next_wakeup_ns();
+        // Bench time runs `speed` times faster than the wall clock.
+        let until_wakeup = (wakeup_ns != u64::MAX).then(|| {
+            let now_ns = clock.now_bench_ns();
+            Duration::from_secs_f64(wakeup_ns.saturating_sub(now_ns) as f64 * 1e-9 / clock.speed)
+        });
+        let timer = async {
+            match until_wakeup {
+                Some(d) => tokio::time::sleep(d).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::select! {
+            biased;
+            _ = &mut stop => return Ok(fwd),
+            r = emulator.recv() => {
+                let tf = r?;
+                fwd.on_frame(clock.bench_ns(tf.t_ns), Side::Emulator, tf.frame, &mut out);
+            }
+            r = diag.recv() => {
+                let tf = r?;
+                fwd.on_frame(clock.bench_ns(tf.t_ns), Side::DiagNode, tf.frame, &mut out);
+            }
+            _ = timer => {
+                fwd.poll(clock.now_bench_ns(), &mut out);
+            }
+        }
+        for (side, f) in out.drain(..) {
+            match side {
+                Side::Emulator => emulator.send(&f).await?,
+                Side::DiagNode => diag.send(&f).await?,
+            }
+        }
+    }
+}
+
 /// `bench run --iface`: the plant emulator and the diag node as separate processes on
 /// `iface`, the bench recording the bus.
+///
+/// With `diag_iface` (`--diag-iface`) the diag node runs on that interface instead, and the
+/// bench is the only path between the two: it forwards every frame both ways through the
+/// scenario's bus faults ([`Forwarder`]) and records the diag node's interface, i.e. the
+/// emulator's frames as they reached the diag node and the diag node's frames as it sent them
+/// (before the bus faults act on their way to the emulator); `summary.json`'s `bus_faults`
+/// counts what the forwarder's injector did.
 ///
 /// Both nodes load the same scenario file with the same rig profile and calibration as the
 /// bench (the one typed path, [`tankbench_rig::Setup`]), so the three agree by construction.
 pub fn run_socketcan(
     setup: &Setup,
     iface: &str,
+    diag_iface: Option<&str>,
     speed: f64,
     out_dir: &Path,
     live: Option<SocketAddr>,
@@ -204,6 +269,13 @@ pub fn run_socketcan(
     let s = &setup.scenario;
     let plant_bin = node_binary("plant-emulator")?;
     let diag_bin = node_binary("diag-node")?;
+    // Built before anything starts: a bus fault that cannot act on this bus is bad input.
+    let forwarder = diag_iface
+        .map(|_| Forwarder::new(setup))
+        .transpose()
+        .context("the scenario's bus faults")?;
+    // The interface the diag node runs on and the bench records.
+    let recorded_iface = diag_iface.unwrap_or(iface);
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     // What the nodes are told: the scenario file, and the rig and calibration it resolved to.
     let mut setup_args: Vec<std::ffi::OsString> =
@@ -224,20 +296,38 @@ pub fn run_socketcan(
     // Written under temporary names and put in place at the end (crate::output).
     let final_mcap = out_dir.join("session.mcap");
     let mcap_path = crate::output::partial_path(&final_mcap);
-    let mut opts =
-        crate::recording::RecorderOptions::for_rig(setup.rig(), RecordingMode::SocketCan, iface);
+    let mut opts = crate::recording::RecorderOptions::for_rig(
+        setup.rig(),
+        RecordingMode::SocketCan,
+        recorded_iface,
+    );
     opts.metadata = crate::session::session_metadata(setup, Some(speed));
     let mut scorer = crate::session::scorer_for(setup, "socketcan", 0).with_speed(speed);
-    let mut watch = Watch::start(setup.rig(), live, iface, &s.name)?;
+    let mut watch = Watch::start(setup.rig(), live, recorded_iface, &s.name)?;
 
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let summary = rt.block_on(async {
-        let bus = CanBus::open(iface)?;
-        let mut recorder = SessionRecorder::create(&mcap_path, opts)?;
+        let bus = CanBus::open(recorded_iface)?;
         let speed_s = format!("{speed}");
         let clock = BenchClock::start(speed);
+        // The forwarder runs as a task of its own, up before either node starts; `alive`
+        // resolves when it ends (a bus error ends the session).
+        let (stop_forwarder, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let (alive_tx, mut alive) = tokio::sync::oneshot::channel::<()>();
+        let forwarder = match (forwarder, diag_iface) {
+            (Some(fwd), Some(d)) => {
+                let emulator_side = CanBus::open(iface)?;
+                let diag_side = CanBus::open(d)?;
+                Some(tokio::spawn(async move {
+                    let _alive = alive_tx;
+                    forward(emulator_side, diag_side, fwd, clock, stop_rx).await
+                }))
+            }
+            _ => None,
+        };
+        let mut recorder = SessionRecorder::create(&mcap_path, opts)?;
         let mut plant = tokio::process::Command::new(&plant_bin)
             .args(["--iface", iface, "--speed", &speed_s, "--stats-out"])
             .arg(&plant_stats)
@@ -247,16 +337,23 @@ pub fn run_socketcan(
             .spawn()
             .with_context(|| format!("starting {}", plant_bin.display()))?;
         let mut diag = tokio::process::Command::new(&diag_bin)
-            .args(["--iface", iface, "--speed", &speed_s, "--stats-out"])
+            .args(["--iface", recorded_iface, "--speed", &speed_s, "--stats-out"])
             .arg(&diag_stats)
             .args(&diag_args)
             .stdin(Stdio::null())
             .kill_on_drop(true)
             .spawn()
             .with_context(|| format!("starting {}", diag_bin.display()))?;
-        // Record until the plant has run the scenario's duration.
+        // Record until the plant has run the scenario's duration (or the forwarder failed).
         let plant_done = async {
-            let _ = plant.wait().await;
+            if forwarder.is_some() {
+                tokio::select! {
+                    _ = plant.wait() => {}
+                    _ = &mut alive => {}
+                }
+            } else {
+                let _ = plant.wait().await;
+            }
         };
         let r = record_bus(
             &bus,
@@ -294,27 +391,50 @@ pub fn run_socketcan(
         }
         let _ = tokio::time::timeout(Duration::from_secs(5), diag.wait()).await;
         let _ = tokio::time::timeout(Duration::from_secs(5), plant.wait()).await;
+        let _ = stop_forwarder.send(());
+        let forwarded = match forwarder {
+            Some(task) => Some(match task.await {
+                Ok(r) => r.map_err(anyhow::Error::from),
+                Err(e) => Err(anyhow::anyhow!("the forwarder task failed: {e}")),
+            }),
+            None => None,
+        };
         let stats = recorder
             .finish()
             .with_context(|| format!("finalizing {}", mcap_path.display()))?;
         let stopped_by_signal = matches!(r, Ok(RecordStop::Signal));
         r.with_context(|| {
             format!(
-                "recording {iface} (the file {} was finalized)",
+                "recording {recorded_iface} (the file {} was finalized)",
                 mcap_path.display()
             )
         })?;
+        let forwarded = forwarded
+            .transpose()
+            .with_context(|| {
+                format!(
+                    "forwarding between {iface} and {recorded_iface} (the file {} was finalized)",
+                    mcap_path.display()
+                )
+            })?;
         for path in [&plant_stats, &diag_stats] {
             add_node_counts(&mut scorer, path);
         }
         let mut summary = scorer.finish(s.duration_s);
         summary.undecodable_frames = summary.undecodable_frames.max(stats.undecodable());
         summary.warnings = setup.warnings.clone();
+        if let Some(fwd) = &forwarded {
+            summary.bus_faults = fwd.bus_fault_counts();
+            let [emu, diag] = fwd.not_forwarded().error_frames;
+            if emu + diag > 0 {
+                summary.warnings.push(format!(
+                    "error frames received and not forwarded: {emu} on {iface}, {diag} on {recorded_iface}"
+                ));
+            }
+        }
         if stopped_by_signal {
             summary.interrupted = true;
-            // Bench time now (a clock started now reads the epoch time of now).
-            summary.reached_s = (clock.bench_ns(BenchClock::start(1.0).t0_epoch_ns) as f64 * 1e-9)
-                .min(s.duration_s);
+            summary.reached_s = (clock.now_bench_ns() as f64 * 1e-9).min(s.duration_s);
         }
         summary.verdicts = crate::verdict::check(&s.expect, &summary);
         anyhow::Ok(summary)

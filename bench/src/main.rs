@@ -54,6 +54,12 @@ enum Cmd {
         /// Run the nodes as separate processes on this SocketCAN interface (e.g. vcan0).
         #[arg(long)]
         iface: Option<String>,
+        /// With --iface: run the diag node on this second interface (e.g. vcan1) and the
+        /// plant emulator on --iface, the bench forwarding every frame between the two
+        /// through the scenario's bus faults ([[fault]] kind = "bus") and recording this
+        /// interface (what the diag node received and sent). Needed for bus faults on SocketCAN.
+        #[arg(long, value_name = "IFACE", requires = "iface")]
+        diag_iface: Option<String>,
         /// With --iface, or lockstep with --live: run this many times faster than real time.
         #[arg(long, default_value_t = 1.0, value_parser = tankbench_can::shell::parse_speed)]
         speed: f64,
@@ -369,6 +375,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             calibration,
             rig,
             iface,
+            diag_iface,
             speed,
             junit,
             live,
@@ -411,17 +418,38 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     summary
                 }
                 Some(iface) => {
-                    if let Some(b) = setup.scenario.bus_faults.first() {
+                    if let Some(b) = setup.scenario.bus_faults.first()
+                        && diag_iface.is_none()
+                    {
                         // Refused rather than run without them: its expectations assume them.
                         return Err(InputError::Input(setup.source.invalid(
                             &format!("fault[{}]", b.table_index),
-                            "bus faults are injected by the lockstep bus only, not yet on SocketCAN: run without --iface",
+                            format!(
+                                "bus faults on SocketCAN need a second interface for the diag node, the bench forwarding between the two through them: pass --diag-iface (e.g. --iface {iface} --diag-iface vcan1), or run lockstep without --iface"
+                            ),
+                        ))
+                        .into());
+                    }
+                    if diag_iface.as_deref() == Some(iface.as_str()) {
+                        return Err(InputError::Other(format!(
+                            "--diag-iface {iface} is --iface itself: the bench forwards between two interfaces, give the diag node another one (e.g. vcan1)"
                         ))
                         .into());
                     }
                     let _dir = OutputDir::claim(&out, "--out")?;
-                    tankbench::live::run_socketcan(&setup, &iface, speed, &out, live)
-                        .with_context(|| format!("running {} on {iface}", scenario.display()))?
+                    let on = match &diag_iface {
+                        Some(d) => format!("{iface} and {d}"),
+                        None => iface.clone(),
+                    };
+                    tankbench::live::run_socketcan(
+                        &setup,
+                        &iface,
+                        diag_iface.as_deref(),
+                        speed,
+                        &out,
+                        live,
+                    )
+                    .with_context(|| format!("running {} on {on}", scenario.display()))?
                 }
             };
             print_summary(&summary, &out);

@@ -510,8 +510,36 @@ fn bench_run_iface_refuses_a_scenario_with_bus_faults_naming_the_fault() {
     assert!(
         o.stderr.contains("bus-loss.toml: line 13")
             && o.stderr.contains("fault[0]")
-            && o.stderr.contains("lockstep"),
+            && o.stderr
+                .contains("pass --diag-iface (e.g. --iface vcan0 --diag-iface vcan1)"),
         "{}",
         o.stderr
     );
+}
+
+#[test]
+fn bench_run_refuses_a_diag_iface_that_is_the_iface_itself_or_comes_without_iface() {
+    let dir = tankbench_tests::TempDir::new("bus-loss-diag-iface");
+    let scenario = tankbench_tests::ws_path("scenarios/bus-loss.toml");
+    let same = tankbench_tests::bench_run(
+        &scenario,
+        &dir.join("same"),
+        &["--iface", "vcan0", "--diag-iface", "vcan0"],
+        std::time::Duration::from_secs(60),
+    );
+    assert_eq!(same.code(), Some(2), "{}", same.stderr);
+    assert!(
+        same.stderr.contains("--diag-iface vcan0 is --iface itself"),
+        "{}",
+        same.stderr
+    );
+    let alone = tankbench_tests::bench_run(
+        &scenario,
+        &dir.join("alone"),
+        &["--diag-iface", "vcan1"],
+        std::time::Duration::from_secs(60),
+    );
+    assert_eq!(alone.code(), Some(2), "{}", alone.stderr);
+    assert!(alone.stderr.contains("--iface"), "{}", alone.stderr);
+    assert!(!dir.join("same").exists() && !dir.join("alone").exists());
 }

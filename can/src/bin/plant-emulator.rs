@@ -107,7 +107,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             let mut setup = Setup::load(p, &o)?;
             if !setup.scenario.bus_faults.is_empty() {
                 tracing::warn!(
-                    "{}: its {} bus fault(s) are injected by the bench's lockstep bus only; this node sends its frames unfaulted",
+                    "{}: its {} bus fault(s) are not injected by this node (it sends its frames unfaulted): the bench injects them, lockstep or between two interfaces (bench run --iface A --diag-iface B)",
                     p.display(),
                     setup.scenario.bus_faults.len()
                 );
