@@ -230,6 +230,181 @@ fn vcan_leak_injected_mid_run_is_detected_and_sized() {
     );
 }
 
+/// The diag node's interface of the forwarded runs (`--diag-iface`): tests/vcan/run brings up
+/// vcan0 and vcan1.
+const DIAG_IFACE: &str = "vcan1";
+
+/// `bench run SCENARIO --iface vcan0 --diag-iface vcan1 --speed S`: the emulator on vcan0, the
+/// diag node on vcan1, the bench forwarding between them through the scenario's bus faults.
+fn run_forwarded(scenario: &Path, out: &Path, duration_s: f64) -> tankbench_tests::Output {
+    let speed_s = speed().to_string();
+    let o = bench_run(
+        scenario,
+        out,
+        &[
+            "--iface",
+            IFACE,
+            "--diag-iface",
+            DIAG_IFACE,
+            "--speed",
+            &speed_s,
+        ],
+        wall(duration_s) * 3 + Duration::from_secs(60),
+    );
+    o.assert_success(&format!(
+        "bench run {} --iface {IFACE} --diag-iface {DIAG_IFACE}",
+        scenario.display()
+    ));
+    o
+}
+
+#[test]
+#[cfg_attr(
+    not(feature = "vcan"),
+    ignore = "needs vcan0 and vcan1: run tests/vcan/run-tests"
+)]
+fn vcan_bus_faults_forwarded_from_vcan0_to_vcan1_lose_sensor_frames_and_a_silent_sensor_node_trips_the_sensor_timeout()
+ {
+    let _bus = bus_lock();
+    let tmp = TempDir::new("vcan-bus-faults");
+    let mut failures = Vec::new();
+
+    // 1. A fifth of the sensor frames lost between the emulator (vcan0) and the diag node
+    //    (vcan1): the injector's count, the diag node's E2E lost-frame count (DiagE2E, as it
+    //    reached the recorder on vcan1) and the frames missing from the recording agree.
+    let loss = "\n[[fault]]\nkind = \"bus\"\nat_s = 0\nmessages = [\"PlantLevels\", \"PlantInflow\"]\nsender = \"emulator\"\nloss_rate = 0.2\n";
+    let sc = write_scenario(
+        &tmp,
+        "loss.toml",
+        &scenario_text("vcan-bus-loss", "pi", 120, loss),
+    );
+    let out = tmp.join("loss");
+    let o = run_forwarded(&sc, &out, 120.0);
+    println!(
+        "loss: {} ({:.1} s wall)",
+        o.stdout.trim(),
+        o.wall.as_secs_f64()
+    );
+    let s = read_summary(&out);
+    let bf = &s["bus_faults"];
+    let (selected, dropped) = (
+        bf["selected"].as_u64().unwrap_or(0),
+        bf["dropped"].as_u64().unwrap_or(0),
+    );
+    println!("loss: bus_faults {bf}, e2e {}", s["e2e"]);
+    if s["mode"] != "socketcan" {
+        failures.push(format!("loss: mode {}", s["mode"]));
+    }
+    // PlantLevels and PlantInflow every 100 ms for 120 s: 2400 frames (fewer if the emulator
+    // fell behind in the guest).
+    if selected < 1000 {
+        failures.push(format!("loss: only {selected} sensor frames selected"));
+    }
+    let rate = dropped as f64 / selected.max(1) as f64;
+    if !(0.15..=0.25).contains(&rate) {
+        failures.push(format!("loss: {dropped} of {selected} dropped ({rate:.3})"));
+    }
+    // The diag node counts a gap in a protected message's alive counter as lost frames. It
+    // misses the ones dropped before its socket opened and after its last DiagE2E frame.
+    let lost = s["e2e"]["diag_node"]["lost_frames"].as_u64();
+    let slack = dropped / 20 + 10;
+    if !lost.is_some_and(|l| l <= dropped + 2 && l + slack >= dropped) {
+        failures.push(format!(
+            "loss: the diag node's E2E lost frames {lost:?}, the injector dropped {dropped}"
+        ));
+    }
+    // What the emulator sent and the recording of vcan1 lacks is what the forwarder dropped.
+    let mut missing = 0i64;
+    for name in ["PlantLevels", "PlantInflow"] {
+        let c = &s["frames"][name];
+        missing += c["sent"].as_i64().unwrap_or(0) - c["recorded"].as_i64().unwrap_or(0);
+    }
+    if missing.abs_diff(dropped as i64) > slack {
+        failures.push(format!(
+            "loss: {missing} sensor frames sent and not recorded on {DIAG_IFACE}, {dropped} dropped"
+        ));
+    }
+    let det = s["detections"].as_array().cloned().unwrap_or_default();
+    if det.iter().any(|d| d["stage"] == "leak_detected") {
+        failures.push(format!("loss: a false leak alarm under loss: {det:?}"));
+    }
+
+    // 2. The sensor node silent from 40 s: the diag node's sensor timeout trips, every pump
+    //    command from then on is the safe one (0 %, SensorTimeout = 1).
+    let silent = "\n[[fault]]\nkind = \"bus\"\nat_s = 40\nsender = \"emulator\"\nsilent = true\n";
+    let sc = write_scenario(
+        &tmp,
+        "silent.toml",
+        &scenario_text("vcan-bus-silent", "pi", 70, silent),
+    );
+    let out = tmp.join("silent");
+    let o = run_forwarded(&sc, &out, 70.0);
+    println!(
+        "silent: {} ({:.1} s wall)",
+        o.stdout.trim(),
+        o.wall.as_secs_f64()
+    );
+    let s = read_summary(&out);
+    println!("silent: bus_faults {}", s["bus_faults"]);
+    if s["bus_faults"]["dropped"].as_u64().is_none_or(|d| d <= 100) {
+        failures.push(format!("silent: bus_faults {}", s["bus_faults"]));
+    }
+    if s["diag_counters"]["sensor_timeouts"]
+        .as_u64()
+        .is_none_or(|n| n == 0)
+    {
+        failures.push(format!("silent: diag_counters {}", s["diag_counters"]));
+    }
+    let mcap = read_mcap(&out.join("session.mcap")).expect("session.mcap");
+    let frames = raw_frames(&mcap.messages);
+    let t0 = frames.first().map_or(0, |(t, _)| *t);
+    // Seconds since the first recorded frame: the bench's clock (the fault's 40 s) started
+    // before the nodes, so the onset is at most 40 s into the recording.
+    let rel = |t: u64| t.saturating_sub(t0) as f64 * 1e-9 * speed();
+    let late_sensor = frames
+        .iter()
+        .filter(|(t, f)| rel(*t) > 40.5 && f.id == tankbench_dbc::msg::PlantLevels::ID)
+        .count();
+    if late_sensor > 0 {
+        failures.push(format!(
+            "silent: {late_sensor} PlantLevels frames reached {DIAG_IFACE} after the onset"
+        ));
+    }
+    let cmds: Vec<(f64, PumpCmd)> = frames
+        .iter()
+        .filter(|(_, f)| f.id == PumpCmd::ID)
+        .map(|(t, f)| (rel(*t), PumpCmd::decode(f).expect("PumpCmd")))
+        .collect();
+    let driving = cmds
+        .iter()
+        .filter(|(t, c)| (20.0..35.0).contains(t) && c.pump_cmd_pct > 10.0 && c.sensor_timeout == 0)
+        .count();
+    if driving == 0 {
+        failures.push("silent: no pump command above 10 % between 20 and 35 s".into());
+    }
+    // The timeout is 500 ms after the last H1; 1.5 s of slack for the guest's scheduling.
+    let after: Vec<&PumpCmd> = cmds
+        .iter()
+        .filter(|(t, _)| *t >= 42.0)
+        .map(|(_, c)| c)
+        .collect();
+    if after.len() < 100 {
+        failures.push(format!(
+            "silent: only {} pump commands after 42 s",
+            after.len()
+        ));
+    }
+    if let Some(c) = after
+        .iter()
+        .find(|c| c.pump_cmd_pct != 0.0 || c.sensor_timeout != 1)
+    {
+        failures.push(format!(
+            "silent: a pump command after 42 s is not the safe state: {c:?}"
+        ));
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
 /// Parses `candump -L` lines into (id, data).
 fn parse_candump(text: &str) -> Vec<(u32, Vec<u8>)> {
     text.lines()
