@@ -1,5 +1,5 @@
 //! The reports in a real browser: headless Chromium (Debian's `chromium` package) opens the
-//! session and campaign pages from disk and the tests assert that every figure rendered (its
+//! session, campaign and random-rig campaign pages from disk and the tests assert that every figure rendered (its
 //! title, both axes with their titles and tick labels, a legend entry per series, and as many
 //! points, rectangles or circles as the page says it drew, with a non-empty bounding box),
 //! that the page made no network request but its own file and logged no error.
@@ -246,5 +246,39 @@ fn the_browser_check_sees_a_network_request_and_a_console_error() {
         log.errors.iter().any(|e| e.contains("boom")),
         "{:?}",
         log.errors
+    );
+}
+
+#[test]
+#[ignore = "needs chromium: apt-get install chromium; cargo test -p tankbench-tests --test report_browser -- --ignored"]
+fn rig_campaign_report_opens_in_chromium_without_network_or_errors() {
+    use tankbench::rig_campaign::{RIG_TUNING_SEED, RigCampaignOptions, RigPlan, run_rig_campaign};
+    let tmp = TempDir::new("browser-rig-campaign");
+    let dir = tmp.join("rigs");
+    run_rig_campaign(&RigCampaignOptions {
+        out_dir: dir.clone(),
+        rigs: 2,
+        plan: RigPlan {
+            leak_free_hours: 0.1,
+            leak_pcts: vec![10.0],
+            ramps: false,
+            pump_then_leak: false,
+        },
+        threads: 0,
+        campaign_seed: RIG_TUNING_SEED,
+        progress: false,
+    })
+    .expect("the rig campaign");
+    // `bench report DIR` remakes the page bench campaign --rigs wrote.
+    let page = dir.join("rig-campaign.html");
+    let first = std::fs::read_to_string(&page).unwrap();
+    run_timeout(command("bench").arg("report").arg(&dir), T).assert_success("bench report DIR");
+    assert_eq!(std::fs::read_to_string(&page).unwrap(), first);
+    // A table page: no figures, nothing fetched, nothing logged.
+    let v = check_page(&page, &[]);
+    assert!(
+        v["title"].as_str().is_some_and(|t| !t.is_empty()),
+        "title {}",
+        v["title"]
     );
 }
