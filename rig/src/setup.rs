@@ -319,8 +319,19 @@ impl Setup {
         }
     }
 
-    /// The plant emulator for this scenario, its timers starting at the time base.
+    /// The plant emulator for this scenario, its timers starting at the time base (the
+    /// lockstep bus's clock).
     pub fn emulator_node(&self) -> Result<EmulatorNode, plant_emulator::model::ParamError> {
+        self.emulator_node_at(self.scenario.start_utc_ns)
+    }
+
+    /// The plant emulator for this scenario, its timers starting at `start_ns`: 0 on
+    /// SocketCAN, where a node lives in bench time since its shell started
+    /// (`tankbench_can::driver`), as the diag node does.
+    pub fn emulator_node_at(
+        &self,
+        start_ns: u64,
+    ) -> Result<EmulatorNode, plant_emulator::model::ParamError> {
         let s = &self.scenario;
         EmulatorNode::new(
             s.plant.clone(),
@@ -328,7 +339,7 @@ impl Setup {
             s.fault_schedule(),
             s.emulator.clone(),
             s.seed,
-            s.start_utc_ns,
+            start_ns,
             self.diag.rig.emulator_bus(),
         )
     }
@@ -395,5 +406,33 @@ mod tests {
         )
         .unwrap();
         assert!(setup.warnings.is_empty(), "{:?}", setup.warnings);
+    }
+
+    /// The vcan suite caught it: the emulator process, built at the scenario's UTC time base
+    /// but driven in bench time from 0, never sent a sensor frame. Built for SocketCAN it
+    /// samples from 0 as the diag node's timers do; built for lockstep, from the time base.
+    #[test]
+    fn an_emulator_built_for_socketcan_samples_from_bench_time_0_and_one_for_lockstep_from_the_time_base()
+     {
+        use tankbench_dbc::Node;
+        let source = SourceFile {
+            path: PathBuf::from("t.toml"),
+            text: "name = \"t\"\nduration_s = 60\n[controller]\nkind = \"pi\"\nsetpoint_cm = 30\n"
+                .to_string(),
+        };
+        let (s, rig) = Scenario::from_source(&source, None).unwrap();
+        let setup = Setup::from_parts(s, rig, Calibration::bundled()).unwrap();
+        let period_ns = setup.scenario.sensors.period_ms as u64 * 1_000_000;
+        let mut tx = Vec::new();
+        let mut emulator = setup.emulator_node_at(0).unwrap();
+        let mut diag = setup.diag.node(0).unwrap();
+        assert!(emulator.next_wakeup_ns() <= period_ns);
+        assert!(diag.next_wakeup_ns() <= period_ns);
+        emulator.poll(emulator.next_wakeup_ns(), &mut tx);
+        let levels = tankbench_dbc::msg::PlantLevels::ID;
+        assert!(tx.iter().any(|f| f.id == levels), "{tx:?}");
+        let lockstep = setup.emulator_node().unwrap();
+        assert!(lockstep.next_wakeup_ns() >= setup.scenario.start_utc_ns);
+        assert!(setup.scenario.start_utc_ns > 1_000_000_000 * 1_000_000_000);
     }
 }

@@ -115,8 +115,10 @@ fn run(args: Args) -> anyhow::Result<()> {
                 check_watchdog(w, setup.scenario.sensors.period_ms)?;
                 setup.scenario.emulator.watchdog_ms = w;
             }
+            // Bench time since the shell started (the driver's clock), as the diag node's;
+            // the scenario's UTC time base is the lockstep bus's.
             let node = setup
-                .emulator_node()
+                .emulator_node_at(0)
                 .map_err(|e| InputError(e.to_string()))?;
             (
                 node,
