@@ -20,6 +20,29 @@ import can
 import cantools
 
 
+def crc8_autosar(data):
+    """CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF, not reflected; check 0xDF)."""
+    crc = 0xFF
+    for b in data:
+        crc ^= b
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+assert crc8_autosar(b"123456789") == 0xDF
+
+
+def protect_pump_cmd(pump, data):
+    """The E2E CRC of PumpCmd (dbc/tank.dbc, CmdCrc): CRC-8/AUTOSAR over the data ID (the
+    frame ID, low byte then high byte) and every payload byte but the CRC's."""
+    crc_byte = pump.get_signal_by_name("CmdCrc").start // 8
+    data = bytearray(data)
+    body = data[:crc_byte] + data[crc_byte + 1:]
+    data[crc_byte] = crc8_autosar(pump.frame_id.to_bytes(2, "little") + body)
+    return bytes(data)
+
+
 def main(iface, speed, dbc_path, ready_file, log_path):
     speed = float(speed)
     db = cantools.database.load_file(dbc_path, strict=True)
@@ -46,8 +69,9 @@ def main(iface, speed, dbc_path, ready_file, log_path):
                     break
                 if t >= next_cmd:
                     pct = 0.0 if t < 10.0 else 80.0
-                    data = pump.encode({"PumpCmd_pct": pct, "CtrlMode": 0, "Interlock": 0,
-                                        "SensorTimeout": 0, "CmdSeq": seq % 256})
+                    data = protect_pump_cmd(pump, pump.encode(
+                        {"PumpCmd_pct": pct, "CtrlMode": 0, "Interlock": 0,
+                         "SensorTimeout": 0, "CmdSeq": seq % 256, "CmdCrc": 0}))
                     bus.send(can.Message(arbitration_id=pump.frame_id, data=data, is_extended_id=False))
                     seq += 1
                     next_cmd += 0.1

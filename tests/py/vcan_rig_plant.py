@@ -7,9 +7,10 @@ rig of rigs/lab-rig) simulated in Python, its frames encoded with cantools from 
 Every 50 ms of bench time (wall = bench / SPEED) it sends TankLevels (Level1_mm, LevelCounter)
 and PumpFlow (Flow_lpm, FlowCounter) with 29-bit IDs, and applies the last PumpDrive.Speed_pct it
 received (pump: 1.5 cm^3/s per %, first-order lag of 0.5 s; tank 1: 154 cm^2, no outflow). H1
-starts at 20 cm; after 150 bench seconds it checks that the diag node's PI loop brought H1 to
+starts at 20 cm; after 150 bench seconds it checks that the diag node's P loop brought H1 to
 35 cm (within 1.5 cm over the last 20 s) and drove the pump by PumpDrive frames that carry the
-PI mode. Prints a JSON summary; exits 1 with the reason on stderr when a check fails.
+P mode. (The single tank has no outlet: a pure integrator, which P holds without offset; a
+PI's overshoot could never drain.) Prints a JSON summary; exits 1 with the reason on stderr when a check fails.
 """
 import json
 import sys
@@ -74,8 +75,8 @@ def main(iface, speed, dbc_path, ready_file, log_path):
     if len(drives) < 100:
         errors.append(f"only {len(drives)} PumpDrive frames received")
     modes = {mode for _, _, mode in drives}
-    if modes != {3}:
-        errors.append(f"PumpDrive.DriveMode values {sorted(modes)} (want 3 = pi)")
+    if modes != {2}:
+        errors.append(f"PumpDrive.DriveMode values {sorted(modes)} (want 2 = p)")
     print(json.dumps({"samples_sent": counter, "drives": len(drives),
                       "h1_end_cm": end[-1] if end else None}))
     if errors:

@@ -985,7 +985,9 @@ fn vcan_python_can_peer_in_place_of_the_emulator_is_controlled_on_the_rigs_bus()
         .arg(ws_path("rigs/lab-rig/lab-rig.toml"))
         .arg("--calibration")
         .arg(ws_path("rigs/lab-rig/lab-rig.cal.toml"))
-        .args(["--controller", "pi", "--setpoint-cm", "35"]);
+        // P: the peer's single tank has no outlet (a pure integrator, held by P without
+        // offset; a PI's overshoot could never drain).
+        .args(["--controller", "p", "--setpoint-cm", "35"]);
     let diag = spawn_captured(&mut c).expect("start diag-node --rig");
     wait_for_receiver(IFACE, before, "diag-node");
     let o = py
@@ -993,7 +995,7 @@ fn vcan_python_can_peer_in_place_of_the_emulator_is_controlled_on_the_rigs_bus()
         .expect("vcan_rig_plant.py ends");
     stop(diag);
     stop_record(rec);
-    o.assert_success("vcan_rig_plant.py (the diag node's PI loop on the rig's bus)");
+    o.assert_success("vcan_rig_plant.py (the diag node's P loop on the rig's bus)");
     let mcap = read_mcap(&rec_path).expect("recording");
     for topic in ["/can/TankLevels", "/can/PumpFlow", "/can/PumpDrive"] {
         assert!(

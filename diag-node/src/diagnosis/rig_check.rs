@@ -21,6 +21,11 @@
 //!   errors of the calibration. An excess already there when the diagnosis starts is not a leak
 //!   that was seen appearing: the calibration does not describe this rig (or a leak predates
 //!   the start). Leak decisions are suspended; the flag latches until the node restarts.
+//!   A fault that appears inside the baseline (a stage reports evidence) ends it early: the
+//!   windows before the evidence, less one window (which may already hold the fault), are
+//!   tested alone when there are at least two windows' worth of them; balanced, the baseline
+//!   is done and the fault is diagnosed as one seen appearing; not, it is a model mismatch.
+//!   With fewer, the baseline runs on as before (an excess from the start stays a mismatch).
 //! - **level_noise / flow_noise**: the running noise (median of the last blocks, measured as
 //!   in the calibration: `diagnosis::noise`) over the calibrated one outside `[1/r, r]`
 //!   (`noise_ratio_max`). Decisions continue, their thresholds use the measured noise; the flag
@@ -108,9 +113,11 @@ pub struct RigCheck {
     baseline_evals: u32,
     indep_windows: f64,
     cal_k: f64,
+    /// Stage-2 evaluations per window, and the fewest clean ones an early end needs.
+    window_evals: u32,
     evals: u32,
-    sum_eps1: f64,
-    sum_eps2: f64,
+    /// The baseline's evaluations (tank 1's excess, tank 2's), `baseline_evals` at most.
+    excess: Vec<(f64, f64)>,
     single_tank: bool,
     noise: NoiseMeter,
     out: RigCheckOutput,
@@ -157,9 +164,9 @@ impl RigCheck {
             baseline_evals,
             indep_windows: ((t.baseline_s + t.slope_window_s) / t.slope_window_s).max(1.0),
             cal_k: t.calibration_k,
+            window_evals: t.slope_window_s.round().max(1.0) as u32,
             evals: 0,
-            sum_eps1: 0.0,
-            sum_eps2: 0.0,
+            excess: Vec::with_capacity(baseline_evals.min(4096) as usize),
             single_tank: cal.rig.single_tank,
             noise: NoiseMeter::new(
                 cal.noise.level_sigma_cm,
@@ -182,6 +189,25 @@ impl RigCheck {
             },
             sticky,
         }
+    }
+
+    /// The first `n` baseline evaluations: are both mass balances zero within
+    /// `4 sigma / sqrt(indep)` plus `calibration_k` standard errors of the calibration?
+    fn balanced(&self, n: usize, indep: f64, slope: &SlopeOutput) -> bool {
+        let n = n.min(self.excess.len());
+        if n == 0 {
+            return true;
+        }
+        let (s1, s2) = self.excess[..n]
+            .iter()
+            .fold((0.0, 0.0), |(a, b), (e1, e2)| (a + e1, b + e2));
+        let root = indep.max(1.0).sqrt();
+        let m1 = s1 / n as f64;
+        let tol1 = 4.0 * slope.sigma_cm3s / root + self.cal_k * slope.bias_se_cm3s;
+        let m2 = s2 / n as f64;
+        let tol2 = 4.0 * slope.sigma_cm3s.hypot(slope.sigma12_cm3s) / root
+            + self.cal_k * (slope.bias_se_cm3s + slope.bias12_se_cm3s);
+        m1.abs() <= tol1 && (self.single_tank || m2.abs() <= tol2)
     }
 
     /// The latest output.
@@ -259,23 +285,32 @@ impl RigCheck {
         }
         // Baseline: the mass balances must be zero when the diagnosis starts.
         if slope.valid && slope.fresh && self.evals < self.baseline_evals {
-            self.evals += 1;
-            self.sum_eps1 += slope.eps1_cm3s;
-            if !self.single_tank {
-                self.sum_eps2 += slope.eps12_cm3s - slope.eps1_cm3s;
-            }
-            if self.evals == self.baseline_evals {
-                let n = self.evals as f64;
-                let root = self.indep_windows.sqrt();
-                let m1 = self.sum_eps1 / n;
-                let tol1 = 4.0 * slope.sigma_cm3s / root + self.cal_k * slope.bias_se_cm3s;
-                let m2 = self.sum_eps2 / n;
-                let tol2 = 4.0 * slope.sigma_cm3s.hypot(slope.sigma12_cm3s) / root
-                    + self.cal_k * (slope.bias_se_cm3s + slope.bias12_se_cm3s);
-                if m1.abs() > tol1 || (!self.single_tank && m2.abs() > tol2) {
+            // A fault appearing inside the baseline: the windows before it decide.
+            let clean = self.evals.saturating_sub(self.window_evals);
+            if evidence && clean >= 2 * self.window_evals {
+                let indep = f64::from(clean + self.window_evals) / f64::from(self.window_evals);
+                if !self.balanced(clean as usize, indep, slope) {
                     self.sticky |= reason::MODEL;
                     reasons |= reason::MODEL;
                 }
+                self.evals = self.baseline_evals;
+            } else {
+                self.evals += 1;
+                let eps2 = if self.single_tank {
+                    0.0
+                } else {
+                    slope.eps12_cm3s - slope.eps1_cm3s
+                };
+                self.excess.push((slope.eps1_cm3s, eps2));
+                if self.evals == self.baseline_evals
+                    && !self.balanced(self.excess.len(), self.indep_windows, slope)
+                {
+                    self.sticky |= reason::MODEL;
+                    reasons |= reason::MODEL;
+                }
+            }
+            if self.evals >= self.baseline_evals {
+                self.excess = Vec::new();
             }
         }
         let baseline_done = self.evals >= self.baseline_evals;
@@ -387,6 +422,45 @@ mod tests {
         // Latched: a balanced window later does not clear it.
         bad.update(&window(0.0, 0.0, 30.0), false);
         assert_eq!(bad.output().state, RigCheckState::Mismatch);
+    }
+
+    /// The vcan suite's leak at 200 s fell inside the baseline and latched model_mismatch.
+    /// A fault that appears there ends the baseline on the windows before it.
+    #[test]
+    fn a_fault_appearing_inside_the_baseline_ends_it_as_ok_and_one_there_from_the_start_is_a_mismatch()
+     {
+        let cal = Calibration::nominal();
+        let w = cal.thresholds.slope_window_s as usize;
+        assert!(cal.thresholds.baseline_s as usize > 4 * w);
+        // Balanced for three windows, then a leak's excess with evidence.
+        let mut appearing = RigCheck::new(&cal, &node(&cal));
+        for _ in 0..3 * w {
+            appearing.update(&window(0.02, -0.01, 30.0), false);
+        }
+        assert_eq!(appearing.output().state, RigCheckState::Starting);
+        for _ in 0..5 {
+            appearing.update(&window(1.5, 1.5, 30.0), true);
+        }
+        assert_eq!(appearing.output().state, RigCheckState::Ok);
+        assert!(!appearing.output().suspend_decisions);
+        // Too few clean windows before the evidence: the baseline runs on, and the excess
+        // there from (nearly) the start is a mismatch.
+        let mut early = RigCheck::new(&cal, &node(&cal));
+        for _ in 0..w {
+            early.update(&window(0.02, -0.01, 30.0), false);
+        }
+        for _ in 0..cal.thresholds.baseline_s as usize {
+            early.update(&window(1.5, 1.5, 30.0), true);
+        }
+        assert_eq!(early.output().reasons, reason::MODEL);
+        // Unbalanced before the evidence: a mismatch at once.
+        let mut unbalanced = RigCheck::new(&cal, &node(&cal));
+        for _ in 0..3 * w {
+            unbalanced.update(&window(1.5, 1.5, 30.0), false);
+        }
+        unbalanced.update(&window(1.5, 1.5, 30.0), true);
+        assert_eq!(unbalanced.output().reasons, reason::MODEL);
+        assert!(unbalanced.output().suspend_decisions);
     }
 
     #[test]
