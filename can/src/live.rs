@@ -87,6 +87,10 @@ pub struct LiveServer {
     decoded: HashMap<(u32, bool), Option<Arc<RawChannel>>>,
     buf: Vec<u8>,
     stats: LiveStats,
+    /// The last log time published: log times never go back (a node's received frame carries
+    /// its kernel receive time, which may precede the wall-clock time at which the node sent
+    /// its previous frame; Foxglove expects a channel's log times in order).
+    last_log_ns: u64,
 }
 
 impl std::fmt::Debug for LiveServer {
@@ -154,6 +158,7 @@ impl LiveServer {
             decoded: HashMap::new(),
             buf: Vec::with_capacity(256),
             stats: LiveStats::default(),
+            last_log_ns: 0,
         })
     }
 
@@ -173,8 +178,11 @@ impl LiveServer {
     }
 
     /// Publishes a frame seen at `t_ns` (ns since the epoch): on `/can/raw`, and decoded on
-    /// `/can/<Message>` when it is a valid data frame of the bus's DBC. Never blocks.
+    /// `/can/<Message>` when it is a valid data frame of the bus's DBC. Never blocks. A time
+    /// before the last one published is published as the last one.
     pub fn publish(&mut self, t_ns: u64, frame: &CanFrame) {
+        let t_ns = t_ns.max(self.last_log_ns);
+        self.last_log_ns = t_ns;
         self.stats.frames += 1;
         let meta = || PartialMetadata::with_log_time(t_ns);
         if self.raw.has_sinks() {

@@ -209,12 +209,14 @@ fn vcan_leak_injected_mid_run_is_detected_and_sized() {
         &scenario_text(
             "vcan-leak",
             "pi",
-            400,
-            "\n[[fault]]\nkind = \"leak\"\nat_s = 200\narea_cm2 = 0.01\n",
+            500,
+            // At 300 s: well after the rig check's baseline (120 s from the settled loop's
+            // first full stage-2 window, which in the guest comes as late as ~160 s).
+            "\n[[fault]]\nkind = \"leak\"\nat_s = 300\narea_cm2 = 0.01\n",
         ),
     );
     let out = tmp.join("out");
-    let o = run_on_vcan(&sc, &out, 400.0);
+    let o = run_on_vcan(&sc, &out, 500.0);
     println!("{} ({:.1} s wall)", o.stdout.trim(), o.wall.as_secs_f64());
     let s = read_summary(&out);
     let det = s["detections"].as_array().expect("detections");

@@ -23,7 +23,7 @@
 //!   the start). Leak decisions are suspended; the flag latches until the node restarts.
 //!   A fault that appears inside the baseline (a stage reports evidence) ends it early: the
 //!   windows before the evidence, less one window (which may already hold the fault), are
-//!   tested alone when there are at least two windows' worth of them; balanced, the baseline
+//!   tested alone when there is at least one window's worth of them; balanced, the baseline
 //!   is done and the fault is diagnosed as one seen appearing; not, it is a model mismatch.
 //!   With fewer, the baseline runs on as before (an excess from the start stays a mismatch).
 //! - **level_noise / flow_noise**: the running noise (median of the last blocks, measured as
@@ -118,6 +118,8 @@ pub struct RigCheck {
     evals: u32,
     /// The baseline's evaluations (tank 1's excess, tank 2's), `baseline_evals` at most.
     excess: Vec<(f64, f64)>,
+    /// A stage has reported evidence inside the baseline (only the first time can end it).
+    evidence_seen: bool,
     single_tank: bool,
     noise: NoiseMeter,
     out: RigCheckOutput,
@@ -167,6 +169,7 @@ impl RigCheck {
             window_evals: t.slope_window_s.round().max(1.0) as u32,
             evals: 0,
             excess: Vec::with_capacity(baseline_evals.min(4096) as usize),
+            evidence_seen: false,
             single_tank: cal.rig.single_tank,
             noise: NoiseMeter::new(
                 cal.noise.level_sigma_cm,
@@ -287,7 +290,9 @@ impl RigCheck {
         if slope.valid && slope.fresh && self.evals < self.baseline_evals {
             // A fault appearing inside the baseline: the windows before it decide.
             let clean = self.evals.saturating_sub(self.window_evals);
-            if evidence && clean >= 2 * self.window_evals {
+            let first_evidence = evidence && !self.evidence_seen;
+            self.evidence_seen |= evidence;
+            if first_evidence && clean >= self.window_evals {
                 let indep = f64::from(clean + self.window_evals) / f64::from(self.window_evals);
                 if !self.balanced(clean as usize, indep, slope) {
                     self.sticky |= reason::MODEL;
