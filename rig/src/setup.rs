@@ -425,7 +425,7 @@ mod tests {
         let period_ns = setup.scenario.sensors.period_ms as u64 * 1_000_000;
         let mut tx = Vec::new();
         let mut emulator = setup.emulator_node_at(0).unwrap();
-        let mut diag = setup.diag.node(0).unwrap();
+        let diag = setup.diag.node(0).unwrap();
         assert!(emulator.next_wakeup_ns() <= period_ns);
         assert!(diag.next_wakeup_ns() <= period_ns);
         emulator.poll(emulator.next_wakeup_ns(), &mut tx);

@@ -428,7 +428,7 @@ impl SlopeCheck {
         // Periods since the last sample: the ones in between never came.
         if let Some(t0) = self.last_t_s {
             let periods = ((s.t_s - t0) / self.period_s).round();
-            if !(periods >= 1.0) || periods > (self.quarter + 1) as f64 {
+            if periods.is_nan() || periods < 1.0 || periods > (self.quarter + 1) as f64 {
                 self.reset();
             } else {
                 for _ in 1..periods as usize {
