@@ -1673,38 +1673,22 @@ fn markdown(
             .map(|l| l.iter().filter_map(|r| f(&r.summary)).collect())
             .collect()
     };
-    row(
-        &mut md,
-        "max abs error (cm)",
-        ctrl(|s| s.control.max_abs_error_cm)
-            .iter()
-            .map(|v| fmt_opt(median(v), 3, ""))
-            .collect::<Vec<_>>(),
-    );
-    row(
-        &mut md,
-        "mean abs error (cm)",
-        ctrl(|s| s.control.mean_abs_error_cm)
-            .iter()
-            .map(|v| fmt_opt(median(v), 4, ""))
-            .collect::<Vec<_>>(),
-    );
-    row(
-        &mut md,
-        "IAE per run (cm·s)",
-        ctrl(|s| s.control.iae_cm_s)
-            .iter()
-            .map(|v| fmt_opt(median(v), 1, ""))
-            .collect::<Vec<_>>(),
-    );
-    row(
-        &mut md,
-        "settled at (s)",
-        ctrl(|s| s.control.settled_at_s)
-            .iter()
-            .map(|v| fmt_opt(median(v), 1, ""))
-            .collect::<Vec<_>>(),
-    );
+    let medians: [(&str, fn(&Summary) -> Option<f64>, usize); 4] = [
+        ("max abs error (cm)", |s| s.control.max_abs_error_cm, 3),
+        ("mean abs error (cm)", |s| s.control.mean_abs_error_cm, 4),
+        ("IAE per run (cm·s)", |s| s.control.iae_cm_s, 1),
+        ("settled at (s)", |s| s.control.settled_at_s, 1),
+    ];
+    for (label, f, digits) in medians {
+        row(
+            &mut md,
+            label,
+            ctrl(f)
+                .iter()
+                .map(|v| fmt_opt(median(v), digits, ""))
+                .collect::<Vec<_>>(),
+        );
+    }
     row(
         &mut md,
         "runs settled",
