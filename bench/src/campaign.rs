@@ -1673,7 +1673,9 @@ fn markdown(
             .map(|l| l.iter().filter_map(|r| f(&r.summary)).collect())
             .collect()
     };
-    let medians: [(&str, fn(&Summary) -> Option<f64>, usize); 4] = [
+    // (row label, the summary's figure, digits)
+    type Median = (&'static str, fn(&Summary) -> Option<f64>, usize);
+    let medians: [Median; 4] = [
         ("max abs error (cm)", |s| s.control.max_abs_error_cm, 3),
         ("mean abs error (cm)", |s| s.control.mean_abs_error_cm, 4),
         ("IAE per run (cm·s)", |s| s.control.iae_cm_s, 1),
