@@ -23,6 +23,7 @@
 
 pub mod mcap_writer;
 pub mod reader;
+pub mod thread;
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -46,12 +47,13 @@ pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 /// Default uncompressed chunk size, bytes: 1 MiB compresses as well as 2 or 4 MiB here
 /// (73.1 vs 72.9 B/frame at zstd -3), costs no more, and loses less on a crash.
 pub const DEFAULT_CHUNK_SIZE: usize = 1024 * 1024;
-/// Default zstd level: -10, a fast level that still compresses the JSON about 3x. Measured on
-/// one simulated hour (`bench perf`, one thread): the whole recorded lockstep loop took about
-/// 0.09 s at -10 and -7, 0.12 s at -3 and 0.17 s at level 1 (loaded machine); the file is
-/// 86 B/frame at -10 against 63 at -3 and 57 at 1 (32 B of which are the uncompressed message
-/// indexes). Per-frame costs: `bench/examples/mcap_recording_cost.rs`.
-pub const DEFAULT_ZSTD_LEVEL: i32 = -10;
+/// Default zstd level: -4, with a minimum match of 7 bytes
+/// ([`mcap_writer::ZSTD_MIN_MATCH`]). On the chunks of one simulated hour of the bundled
+/// bus it compresses as fast as the former -10 (about 1 GB/s here) and 1.6x smaller: 70 B per
+/// recorded frame against 90.9 (32 B of which are the uncompressed message indexes). Level 1
+/// would give 59 B at about 25 % more compression time. Per-frame costs:
+/// `bench/examples/mcap_recording_cost.rs`.
+pub const DEFAULT_ZSTD_LEVEL: i32 = -4;
 
 /// Why recording or reading a session failed. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
