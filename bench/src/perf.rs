@@ -4,6 +4,8 @@
 //! - `record`: the whole bench on one thread: plant, diag node with all five diagnosis stages,
 //!   scoring, and full MCAP recording (raw + decoded channels, zstd chunks) to a file;
 //! - `record-bg`: the same with the zstd chunk compression on a second thread (same bytes);
+//! - `record-thread`: the same with the whole recorder on a second thread (same bytes; what
+//!   `bench run` does);
 //! - `no-record`: the same without the recorder;
 //! - `plant-controller`: the plant model and a PI controller alone, no CAN, no diagnosis;
 //! - `report`: `bench report` of the recorded session (recorded first, untimed), run as a
@@ -24,12 +26,13 @@ use serde::Serialize;
 
 use tankbench_rig::{Setup, SourceFile};
 
-use crate::session::{RecordTo, SessionOptions, run_session};
+use crate::session::{RecordThreads, RecordTo, SessionOptions, run_session};
 
 /// The perf cases.
-pub const CASES: [&str; 5] = [
+pub const CASES: [&str; 6] = [
     "record",
     "record-bg",
+    "record-thread",
     "no-record",
     "plant-controller",
     "report",
@@ -139,7 +142,7 @@ fn report_case(setup: &Setup, repeat: usize, tmp: &Path) -> anyhow::Result<PerfR
     let opts = SessionOptions {
         record: Some(RecordTo {
             path: path.clone(),
-            background_compression: true,
+            threads: RecordThreads::RecorderThread,
         }),
         progress: false,
         interrupt: None,
@@ -206,13 +209,19 @@ pub fn run_case(case: &str, hours: f64, repeat: usize, tmp: &Path) -> anyhow::Re
         let t0 = Instant::now();
         let c0 = process_cpu_s();
         match case {
-            "record" | "record-bg" => {
+            "record" | "record-bg" | "record-thread" => {
                 // "record": everything on one thread (the one-core figure); "record-bg": the
-                // chunk compression on a second thread (same bytes).
+                // chunk compression on a second thread; "record-thread": the whole recorder on
+                // a second thread, as `bench run` does (same bytes in all three).
+                let threads = match case {
+                    "record" => RecordThreads::Inline,
+                    "record-bg" => RecordThreads::BackgroundCompression,
+                    _ => RecordThreads::RecorderThread,
+                };
                 let opts = SessionOptions {
                     record: Some(RecordTo {
                         path: path.clone(),
-                        background_compression: case == "record-bg",
+                        threads,
                     }),
                     progress: false,
                     interrupt: None,

@@ -12,6 +12,7 @@ use tankbench_rig::Setup;
 use crate::interrupt::Interrupt;
 use crate::lockstep::{FrameSink, Lockstep, Sender};
 use crate::output::{OutputDir, partial_path};
+use crate::recording::thread::RecorderThread;
 use crate::recording::{RecordError, RecordStats, RecorderOptions, RecordingMode, SessionRecorder};
 use crate::score::{ScoredBus, Scorer, Summary, TruthFault};
 
@@ -110,9 +111,32 @@ pub fn rig_metadata(rig: &tankbench_rig::RigProfile) -> BTreeMap<String, String>
     r
 }
 
+/// The recorder of a session, on the loop's thread or on its own.
+enum Recorder {
+    Inline(Box<SessionRecorder>),
+    Thread(RecorderThread),
+}
+
+impl Recorder {
+    #[inline]
+    fn record(&mut self, t_ns: u64, frame: &CanFrame) -> Result<(), RecordError> {
+        match self {
+            Recorder::Inline(r) => r.record(t_ns, frame),
+            Recorder::Thread(r) => r.record(t_ns, frame),
+        }
+    }
+
+    fn finish(self) -> Result<RecordStats, RecordError> {
+        match self {
+            Recorder::Inline(r) => (*r).finish(),
+            Recorder::Thread(r) => r.finish(),
+        }
+    }
+}
+
 /// Recorder + scorer (+ an optional tap that sees every frame) as one sink.
 struct RecordAndScore<'a, 'b> {
-    recorder: Option<&'a mut SessionRecorder>,
+    recorder: Option<&'a mut Recorder>,
     scorer: &'a mut Scorer,
     tap: &'a mut (dyn FnMut(u64, &CanFrame) + 'b),
 }
@@ -130,12 +154,23 @@ impl FrameSink for RecordAndScore<'_, '_> {
     }
 }
 
+/// Which threads record a session. The file is the same, byte for byte, in every case.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RecordThreads {
+    /// Everything on the loop's thread (the one-core figure; deterministic tests).
+    Inline,
+    /// The zstd chunk compression on a second thread, the JSON on the loop's.
+    BackgroundCompression,
+    /// The whole recorder (JSON, MCAP framing, zstd, write) on a second thread
+    /// ([`RecorderThread`]): the loop only copies frames. What `bench run` does.
+    RecorderThread,
+}
+
 /// Where and how a session is recorded.
 #[derive(Clone, Debug)]
 pub struct RecordTo {
     pub path: PathBuf,
-    /// zstd chunk compression on a second thread (same bytes).
-    pub background_compression: bool,
+    pub threads: RecordThreads,
 }
 
 /// How a session runs.
@@ -176,8 +211,16 @@ pub fn run_session_with(
         Some(r) => {
             let mut ro = RecorderOptions::for_rig(setup.rig(), RecordingMode::Lockstep, "lockstep");
             ro.metadata = session_metadata(setup, None);
-            ro.background_compression = r.background_compression;
-            Some(SessionRecorder::create(&r.path, ro)?)
+            ro.background_compression = r.threads == RecordThreads::BackgroundCompression;
+            let rec = SessionRecorder::create(&r.path, ro)?;
+            Some(match r.threads {
+                RecordThreads::RecorderThread => Recorder::Thread(
+                    RecorderThread::spawn(rec).context("starting the recorder thread")?,
+                ),
+                RecordThreads::Inline | RecordThreads::BackgroundCompression => {
+                    Recorder::Inline(Box::new(rec))
+                }
+            })
         }
         None => None,
     };
@@ -220,7 +263,7 @@ pub fn run_session_with(
     };
     bar.finish();
     // Finalize the recording whatever happened: nothing recorded is lost.
-    let stats = recorder.map(SessionRecorder::finish).transpose();
+    let stats = recorder.map(Recorder::finish).transpose();
     let path = opts.record.as_ref().map(|r| r.path.display().to_string());
     result.with_context(|| format!("recording {}", path.clone().unwrap_or_default()))?;
     let stats = stats.with_context(|| format!("finalizing {}", path.unwrap_or_default()))?;
@@ -273,7 +316,7 @@ pub fn run_lockstep_session_with(
     let opts = SessionOptions {
         record: Some(RecordTo {
             path: partial_path(&mcap),
-            background_compression: true,
+            threads: RecordThreads::RecorderThread,
         }),
         progress: tap.is_none(),
         interrupt,

@@ -275,7 +275,7 @@ fn short_session() -> std::io::Result<Vec<u8>> {
     let opts = tankbench::session::SessionOptions {
         record: Some(tankbench::session::RecordTo {
             path: path.clone(),
-            background_compression: false,
+            threads: tankbench::session::RecordThreads::Inline,
         }),
         ..Default::default()
     };

@@ -409,7 +409,7 @@ fn a_bus_fault_run_records_the_same_bytes_on_every_rerun() {
         let opts = SessionOptions {
             record: Some(RecordTo {
                 path: path.clone(),
-                background_compression: false,
+                threads: tankbench::session::RecordThreads::Inline,
             }),
             ..SessionOptions::default()
         };
