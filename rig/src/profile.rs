@@ -217,8 +217,13 @@ impl RigProfile {
         };
         // A profile on the bundled tank.dbc gets the bundled bus's defaults.
         let bundled_dbc = dbc_text == tankbench_dbc::TANK_DBC;
-        let rig_dbc = Database::parse(&dbc_text, &dbc_origin)
-            .map_err(|e| source.invalid("dbc", e.to_string()))?;
+        // tank.dbc itself is parsed once per process (`Database::bundled`, same origin).
+        let rig_dbc = if bundled_dbc {
+            Database::bundled()
+        } else {
+            Database::parse(&dbc_text, &dbc_origin)
+                .map_err(|e| source.invalid("dbc", e.to_string()))?
+        };
         let roles = match f.roles {
             Some(r) => r,
             None if bundled_dbc => RoleBindings::default(),
