@@ -1,4 +1,4 @@
-//! libFuzzer target: [`tankbench_fuzz::mcap`] (see fuzz/README.md).
+//! libFuzzer target: [`tankbench_fuzz::mcap`] (README.md, "Fuzzing"; the job: fuzz/run).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;

@@ -1,4 +1,4 @@
-//! libFuzzer target: [`tankbench_fuzz::rig_profile`] (see fuzz/README.md).
+//! libFuzzer target: [`tankbench_fuzz::rig_profile`] (README.md, "Fuzzing"; the job: fuzz/run).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
