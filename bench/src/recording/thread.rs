@@ -13,7 +13,7 @@
 //! written, as [`SessionRecorder::finish`] does); the next [`RecorderThread::record`] or
 //! [`RecorderThread::finish`] returns it.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::thread::JoinHandle;
 
@@ -55,11 +55,6 @@ impl RecorderThread {
             returned,
             handle: Some(handle),
         })
-    }
-
-    /// The file being written.
-    pub fn path(&self) -> &Path {
-        &self.path
     }
 
     /// Queues one frame that crossed the bus at `t_ns` (as [`SessionRecorder::record`]).
@@ -211,7 +206,7 @@ mod tests {
     #[test]
     fn a_write_error_on_the_recorder_thread_reaches_the_loop() {
         // /dev/full accepts the header into the buffer and fails on the first flush.
-        let full = Path::new("/dev/full");
+        let full = std::path::Path::new("/dev/full");
         let mut threaded =
             RecorderThread::spawn(SessionRecorder::create(full, options()).unwrap()).unwrap();
         let mut err = None;
