@@ -1045,10 +1045,12 @@ fn vcan_live_view_of_bench_run_bench_record_and_both_nodes_and_the_verdicts_of_a
     let tmp = TempDir::new("vcan-live");
     let speed_s = speed().to_string();
     // bench run --iface, served live, with expectations a PI loop meets (the limits of
-    // vcan_each_controller_holds_the_setpoint) checked at the end and written as JUnit.
+    // vcan_each_controller_holds_the_setpoint) checked at the end and written as JUnit. 300
+    // simulated s (60 s of wall time at speed 5): on a loaded TCG guest the Python client took
+    // longer than the 30 s of a 150 s run to connect, and found the server gone.
     let text = format!(
         "{}\n[expect]\nno_false_alarm = true\nsetpoint_reached_within_s = 120\nmax_error_after_settling_cm = 1.0\n",
-        scenario_text("live", "pi", 150, "")
+        scenario_text("live", "pi", 300, "")
     );
     let sc = write_scenario(&tmp, "live.toml", &text);
     let out = tmp.join("run");
@@ -1074,7 +1076,7 @@ fn vcan_live_view_of_bench_run_bench_record_and_both_nodes_and_the_verdicts_of_a
         report["channels"].as_object().map_or(0, |m| m.len())
     );
     let o = run
-        .wait(wall(150.0) * 3 + Duration::from_secs(60))
+        .wait(wall(300.0) * 3 + Duration::from_secs(60))
         .expect("bench run --iface ends");
     o.assert_success("bench run --iface --live, every expectation met");
     let s = read_summary(&out);
