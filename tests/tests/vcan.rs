@@ -1046,8 +1046,8 @@ fn vcan_live_view_of_bench_run_bench_record_and_both_nodes_and_the_verdicts_of_a
     let speed_s = speed().to_string();
     // bench run --iface, served live, with expectations a PI loop meets (the limits of
     // vcan_each_controller_holds_the_setpoint) checked at the end and written as JUnit. 300
-    // simulated s (60 s of wall time at speed 5): on a loaded TCG guest the Python client took
-    // longer than the 30 s of a 150 s run to connect, and found the server gone.
+    // simulated s (60 s of wall time at speed 5): with a 150 s run (30 s), the Python client
+    // once found the server already gone on a TCG guest slowed by a fuzzer on the host.
     let text = format!(
         "{}\n[expect]\nno_false_alarm = true\nsetpoint_reached_within_s = 120\nmax_error_after_settling_cm = 1.0\n",
         scenario_text("live", "pi", 300, "")

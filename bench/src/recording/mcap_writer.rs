@@ -34,8 +34,8 @@ use std::thread::JoinHandle;
 /// zstd's minimum match length for the chunks. The fast levels' default (4-6 bytes) finds
 /// short matches inside numbers that cost more to encode than they save; 7 bytes matches
 /// the JSON keys and the repeated records. Measured on the chunks of one simulated hour
-/// (`zstd -b --fast=4 -B1048576`): 6.6 MB at 1,070 MB/s with 7, against 8.1 MB at 1,070 MB/s
-/// at level -5 with the default and 10.3 MB at 1,090 MB/s at the former level -10.
+/// (`zstd -b -B1048576`, 54 MB): level -4 with 7 gives 6.6 MB at 1,070 MB/s, level -5 with
+/// the default 8.1 MB at 1,070 MB/s, the former level -10 10.3 MB at 1,050-1,120 MB/s.
 pub const ZSTD_MIN_MATCH: u32 = 7;
 
 /// The MCAP magic bytes that open and close every file.

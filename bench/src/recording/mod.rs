@@ -49,10 +49,10 @@ pub const DBC_MEDIA_TYPE: &str = "text/x-dbc";
 pub const DEFAULT_CHUNK_SIZE: usize = 1024 * 1024;
 /// Default zstd level: -4, with a minimum match of 7 bytes
 /// ([`mcap_writer::ZSTD_MIN_MATCH`]). On the chunks of one simulated hour of the bundled
-/// bus it compresses as fast as the former -10 (about 1 GB/s here) and 1.6x smaller (the file: 70 B per
-/// recorded frame against 90.9, 32 B of which are the uncompressed message indexes). Level 1
-/// would give 59 B at about 25 % more compression time. Per-frame costs:
-/// `bench/examples/mcap_recording_cost.rs`.
+/// bus it compresses as fast as the former -10 (about 1 GB/s here) and 1.6x smaller; the
+/// file is 70 B per recorded frame against 90.9, 32 B of which are the uncompressed message
+/// indexes (62.1 against 78.4 on the lab rig's DBC). Level 1 would give 59 B at about 25 %
+/// more compression time. Per-frame costs: `bench/examples/mcap_recording_cost.rs`.
 pub const DEFAULT_ZSTD_LEVEL: i32 = -4;
 
 /// Why recording or reading a session failed. Every variant names the file.

@@ -106,16 +106,13 @@ impl RecorderThread {
     /// Hands over the last frames, waits for the thread to write them, the summary section and
     /// the footer, and returns what was recorded (as [`SessionRecorder::finish`]).
     pub fn finish(mut self) -> Result<RecordStats, RecordError> {
-        if !self.batch.is_empty() {
-            let last = std::mem::take(&mut self.batch);
-            if let Some(tx) = &self.to_thread
-                && tx.send(last).is_err()
-            {
-                self.to_thread = None;
-            }
+        // Dropping the sender closes the channel: the thread then finishes the file.
+        if let Some(tx) = self.to_thread.take()
+            && !self.batch.is_empty()
+        {
+            // A failed send means the thread already stopped on an error: `join` returns it.
+            let _ = tx.send(std::mem::take(&mut self.batch));
         }
-        // Closing the channel tells the thread to finish the file.
-        self.to_thread = None;
         self.join()
     }
 }
