@@ -128,6 +128,8 @@ pub enum DecodeError {
 const NO_MESSAGE: u32 = u32::MAX;
 
 /// A parsed, validated DBC with lookups by (id, extended) and by name, and JSON plans.
+/// Clone copies the built plans and indexes (rebuilding them costs more than the parse).
+#[derive(Clone)]
 pub struct Database {
     origin: String,
     messages: Vec<MessageDef>,
@@ -150,17 +152,6 @@ impl std::fmt::Debug for Database {
             .field("messages", &self.messages.len())
             .field("report", &self.report)
             .finish_non_exhaustive()
-    }
-}
-
-impl Clone for Database {
-    fn clone(&self) -> Database {
-        Database::assemble(
-            self.origin.clone(),
-            self.messages.clone(),
-            self.value_tables.clone(),
-            self.report.clone(),
-        )
     }
 }
 

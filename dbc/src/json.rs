@@ -246,6 +246,7 @@ fn digits_before(buf: &mut [u8], end: usize, v: u64) {
 }
 
 /// Bytes stored for a fixed-size copy: `buf` is at least `PAD` long, `len` of it are meant.
+#[derive(Clone)]
 struct Padded {
     buf: Box<[u8]>,
     len: usize,
@@ -391,6 +392,7 @@ impl Cursor<'_> {
 
 /// Labels of one signal by raw value, each stored as its whole JSON member
 /// `,"<Signal>_label":"<label>"`.
+#[derive(Clone)]
 enum LabelTable {
     None,
     /// `labels[raw - min]`.
@@ -464,6 +466,7 @@ impl LabelTable {
 }
 
 /// When an op is written.
+#[derive(Clone)]
 enum Cond {
     Always,
     Never,
@@ -522,6 +525,7 @@ struct Op {
 }
 
 /// What the loop rarely needs.
+#[derive(Clone)]
 struct Cold {
     labels: LabelTable,
     cond: Cond,
@@ -537,6 +541,7 @@ struct Cold {
 /// Every member a narrow signal can produce, `,"Name":value` (in the labels table with its
 /// `,"Name_label":"..."`), rendered once by the formatter itself: writing one is a lookup and
 /// a fixed-size copy instead of formatting digits and looking up a label.
+#[derive(Clone)]
 struct Rows {
     /// Row `i` (raw value `i`) at `i * stride`.
     bytes: Box<[u8]>,
@@ -590,6 +595,7 @@ impl Rows {
 }
 
 /// How to write one message's JSON object.
+#[derive(Clone)]
 pub(crate) struct MessagePlan {
     /// The ops of each style ([0]: numbers, [1]: labels): pre-rendered rows differ by style.
     ops: [Box<[Op]>; 2],
