@@ -194,7 +194,8 @@ enum Cmd {
         #[arg(long, default_value_t = tankbench::rig_campaign::RIG_CAMPAIGN_SEED)]
         rig_seed: u64,
         /// Continue an interrupted campaign in --out (same options): the runs already in
-        /// its runs.jsonl are kept, only the others run.
+        /// its runs.jsonl are kept, only the others run; with --rigs, the rigs already
+        /// finished (OUT/rigNNN/result.json) are kept.
         #[arg(long)]
         resume: bool,
     },
@@ -597,8 +598,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             rig_hours,
             rig_seed,
             threads,
+            resume,
             ..
         } => {
+            let interrupt = Interrupt::install().context("installing the signal handlers")?;
             let r = tankbench::rig_campaign::run_rig_campaign(
                 &tankbench::rig_campaign::RigCampaignOptions {
                     out_dir: out,
@@ -607,10 +610,25 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     threads,
                     campaign_seed: rig_seed,
                     progress: true,
+                    resume,
+                    interrupt: Some(interrupt),
                 },
-            )?;
-            println!("{}", r.markdown);
-            Ok(ExitCode::SUCCESS)
+            );
+            match r {
+                Ok(r) => {
+                    println!("{}", r.markdown);
+                    Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => {
+                    match e.downcast_ref::<tankbench::rig_campaign::RigCampaignInterrupted>() {
+                        Some(i) => {
+                            eprintln!("{i}");
+                            Ok(ExitCode::from(i.exit_code))
+                        }
+                        None => Err(e),
+                    }
+                }
+            }
         }
         Cmd::Campaign {
             out,

@@ -21,6 +21,12 @@
 //! them; without leak-free runs, twice the calibration run's time to reach the setpoint plus
 //! 400 s), at least 600 s, plus a jitter of [0, 200) s.
 //!
+//! Interrupted runs: each rig's result is written to `OUT/rigNNN/result.json` the moment the
+//! rig is done; a signal (SIGINT, SIGTERM) stops the runs in progress, writes no tables and
+//! says how many rigs finished; `bench campaign --rigs N --resume` with the same options
+//! (checked against `OUT/rig-campaign-plan.json`) keeps the finished rigs and runs only the
+//! others, and its tables equal an uninterrupted campaign's.
+//!
 //! Outputs (written atomically): `OUT/rig-campaign.html` (one row per rig with its outcome,
 //! and the targets: `bench report OUT` remakes it), `OUT/rig-campaign.md` (targets, per-size, per-controller,
 //! per-period tables, the calibration's own coverage, refused and flagged rigs),
@@ -46,6 +52,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::campaign::{csv_field, fmt_rate, median, mix64, pct_of, percentile, write_atomic};
+use crate::interrupt::Interrupt;
 use crate::score::Summary;
 use crate::session::{self, InputError};
 use tankbench_rig::RigProfile;
@@ -250,7 +257,8 @@ pub fn tune_controller(kind: ControllerKind, cal: &Calibration) -> ControllerCon
 }
 
 /// What a rig run injects.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum RigRunKind {
     LeakFree,
     /// A leak of this % of the operating inflow, ramped over [`RAMP_S`] when `ramp`.
@@ -283,7 +291,7 @@ impl RigRunKind {
 }
 
 /// One run of a rig.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RigRun {
     pub rig: usize,
     pub kind: RigRunKind,
@@ -298,7 +306,7 @@ pub struct RigRun {
 }
 
 /// A rig and how it went.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct RigResult {
     pub spec: RigSpec,
     /// The calibration, or why `bench calibrate` refused the rig.
@@ -316,6 +324,10 @@ pub struct RigCampaignOptions {
     pub threads: usize,
     pub campaign_seed: u64,
     pub progress: bool,
+    /// Keep the rigs an interrupted campaign of the same options finished in `out_dir`.
+    pub resume: bool,
+    /// Stop at this flag: the runs in progress end, the finished rigs stay on disk.
+    pub interrupt: Option<Interrupt>,
 }
 
 /// What each rig of a campaign runs ([`RigPlan::default`] is the campaign of the task; tests
@@ -379,12 +391,19 @@ fn scenario_for(
     Ok((s, source))
 }
 
-fn run_scored(s: &Scenario, cal: &Calibration) -> anyhow::Result<Summary> {
+fn run_scored(
+    s: &Scenario,
+    cal: &Calibration,
+    interrupt: Option<&Interrupt>,
+) -> anyhow::Result<Summary> {
     let setup = Setup::from_parts(s.clone(), RigProfile::bundled(), cal.clone())
         .map_err(InputError::from)
         .with_context(|| format!("building run {}", s.name))?;
-    let out = session::run_session(&setup, &session::SessionOptions::default())
-        .with_context(|| format!("running {}", s.name))?;
+    let opts = session::SessionOptions {
+        interrupt: interrupt.cloned(),
+        ..Default::default()
+    };
+    let out = session::run_session(&setup, &opts).with_context(|| format!("running {}", s.name))?;
     Ok(out.summary)
 }
 
@@ -396,8 +415,14 @@ fn write_scenario(dir: &Path, s: &Scenario, calibration: Option<&str>) -> anyhow
     write_atomic(&dir.join(format!("{}.toml", s.name)), text.as_bytes())
 }
 
-/// Calibrate and run one rig; its files go to `dir`.
-pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result<RigResult> {
+/// Calibrate and run one rig; its files go to `dir`. `None` when `interrupt` stopped it
+/// before all its runs ended.
+pub fn run_rig(
+    spec: &RigSpec,
+    rig_plan: &RigPlan,
+    dir: &Path,
+    interrupt: Option<&Interrupt>,
+) -> anyhow::Result<Option<RigResult>> {
     let leak_free_hours = rig_plan.leak_free_hours;
     let base = format!("rig{:03}", spec.index);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -424,15 +449,19 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
         Err(e) => {
             // A refusal (bad input) is an answer; anything else is a failure of the bench.
             if e.chain().any(|c| c.is::<InputError>()) {
-                return Ok(RigResult {
+                return Ok(Some(RigResult {
                     spec: spec.clone(),
                     calibration: Err(format!("{e:#}")),
                     runs: vec![],
-                });
+                }));
             }
             return Err(e);
         }
     };
+    let stopped = || interrupt.is_some_and(Interrupt::is_set);
+    if stopped() {
+        return Ok(None);
+    }
     let ctrl = tune_controller(spec.controller, &cal);
     let g = spec.plant.g_cm_s2;
     let area_for =
@@ -498,7 +527,7 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
         let name = format!("{base}-{}-s{key}", kind.name());
         let (s, _) = scenario_for(spec, &name, seed, duration, ctrl.clone(), faults)?;
         write_scenario(dir, &s, Some("calibration.toml"))?;
-        let summary = run_scored(&s, &cal)?;
+        let summary = run_scored(&s, &cal, interrupt)?;
         Ok(RigRun {
             rig: spec.index,
             kind,
@@ -514,6 +543,9 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
         .into_par_iter()
         .map(|p| run(p, 0.0))
         .collect::<anyhow::Result<Vec<_>>>()?;
+    if stopped() || runs.iter().any(|r| r.summary.interrupted) {
+        return Ok(None);
+    }
     let ok_from = runs
         .iter()
         .filter_map(|r| r.summary.rig_check.ok_from_s)
@@ -528,11 +560,126 @@ pub fn run_rig(spec: &RigSpec, rig_plan: &RigPlan, dir: &Path) -> anyhow::Result
             .map(|p| run(p, onset_base))
             .collect::<anyhow::Result<Vec<_>>>()?,
     );
-    Ok(RigResult {
+    if runs.iter().any(|r| r.summary.interrupted) {
+        return Ok(None);
+    }
+    Ok(Some(RigResult {
         spec: spec.clone(),
         calibration: Ok(cal),
         runs,
-    })
+    }))
+}
+
+/// What a random-rig campaign was planned from, beside its rigs' results: `--resume`
+/// continues only a campaign of the same rigs and plan.
+pub const RIG_PLAN_JSON: &str = "rig-campaign-plan.json";
+/// A finished rig's result, in its directory (`OUT/rigNNN/result.json`).
+pub const RIG_RESULT_JSON: &str = "result.json";
+/// The campaign's tables and pages (removed when a fresh campaign starts in the directory).
+const RIG_TABLES: [&str; 5] = [
+    "rig-campaign.md",
+    "rig-campaign.html",
+    "rig-runs.csv",
+    "rigs.csv",
+    "rig-runs.jsonl",
+];
+
+/// The identity of a rig campaign: the rigs (count and seed), what each runs, the bench.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct RigPlanRecord {
+    rigs: usize,
+    campaign_seed: u64,
+    plan_digest: String,
+    tankbench_version: String,
+}
+
+impl RigPlanRecord {
+    fn of(opts: &RigCampaignOptions) -> RigPlanRecord {
+        RigPlanRecord {
+            rigs: opts.rigs,
+            campaign_seed: opts.campaign_seed,
+            plan_digest: format!(
+                "{:08x}",
+                crc32fast::hash(format!("{:?}", opts.plan).as_bytes())
+            ),
+            tankbench_version: env!("CARGO_PKG_VERSION").to_string(),
+        }
+    }
+}
+
+/// A rig's result as stored: the plan and rig it belongs to (digests: a file of another
+/// campaign or rig is never taken for this one), the calibration or its refusal, the runs.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct StoredRig {
+    plan: RigPlanRecord,
+    spec_digest: String,
+    calibration: Result<Calibration, String>,
+    runs: Vec<RigRun>,
+}
+
+fn spec_digest(spec: &RigSpec) -> String {
+    format!("{:08x}", crc32fast::hash(format!("{spec:?}").as_bytes()))
+}
+
+fn store_rig(dir: &Path, plan: &RigPlanRecord, r: &RigResult) -> anyhow::Result<()> {
+    let stored = StoredRig {
+        plan: plan.clone(),
+        spec_digest: spec_digest(&r.spec),
+        calibration: r.calibration.clone(),
+        runs: r.runs.clone(),
+    };
+    let text = serde_json::to_vec(&stored).context("serialising a rig's result")?;
+    write_atomic(&dir.join(RIG_RESULT_JSON), &text)
+}
+
+/// The stored result of `spec` in `dir`, if it is one of this plan's (a missing file is none;
+/// one of another plan, rig or bench, or unreadable, is none with a warning: the rig runs again).
+fn load_rig(dir: &Path, plan: &RigPlanRecord, spec: &RigSpec) -> Option<RigResult> {
+    let path = dir.join(RIG_RESULT_JSON);
+    let text = match std::fs::read(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+        Err(e) => {
+            tracing::warn!("{}: {e}: rig {} runs again", path.display(), spec.index);
+            return None;
+        }
+    };
+    match serde_json::from_slice::<StoredRig>(&text) {
+        Ok(s) if s.plan == *plan && s.spec_digest == spec_digest(spec) => Some(RigResult {
+            spec: spec.clone(),
+            calibration: s.calibration,
+            runs: s.runs,
+        }),
+        Ok(_) => {
+            tracing::warn!(
+                "{}: the result of another campaign or rig: rig {} runs again",
+                path.display(),
+                spec.index
+            );
+            None
+        }
+        Err(e) => {
+            tracing::warn!("{}: {e}: rig {} runs again", path.display(), spec.index);
+            None
+        }
+    }
+}
+
+/// A rig campaign stopped by a signal before all its rigs were done: the finished ones are in
+/// their `rigNNN/result.json`; `bench campaign --rigs N --resume` with the same options runs
+/// the rest.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "interrupted by {signal}: {done} of {total} rigs finished, kept in {}/rigNNN/result.json; run the same command with --resume to continue",
+    out_dir.display()
+)]
+pub struct RigCampaignInterrupted {
+    pub out_dir: PathBuf,
+    pub done: usize,
+    pub total: usize,
+    pub signal: &'static str,
+    /// 128 + the signal.
+    pub exit_code: u8,
 }
 
 /// Everything a rig campaign produced.
@@ -564,8 +711,48 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
             InputError::Other(format!("campaign: leak sizes must be > 0 %, got {p}")).into(),
         );
     }
-    std::fs::create_dir_all(&opts.out_dir)
-        .with_context(|| format!("creating {}", opts.out_dir.display()))?;
+    let out = crate::output::OutputDir::claim(&opts.out_dir, "--out")?;
+    let plan = RigPlanRecord::of(opts);
+    let plan_path = out.join(RIG_PLAN_JSON);
+    if opts.resume {
+        let text = std::fs::read_to_string(&plan_path).map_err(|e| {
+            InputError::Other(format!(
+                "--resume: {} has no rig campaign to resume ({}: {e}); run without --resume",
+                opts.out_dir.display(),
+                plan_path.display()
+            ))
+        })?;
+        let old: RigPlanRecord = serde_json::from_str(&text)
+            .map_err(|e| InputError::Other(format!("--resume: {}: {e}", plan_path.display())))?;
+        if old != plan {
+            return Err(InputError::Other(format!(
+                "--resume: {} holds a rig campaign of other options ({} rigs, seed {:#x}, plan {}, tankbench {}), these options plan {} rigs, seed {:#x}, plan {}, tankbench {}: give the options it was started with, or run without --resume to start over",
+                opts.out_dir.display(),
+                old.rigs,
+                old.campaign_seed,
+                old.plan_digest,
+                old.tankbench_version,
+                plan.rigs,
+                plan.campaign_seed,
+                plan.plan_digest,
+                plan.tankbench_version
+            ))
+            .into());
+        }
+    } else {
+        // A fresh campaign: none of the previous one's tables or rig results survive it.
+        let mut stale: Vec<String> = RIG_TABLES.iter().map(|s| s.to_string()).collect();
+        stale.push(RIG_PLAN_JSON.to_string());
+        stale.extend((0..opts.rigs).map(|i| format!("rig{i:03}/{RIG_RESULT_JSON}")));
+        out.publish(&stale.iter().map(String::as_str).collect::<Vec<_>>(), &[])?;
+        write_atomic(
+            &plan_path,
+            serde_json::to_string_pretty(&plan)
+                .context("serialising the rig campaign plan")?
+                .as_bytes(),
+        )?;
+    }
+    let interrupt = opts.interrupt.as_ref();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.threads)
         .thread_name(|i| format!("rigs-{i}"))
@@ -584,19 +771,43 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
         indicatif::ProgressBar::hidden()
     };
     let t0 = Instant::now();
-    let rigs: Vec<RigResult> = pool.install(|| {
+    let finished: Vec<Option<RigResult>> = pool.install(|| {
         (0..opts.rigs)
             .into_par_iter()
             .map(|i| {
                 let spec = draw_rig(opts.campaign_seed, i);
                 let dir = opts.out_dir.join(format!("rig{i:03}"));
-                let r = run_rig(&spec, &opts.plan, &dir);
-                bar.inc(1);
-                r
+                if opts.resume
+                    && let Some(r) = load_rig(&dir, &plan, &spec)
+                {
+                    bar.inc(1);
+                    return Ok(Some(r));
+                }
+                if interrupt.is_some_and(Interrupt::is_set) {
+                    return Ok(None);
+                }
+                let r = run_rig(&spec, &opts.plan, &dir, interrupt)?;
+                if let Some(r) = &r {
+                    store_rig(&dir, &plan, r)?;
+                    bar.inc(1);
+                }
+                Ok(r)
             })
             .collect::<anyhow::Result<Vec<_>>>()
     })?;
     bar.finish_and_clear();
+    let done = finished.iter().flatten().count();
+    if done < opts.rigs {
+        return Err(RigCampaignInterrupted {
+            out_dir: opts.out_dir.clone(),
+            done,
+            total: opts.rigs,
+            signal: interrupt.map_or("a signal", Interrupt::name),
+            exit_code: interrupt.map_or(130, Interrupt::exit_code),
+        }
+        .into());
+    }
+    let rigs: Vec<RigResult> = finished.into_iter().flatten().collect();
     let wall_s = t0.elapsed().as_secs_f64();
     let markdown = markdown(opts, &rigs, wall_s, pool.current_num_threads());
     let mut jsonl = String::new();
@@ -1355,5 +1566,147 @@ mod tests {
             on,
             ControllerConfig::new(ControllerKind::Onoff, cal.setpoint_cm)
         );
+    }
+
+    fn small_campaign(
+        dir: &Path,
+        resume: bool,
+        interrupt: Option<Interrupt>,
+    ) -> RigCampaignOptions {
+        RigCampaignOptions {
+            out_dir: dir.to_path_buf(),
+            rigs: 2,
+            plan: RigPlan {
+                leak_free_hours: 0.1,
+                leak_pcts: vec![10.0],
+                ramps: false,
+                pump_then_leak: false,
+            },
+            threads: 1,
+            campaign_seed: RIG_TUNING_SEED,
+            progress: false,
+            resume,
+            interrupt,
+        }
+    }
+
+    fn rig_tmpdir(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!(
+            "tankbench-rig-campaign-test-{tag}-{}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    /// A signal in the middle of a rig campaign keeps the rigs that finished (their
+    /// result.json) and writes no tables; `--resume` runs only the others, and the resumed
+    /// campaign's rigs and tables equal an uninterrupted campaign's.
+    #[test]
+    fn an_interrupted_rig_campaign_resumes_with_only_the_unfinished_rigs_and_equal_tables() {
+        use std::os::unix::fs::MetadataExt;
+        let (whole_dir, dir) = (rig_tmpdir("whole"), rig_tmpdir("resumed"));
+        let whole = run_rig_campaign(&small_campaign(&whole_dir, false, None)).expect("whole");
+
+        // One worker: rig 0 runs first; the signal arrives once its result is on disk.
+        let interrupt = Interrupt::new();
+        let first = dir.join("rig000").join(RIG_RESULT_JSON);
+        let ended = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let watcher = {
+            let (i, first, ended) = (interrupt.clone(), first.clone(), ended.clone());
+            std::thread::spawn(move || {
+                while !first.exists() && !ended.load(std::sync::atomic::Ordering::SeqCst) {
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+                i.trigger(2);
+            })
+        };
+        let r = run_rig_campaign(&small_campaign(&dir, false, Some(interrupt)));
+        ended.store(true, std::sync::atomic::Ordering::SeqCst);
+        watcher.join().unwrap();
+        let e = r.err().expect("the signal stops the campaign");
+        let stopped = e
+            .downcast_ref::<RigCampaignInterrupted>()
+            .unwrap_or_else(|| panic!("{e:#}"));
+        assert_eq!(
+            (stopped.done, stopped.total, stopped.exit_code),
+            (1, 2, 130)
+        );
+        assert!(e.to_string().contains("--resume"), "{e}");
+        assert!(first.exists());
+        assert!(!dir.join("rig001").join(RIG_RESULT_JSON).exists());
+        for f in RIG_TABLES {
+            assert!(
+                !dir.join(f).exists(),
+                "{f} written by an interrupted campaign"
+            );
+        }
+        let kept = std::fs::metadata(&first).unwrap().ino();
+
+        let resumed = run_rig_campaign(&small_campaign(&dir, true, None)).expect("resumed");
+        assert_eq!(
+            std::fs::metadata(&first).unwrap().ino(),
+            kept,
+            "rig 0 ran again"
+        );
+        assert_eq!(resumed.rigs, whole.rigs);
+        for f in ["rig-runs.csv", "rigs.csv", "rig-runs.jsonl"] {
+            assert_eq!(
+                std::fs::read(dir.join(f)).unwrap(),
+                std::fs::read(whole_dir.join(f)).unwrap(),
+                "{f}"
+            );
+        }
+        let tables = |m: &str| -> String {
+            m.lines()
+                .filter(|l| !l.contains("wall"))
+                .collect::<Vec<_>>()
+                .join("\n")
+        };
+        assert_eq!(tables(&resumed.markdown), tables(&whole.markdown));
+
+        // A fresh campaign in the directory drops the previous results: nothing is kept.
+        let e = run_rig_campaign(&small_campaign(&dir, false, Some(stopped_flag())))
+            .err()
+            .expect("stopped at once");
+        assert_eq!(e.downcast_ref::<RigCampaignInterrupted>().unwrap().done, 0);
+        assert!(!first.exists());
+        assert!(!dir.join("rig-campaign.md").exists());
+        let _ = std::fs::remove_dir_all(&whole_dir);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn stopped_flag() -> Interrupt {
+        let i = Interrupt::new();
+        i.trigger(15);
+        i
+    }
+
+    /// `--resume` of a directory without a rig campaign, or of one started with other options,
+    /// is refused with a message naming the plan file or the options; nothing runs.
+    #[test]
+    fn resume_refuses_a_directory_without_a_rig_campaign_or_of_other_options() {
+        let dir = rig_tmpdir("refused");
+        let e = run_rig_campaign(&small_campaign(&dir, true, None))
+            .err()
+            .expect("nothing to resume");
+        assert!(e.to_string().contains(RIG_PLAN_JSON), "{e}");
+        assert!(e.chain().any(|c| c.is::<InputError>()), "{e:#}");
+        // Started (and stopped at once: the plan is on disk, no rig ran).
+        let e = run_rig_campaign(&small_campaign(&dir, false, Some(stopped_flag())))
+            .err()
+            .unwrap();
+        assert_eq!(
+            e.downcast_ref::<RigCampaignInterrupted>()
+                .unwrap()
+                .exit_code,
+            143
+        );
+        let mut other = small_campaign(&dir, true, None);
+        other.rigs = 3;
+        let e = run_rig_campaign(&other).err().expect("other options");
+        assert!(e.to_string().contains("other options"), "{e}");
+        assert!(e.chain().any(|c| c.is::<InputError>()), "{e:#}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -267,6 +267,8 @@ fn rig_campaign_report_opens_in_chromium_without_network_or_errors() {
         threads: 0,
         campaign_seed: RIG_TUNING_SEED,
         progress: false,
+        resume: false,
+        interrupt: None,
     })
     .expect("the rig campaign");
     // `bench report DIR` remakes the page bench campaign --rigs wrote.

@@ -299,6 +299,8 @@ fn a_small_random_rig_campaign_calibrates_each_rig_as_a_user_would_and_holds_its
         threads: 0,
         campaign_seed: RIG_TUNING_SEED,
         progress: false,
+        resume: false,
+        interrupt: None,
     })
     .expect("campaign");
     for f in [
