@@ -214,9 +214,16 @@ pub fn run_session_with(
             ro.background_compression = r.threads == RecordThreads::BackgroundCompression;
             let rec = SessionRecorder::create(&r.path, ro)?;
             Some(match r.threads {
-                RecordThreads::RecorderThread => Recorder::Thread(
-                    RecorderThread::spawn(rec).context("starting the recorder thread")?,
-                ),
+                RecordThreads::RecorderThread => match RecorderThread::spawn(rec) {
+                    Ok(t) => Recorder::Thread(t),
+                    Err((e, rec)) => {
+                        // Same bytes inline, only slower.
+                        tracing::warn!(
+                            "the recorder thread could not start ({e}): recording on the loop's thread"
+                        );
+                        Recorder::Inline(rec)
+                    }
+                },
                 RecordThreads::Inline | RecordThreads::BackgroundCompression => {
                     Recorder::Inline(Box::new(rec))
                 }

@@ -40,14 +40,43 @@ pub struct RecorderThread {
 }
 
 impl RecorderThread {
-    /// Moves `recorder` to a new thread.
-    pub fn spawn(recorder: SessionRecorder) -> std::io::Result<RecorderThread> {
+    /// Moves `recorder` to a new thread. When no thread can be started, the recorder comes
+    /// back with the error, untouched, so that the caller can record inline instead (nothing
+    /// recorded is lost, and the file still gets its footer).
+    pub fn spawn(
+        recorder: SessionRecorder,
+    ) -> Result<RecorderThread, (std::io::Error, Box<SessionRecorder>)> {
+        Self::spawn_with(std::thread::Builder::new(), recorder)
+    }
+
+    fn spawn_with(
+        builder: std::thread::Builder,
+        recorder: SessionRecorder,
+    ) -> Result<RecorderThread, (std::io::Error, Box<SessionRecorder>)> {
         let path = recorder.path().to_owned();
         let (to_thread, from_loop) = std::sync::mpsc::sync_channel::<Batch>(BATCHES_IN_FLIGHT);
         let (give_back, returned) = std::sync::mpsc::sync_channel::<Batch>(BATCHES_IN_FLIGHT + 2);
-        let handle = std::thread::Builder::new()
-            .name("recorder".into())
-            .spawn(move || record_batches(recorder, &from_loop, &give_back))?;
+        // The recorder goes over once the thread runs: a failed spawn drops only the closure,
+        // and the recorder is still ours to hand back.
+        let (hand_over, take_over) = std::sync::mpsc::sync_channel::<Box<SessionRecorder>>(1);
+        let spawned = builder.name("recorder".into()).spawn(move || {
+            let recorder = take_over.recv().map_err(|_| RecordError::Write {
+                path: PathBuf::new(),
+                source: super::McapWriteError::Finished,
+            })?;
+            record_batches(*recorder, &from_loop, &give_back)
+        });
+        let handle = match spawned {
+            Ok(h) => h,
+            Err(e) => return Err((e, Box::new(recorder))),
+        };
+        // The thread is alive and waiting on this channel of capacity 1: the send cannot fail.
+        if let Err(back) = hand_over.send(Box::new(recorder)) {
+            return Err((
+                std::io::Error::other("the recorder thread ended before it started"),
+                back.0,
+            ));
+        }
         Ok(RecorderThread {
             path,
             batch: Vec::with_capacity(BATCH_FRAMES),
@@ -184,6 +213,7 @@ mod tests {
         let thread_path = dir.join(format!("tankbench-thread-{tag}-thread.mcap"));
         let mut threaded =
             RecorderThread::spawn(SessionRecorder::create(&thread_path, options()).unwrap())
+                .map_err(|(e, _)| e)
                 .unwrap();
         for (t, f) in &frames {
             threaded.record(*t, f).unwrap();
@@ -204,8 +234,9 @@ mod tests {
     fn a_write_error_on_the_recorder_thread_reaches_the_loop() {
         // /dev/full accepts the header into the buffer and fails on the first flush.
         let full = std::path::Path::new("/dev/full");
-        let mut threaded =
-            RecorderThread::spawn(SessionRecorder::create(full, options()).unwrap()).unwrap();
+        let mut threaded = RecorderThread::spawn(SessionRecorder::create(full, options()).unwrap())
+            .map_err(|(e, _)| e)
+            .unwrap();
         let mut err = None;
         for (t, f) in frames(BATCH_FRAMES * 40) {
             if let Err(e) = threaded.record(t, &f) {
@@ -219,5 +250,30 @@ mod tests {
         };
         let text = err.to_string();
         assert!(text.contains("/dev/full"), "{text}");
+    }
+
+    /// A thread that cannot start (here: a stack larger than the address space) hands the
+    /// recorder back untouched: recorded inline, the file is whole (header to footer).
+    #[test]
+    fn a_recorder_thread_that_cannot_start_hands_the_recorder_back_whole() {
+        let path = std::env::temp_dir().join(format!(
+            "tankbench-thread-{}-nospawn.mcap",
+            std::process::id()
+        ));
+        let rec = SessionRecorder::create(&path, options()).unwrap();
+        let huge = std::thread::Builder::new().stack_size(1 << 47);
+        let Err((e, mut rec)) = RecorderThread::spawn_with(huge, rec) else {
+            panic!("a 128 TiB stack started");
+        };
+        assert!(!e.to_string().is_empty());
+        let frames = frames(100);
+        for (t, f) in &frames {
+            rec.record(*t, f).unwrap();
+        }
+        let stats = rec.finish().unwrap();
+        assert_eq!(stats.raw_frames, 100);
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(bytes.starts_with(b"\x89MCAP0\r\n") && bytes.ends_with(b"\x89MCAP0\r\n"));
+        let _ = std::fs::remove_file(&path);
     }
 }
