@@ -59,9 +59,10 @@ impl RecorderThread {
         // The recorder goes over once the thread runs: a failed spawn drops only the closure,
         // and the recorder is still ours to hand back.
         let (hand_over, take_over) = std::sync::mpsc::sync_channel::<Box<SessionRecorder>>(1);
+        let thread_path = path.clone();
         let spawned = builder.name("recorder".into()).spawn(move || {
             let recorder = take_over.recv().map_err(|_| RecordError::Write {
-                path: PathBuf::new(),
+                path: thread_path,
                 source: super::McapWriteError::Finished,
             })?;
             record_batches(*recorder, &from_loop, &give_back)
