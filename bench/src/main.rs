@@ -165,21 +165,24 @@ enum Cmd {
     /// OUT/runs.jsonl and OUT/campaign.html: per stage and controller, detection rate, delay,
     /// false alarms per hour, leak-size error, degree and isolation accuracy.
     Campaign {
-        /// Output directory.
-        #[arg(long, default_value = "out/campaign")]
-        out: PathBuf,
+        /// Output directory (default: out/campaign; with --rigs, out/rig-campaign, so that
+        /// the two kinds of campaign never share a directory by default).
+        #[arg(long)]
+        out: Option<PathBuf>,
         /// Seeds per (controller, leak size) cell, at most 1000.
-        #[arg(long, default_value_t = 3,
+        #[arg(long, default_value_t = 3, conflicts_with = "rigs",
               value_parser = clap::value_parser!(u64).range(0..=tankbench::campaign::MAX_SEEDS))]
         seeds: u64,
         /// Leak-free simulated hours per controller, in [0, 10000].
-        #[arg(long, default_value_t = 10.0, value_parser = parse_leak_free_hours)]
+        #[arg(long, default_value_t = 10.0, value_parser = parse_leak_free_hours,
+              conflicts_with = "rigs")]
         leak_free_hours: f64,
         /// Worker threads (0 = all cores), at most 256.
         #[arg(long, default_value_t = 0, value_parser = parse_threads)]
         threads: usize,
-        /// Calibration file (default: the bundled one).
-        #[arg(long)]
+        /// Calibration file (default: the bundled one). Not with --rigs: each random rig is
+        /// calibrated on its own run.
+        #[arg(long, conflicts_with = "rigs")]
         calibration: Option<PathBuf>,
         /// Instead of the default rig: this many random rigs from the documented ranges, each
         /// calibrated by `bench calibrate` on its own leak-free run, then run leak-free and
@@ -187,12 +190,16 @@ enum Cmd {
         /// rig-runs.csv, rigs.csv, rig-runs.jsonl.
         #[arg(long)]
         rigs: Option<usize>,
-        /// With --rigs: leak-free simulated hours per rig.
-        #[arg(long, default_value_t = 4.0)]
-        rig_hours: f64,
-        /// With --rigs: the seed the rigs are drawn from (the same seed, the same rigs).
-        #[arg(long, default_value_t = tankbench::rig_campaign::RIG_CAMPAIGN_SEED)]
-        rig_seed: u64,
+        // No `default_value` on the two below, so that `run` sees whether they were given:
+        // they mean nothing without --rigs. (clap's `requires` is skipped for an argument with
+        // a default, clap-rs/clap#3076, and when a conflicting one such as --seeds is given.)
+        /// With --rigs: leak-free simulated hours per rig [default: 4].
+        #[arg(long)]
+        rig_hours: Option<f64>,
+        /// With --rigs: the seed the rigs are drawn from (the same seed, the same rigs)
+        /// [default: 1592590343, the rigs of README's figures].
+        #[arg(long)]
+        rig_seed: Option<u64>,
         /// Continue an interrupted campaign in --out (same options): the runs already in
         /// its runs.jsonl are kept, only the others run; with --rigs, the rigs already
         /// finished (OUT/rigNNN/result.json) are kept.
@@ -604,11 +611,11 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let interrupt = Interrupt::install().context("installing the signal handlers")?;
             let r = tankbench::rig_campaign::run_rig_campaign(
                 &tankbench::rig_campaign::RigCampaignOptions {
-                    out_dir: out,
+                    out_dir: out.unwrap_or_else(|| PathBuf::from("out/rig-campaign")),
                     rigs,
-                    plan: tankbench::rig_campaign::RigPlan::with_hours(rig_hours),
+                    plan: tankbench::rig_campaign::RigPlan::with_hours(rig_hours.unwrap_or(4.0)),
                     threads,
-                    campaign_seed: rig_seed,
+                    campaign_seed: rig_seed.unwrap_or(tankbench::rig_campaign::RIG_CAMPAIGN_SEED),
                     progress: true,
                     resume,
                     interrupt: Some(interrupt),
@@ -638,11 +645,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             calibration,
             resume,
             rigs: None,
-            ..
+            rig_hours,
+            rig_seed,
         } => {
+            if rig_hours.is_some() || rig_seed.is_some() {
+                return Err(InputError::Other(
+                    "campaign: --rig-hours and --rig-seed apply only with --rigs N (the random-rig campaign)"
+                        .into(),
+                )
+                .into());
+            }
             let interrupt = Interrupt::install().context("installing the signal handlers")?;
             let r = tankbench::campaign::run_campaign(&tankbench::campaign::CampaignOptions {
-                out_dir: out,
+                out_dir: out.unwrap_or_else(|| PathBuf::from("out/campaign")),
                 seeds,
                 leak_free_hours,
                 threads,

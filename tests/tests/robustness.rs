@@ -284,6 +284,39 @@ fn out_of_range_flags_exit_2_naming_the_flag() {
             vec!["campaign", "--leak-free-hours", "nan", "--out", s(&c)],
             "--leak-free-hours",
         ),
+        // Flags of the other kind of campaign: refused, not silently ignored.
+        (
+            vec!["campaign", "--rigs", "2", "--seeds", "1", "--out", s(&c)],
+            "--seeds",
+        ),
+        (
+            vec![
+                "campaign",
+                "--rigs",
+                "2",
+                "--calibration",
+                "cal.toml",
+                "--out",
+                s(&c),
+            ],
+            "--calibration",
+        ),
+        (
+            vec![
+                "campaign",
+                "--rig-hours",
+                "2",
+                "--seeds",
+                "1",
+                "--out",
+                s(&c),
+            ],
+            "--rig-hours",
+        ),
+        (
+            vec!["campaign", "--rig-seed", "3", "--out", s(&c)],
+            "--rig-seed",
+        ),
         (vec!["perf", "--hours", "0"], "--hours"),
         (vec!["perf", "--repeat", "0"], "--repeat"),
         (vec!["perf", "--case", "nope"], "--case"),
