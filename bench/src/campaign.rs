@@ -545,13 +545,13 @@ pub fn run_campaign_with(
     let wall_s = t0.elapsed().as_secs_f64();
     log.done.extend(fresh);
     if log.done.len() < specs.len() {
-        return Err(CampaignInterrupted {
-            out_dir: opts.out_dir.clone(),
-            done: log.done.len(),
-            total: specs.len(),
-            signal: opts.interrupt.as_ref().map_or("a signal", Interrupt::name),
-            exit_code: opts.interrupt.as_ref().map_or(130, Interrupt::exit_code),
-        }
+        return Err(CampaignInterrupted::new(
+            opts.interrupt.as_ref(),
+            opts.out_dir.join(RUNS_JSONL).display().to_string(),
+            "runs",
+            log.done.len(),
+            specs.len(),
+        )
         .into());
     }
     let runs: Vec<RunResult> = specs
@@ -590,20 +590,90 @@ pub const RUNS_JSONL: &str = "runs.jsonl";
 /// a campaign of the same runs and calibration.
 pub const CAMPAIGN_PLAN_JSON: &str = "campaign-plan.json";
 
-/// A campaign stopped by a signal before all its runs ended: the finished ones are in
-/// `runs.jsonl`; `bench campaign --resume` with the same options runs the rest.
+/// A campaign stopped by a signal before all its runs (or, with `--rigs`, its rigs) ended:
+/// the finished ones are kept (`runs.jsonl`, or each rig's `result.json`); `bench campaign
+/// --resume` with the same options runs the rest.
 #[derive(Debug, thiserror::Error)]
 #[error(
-    "interrupted by {signal}: {done} of {total} runs finished, kept in {}/runs.jsonl; run the same command with --resume to continue",
-    out_dir.display()
+    "interrupted by {signal}: {done} of {total} {what} finished, kept in {kept}; run the same command with --resume to continue"
 )]
 pub struct CampaignInterrupted {
-    pub out_dir: PathBuf,
+    /// Where the finished ones are, e.g. `out/campaign/runs.jsonl`.
+    pub kept: String,
+    /// What was counted: "runs" or "rigs".
+    pub what: &'static str,
     pub done: usize,
     pub total: usize,
     pub signal: &'static str,
     /// 128 + the signal.
     pub exit_code: u8,
+}
+
+impl CampaignInterrupted {
+    /// `done` of `total` finished when `interrupt` stopped the campaign.
+    pub(crate) fn new(
+        interrupt: Option<&Interrupt>,
+        kept: String,
+        what: &'static str,
+        done: usize,
+        total: usize,
+    ) -> CampaignInterrupted {
+        CampaignInterrupted {
+            kept,
+            what,
+            done,
+            total,
+            signal: interrupt.map_or("a signal", Interrupt::name),
+            exit_code: interrupt.map_or(130, Interrupt::exit_code),
+        }
+    }
+}
+
+/// The plan file of a campaign directory: on `resume`, `plan` must equal the one recorded
+/// there (else a refusal naming the file, with both plans as `describe` puts them); otherwise
+/// the previous campaign's `stale` files go first and `plan` is recorded.
+pub(crate) fn open_plan<P>(
+    dir: &crate::output::OutputDir,
+    file: &str,
+    plan: &P,
+    resume: bool,
+    stale: &[&str],
+    describe: impl Fn(&P) -> String,
+) -> anyhow::Result<()>
+where
+    P: serde::Serialize + serde::de::DeserializeOwned + PartialEq,
+{
+    let plan_path = dir.join(file);
+    if resume {
+        let text = std::fs::read_to_string(&plan_path).map_err(|e| {
+            InputError::Other(format!(
+                "--resume: {} has no campaign to resume ({}: {e}); run without --resume",
+                dir.path().display(),
+                plan_path.display()
+            ))
+        })?;
+        let old: P = serde_json::from_str(&text)
+            .map_err(|e| InputError::Other(format!("--resume: {}: {e}", plan_path.display())))?;
+        if old != *plan {
+            return Err(InputError::Other(format!(
+                "--resume: {} holds a campaign of other runs ({}), these options plan {}: give the options it was started with, or run without --resume to start over",
+                dir.path().display(),
+                describe(&old),
+                describe(plan)
+            ))
+            .into());
+        }
+        return Ok(());
+    }
+    let mut stale = stale.to_vec();
+    stale.push(file);
+    dir.publish(&stale, &[])?;
+    write_atomic(
+        &plan_path,
+        serde_json::to_string_pretty(plan)
+            .context("serialising the campaign plan")?
+            .as_bytes(),
+    )
 }
 
 /// The identity of a campaign's plan: every run (name, kind, size, seed, duration) and the
@@ -668,31 +738,17 @@ impl RunLog {
         resume: bool,
     ) -> anyhow::Result<RunLog> {
         let plan = PlanRecord::of(specs, cal);
-        let plan_path = dir.join(CAMPAIGN_PLAN_JSON);
+        open_plan(
+            dir,
+            CAMPAIGN_PLAN_JSON,
+            &plan,
+            resume,
+            &[RUNS_JSONL, "campaign.md", "campaign.csv", "campaign.html"],
+            |p| format!("{} runs, calibration {}", p.runs, p.calibration_digest),
+        )?;
         let runs_path = dir.join(RUNS_JSONL);
         let mut done = BTreeMap::new();
         if resume {
-            let text = std::fs::read_to_string(&plan_path).map_err(|e| {
-                InputError::Other(format!(
-                    "--resume: {} has no campaign to resume ({}: {e}); run without --resume",
-                    dir.path().display(),
-                    plan_path.display()
-                ))
-            })?;
-            let old: PlanRecord = serde_json::from_str(&text).map_err(|e| {
-                InputError::Other(format!("--resume: {}: {e}", plan_path.display()))
-            })?;
-            if old != plan {
-                return Err(InputError::Other(format!(
-                    "--resume: {} holds a campaign of other runs ({} runs, calibration {}), these options plan {} runs with calibration {}: give the options it was started with, or run without --resume to start over",
-                    dir.path().display(),
-                    old.runs,
-                    old.calibration_digest,
-                    plan.runs,
-                    plan.calibration_digest
-                ))
-                .into());
-            }
             let wanted: std::collections::BTreeSet<&str> =
                 specs.iter().map(|s| s.name.as_str()).collect();
             let text = match std::fs::read_to_string(&runs_path) {
@@ -724,23 +780,6 @@ impl RunLog {
                 kept.push('\n');
             }
             write_atomic(&runs_path, kept.as_bytes())?;
-        } else {
-            dir.publish(
-                &[
-                    RUNS_JSONL,
-                    CAMPAIGN_PLAN_JSON,
-                    "campaign.md",
-                    "campaign.csv",
-                    "campaign.html",
-                ],
-                &[],
-            )?;
-            write_atomic(
-                &plan_path,
-                serde_json::to_string_pretty(&plan)
-                    .context("serialising the campaign plan")?
-                    .as_bytes(),
-            )?;
         }
         let file = std::fs::OpenOptions::new()
             .create(true)

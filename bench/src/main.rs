@@ -193,8 +193,8 @@ enum Cmd {
         // No `default_value` on the two below, so that `run` sees whether they were given:
         // they mean nothing without --rigs. (clap's `requires` is skipped for an argument with
         // a default, clap-rs/clap#3076, and when a conflicting one such as --seeds is given.)
-        /// With --rigs: leak-free simulated hours per rig [default: 4].
-        #[arg(long)]
+        /// With --rigs: leak-free simulated hours per rig, in [0, 10000] [default: 4].
+        #[arg(long, value_parser = parse_leak_free_hours)]
         rig_hours: Option<f64>,
         /// With --rigs: the seed the rigs are drawn from (the same seed, the same rigs)
         /// [default: 1592590343, the rigs of README's figures].
@@ -334,6 +334,23 @@ fn main() -> ExitCode {
             });
             ExitCode::from(if input { 2 } else { 1 })
         }
+    }
+}
+
+/// A campaign's tables on stdout, or the interruption's message and its exit code (130, 143).
+fn campaign_exit(r: anyhow::Result<String>) -> anyhow::Result<ExitCode> {
+    match r {
+        Ok(tables) => {
+            println!("{tables}");
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => match e.downcast_ref::<tankbench::campaign::CampaignInterrupted>() {
+            Some(i) => {
+                eprintln!("{i}");
+                Ok(ExitCode::from(i.exit_code))
+            }
+            None => Err(e),
+        },
     }
 }
 
@@ -621,21 +638,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     interrupt: Some(interrupt),
                 },
             );
-            match r {
-                Ok(r) => {
-                    println!("{}", r.markdown);
-                    Ok(ExitCode::SUCCESS)
-                }
-                Err(e) => {
-                    match e.downcast_ref::<tankbench::rig_campaign::RigCampaignInterrupted>() {
-                        Some(i) => {
-                            eprintln!("{i}");
-                            Ok(ExitCode::from(i.exit_code))
-                        }
-                        None => Err(e),
-                    }
-                }
-            }
+            campaign_exit(r.map(|r| r.markdown))
         }
         Cmd::Campaign {
             out,
@@ -665,19 +668,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 resume,
                 interrupt: Some(interrupt),
             });
-            match r {
-                Ok(table) => {
-                    println!("{table}");
-                    Ok(ExitCode::SUCCESS)
-                }
-                Err(e) => match e.downcast_ref::<tankbench::campaign::CampaignInterrupted>() {
-                    Some(i) => {
-                        eprintln!("{i}");
-                        Ok(ExitCode::from(i.exit_code))
-                    }
-                    None => Err(e),
-                },
-            }
+            campaign_exit(r)
         }
         Cmd::Report {
             input,

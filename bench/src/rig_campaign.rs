@@ -51,7 +51,9 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::campaign::{csv_field, fmt_rate, median, mix64, pct_of, percentile, write_atomic};
+use crate::campaign::{
+    CampaignInterrupted, csv_field, fmt_rate, median, mix64, pct_of, percentile, write_atomic,
+};
 use crate::interrupt::Interrupt;
 use crate::score::Summary;
 use crate::session::{self, InputError};
@@ -665,23 +667,6 @@ fn load_rig(dir: &Path, plan: &RigPlanRecord, spec: &RigSpec) -> Option<RigResul
     }
 }
 
-/// A rig campaign stopped by a signal before all its rigs were done: the finished ones are in
-/// their `rigNNN/result.json`; `bench campaign --rigs N --resume` with the same options runs
-/// the rest.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "interrupted by {signal}: {done} of {total} rigs finished, kept in {}/rigNNN/result.json; run the same command with --resume to continue",
-    out_dir.display()
-)]
-pub struct RigCampaignInterrupted {
-    pub out_dir: PathBuf,
-    pub done: usize,
-    pub total: usize,
-    pub signal: &'static str,
-    /// 128 + the signal.
-    pub exit_code: u8,
-}
-
 /// Everything a rig campaign produced.
 pub struct RigCampaignReport {
     pub rigs: Vec<RigResult>,
@@ -713,45 +698,23 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
     }
     let out = crate::output::OutputDir::claim(&opts.out_dir, "--out")?;
     let plan = RigPlanRecord::of(opts);
-    let plan_path = out.join(RIG_PLAN_JSON);
-    if opts.resume {
-        let text = std::fs::read_to_string(&plan_path).map_err(|e| {
-            InputError::Other(format!(
-                "--resume: {} has no rig campaign to resume ({}: {e}); run without --resume",
-                opts.out_dir.display(),
-                plan_path.display()
-            ))
-        })?;
-        let old: RigPlanRecord = serde_json::from_str(&text)
-            .map_err(|e| InputError::Other(format!("--resume: {}: {e}", plan_path.display())))?;
-        if old != plan {
-            return Err(InputError::Other(format!(
-                "--resume: {} holds a rig campaign of other options ({} rigs, seed {:#x}, plan {}, tankbench {}), these options plan {} rigs, seed {:#x}, plan {}, tankbench {}: give the options it was started with, or run without --resume to start over",
-                opts.out_dir.display(),
-                old.rigs,
-                old.campaign_seed,
-                old.plan_digest,
-                old.tankbench_version,
-                plan.rigs,
-                plan.campaign_seed,
-                plan.plan_digest,
-                plan.tankbench_version
-            ))
-            .into());
-        }
-    } else {
-        // A fresh campaign: none of the previous one's tables or rig results survive it.
-        let mut stale: Vec<String> = RIG_TABLES.iter().map(|s| s.to_string()).collect();
-        stale.push(RIG_PLAN_JSON.to_string());
-        stale.extend((0..opts.rigs).map(|i| format!("rig{i:03}/{RIG_RESULT_JSON}")));
-        out.publish(&stale.iter().map(String::as_str).collect::<Vec<_>>(), &[])?;
-        write_atomic(
-            &plan_path,
-            serde_json::to_string_pretty(&plan)
-                .context("serialising the rig campaign plan")?
-                .as_bytes(),
-        )?;
-    }
+    // What a fresh campaign removes first: none of the previous one's tables or rig results
+    // survive it (a resumed one keeps them).
+    let mut stale: Vec<String> = RIG_TABLES.iter().map(|s| s.to_string()).collect();
+    stale.extend((0..opts.rigs).map(|i| format!("rig{i:03}/{RIG_RESULT_JSON}")));
+    crate::campaign::open_plan(
+        &out,
+        RIG_PLAN_JSON,
+        &plan,
+        opts.resume,
+        &stale.iter().map(String::as_str).collect::<Vec<_>>(),
+        |p| {
+            format!(
+                "{} rigs, seed {:#x}, plan {}, tankbench {}",
+                p.rigs, p.campaign_seed, p.plan_digest, p.tankbench_version
+            )
+        },
+    )?;
     let interrupt = opts.interrupt.as_ref();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.threads)
@@ -798,13 +761,17 @@ pub fn run_rig_campaign(opts: &RigCampaignOptions) -> anyhow::Result<RigCampaign
     bar.finish_and_clear();
     let done = finished.iter().flatten().count();
     if done < opts.rigs {
-        return Err(RigCampaignInterrupted {
-            out_dir: opts.out_dir.clone(),
+        return Err(CampaignInterrupted::new(
+            interrupt,
+            opts.out_dir
+                .join("rigNNN")
+                .join(RIG_RESULT_JSON)
+                .display()
+                .to_string(),
+            "rigs",
             done,
-            total: opts.rigs,
-            signal: interrupt.map_or("a signal", Interrupt::name),
-            exit_code: interrupt.map_or(130, Interrupt::exit_code),
-        }
+            opts.rigs,
+        )
         .into());
     }
     let rigs: Vec<RigResult> = finished.into_iter().flatten().collect();
@@ -1626,7 +1593,7 @@ mod tests {
         watcher.join().unwrap();
         let e = r.err().expect("the signal stops the campaign");
         let stopped = e
-            .downcast_ref::<RigCampaignInterrupted>()
+            .downcast_ref::<CampaignInterrupted>()
             .unwrap_or_else(|| panic!("{e:#}"));
         assert_eq!(
             (stopped.done, stopped.total, stopped.exit_code),
@@ -1669,7 +1636,7 @@ mod tests {
         let e = run_rig_campaign(&small_campaign(&dir, false, Some(stopped_flag())))
             .err()
             .expect("stopped at once");
-        assert_eq!(e.downcast_ref::<RigCampaignInterrupted>().unwrap().done, 0);
+        assert_eq!(e.downcast_ref::<CampaignInterrupted>().unwrap().done, 0);
         assert!(!first.exists());
         assert!(!dir.join("rig-campaign.md").exists());
         let _ = std::fs::remove_dir_all(&whole_dir);
@@ -1697,15 +1664,13 @@ mod tests {
             .err()
             .unwrap();
         assert_eq!(
-            e.downcast_ref::<RigCampaignInterrupted>()
-                .unwrap()
-                .exit_code,
+            e.downcast_ref::<CampaignInterrupted>().unwrap().exit_code,
             143
         );
         let mut other = small_campaign(&dir, true, None);
         other.rigs = 3;
         let e = run_rig_campaign(&other).err().expect("other options");
-        assert!(e.to_string().contains("other options"), "{e}");
+        assert!(e.to_string().contains("other runs"), "{e}");
         assert!(e.chain().any(|c| c.is::<InputError>()), "{e:#}");
         let _ = std::fs::remove_dir_all(&dir);
     }

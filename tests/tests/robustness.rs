@@ -317,6 +317,18 @@ fn out_of_range_flags_exit_2_naming_the_flag() {
             vec!["campaign", "--rig-seed", "3", "--out", s(&c)],
             "--rig-seed",
         ),
+        (
+            vec![
+                "campaign",
+                "--rigs",
+                "2",
+                "--rig-hours",
+                "nan",
+                "--out",
+                s(&c),
+            ],
+            "--rig-hours",
+        ),
         (vec!["perf", "--hours", "0"], "--hours"),
         (vec!["perf", "--repeat", "0"], "--repeat"),
         (vec!["perf", "--case", "nope"], "--case"),
